@@ -1,0 +1,831 @@
+"""V2X-Seq-SPD on-disk layout: one reader (:class:`SPDLayout`) and one writer (:class:`SPDWriter`).
+
+The reader follows /work/shared/V2X_SEQ_SPD_FORMAT.md and is used unchanged for the real
+dataset and for the synthetic scenes the simulator writes through :class:`SPDWriter`.
+
+Conventions (format doc sections 4-5):
+
+* A calibration file ``A_to_B`` maps a point from A into B: ``p_B = R p_A + t``; it is
+  read into a :class:`~v2xwam_lite.geometry.Transform3D`. Translations may be nested
+  ``[[tx], [ty], [tz]]`` or flat; ``lidar_to_novatel`` is wrapped in ``"transform"``.
+* Vehicle LiDAR -> world is ``novatel_to_world @ lidar_to_novatel``; infrastructure
+  virtual LiDAR -> world is ``virtuallidar_to_world``.
+* Infrastructure -> vehicle (section 4.4): the chain inf-LiDAR -> world -> veh-LiDAR,
+  then the pair's ``system_error_offset`` ``[delta_x, delta_y, 0]`` added in the
+  vehicle-LiDAR frame.
+* Labels: ``3d_location`` is the box's geometric centre in the label file's LiDAR frame,
+  ``rotation`` the yaw about +z, ``3d_dimensions`` keyed by name (l along the heading).
+* Timestamps are strings of integer microseconds; :meth:`SPDLayout.timestamp` returns seconds.
+
+Every error names the file and, where there is one, the key.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..geometry import Transform3D
+from .pcd import read_pcd, write_pcd
+
+SIDE_DIRS = {"vehicle": "vehicle-side", "infrastructure": "infrastructure-side"}
+DATA_INFO = {"vehicle": "vehicle-side/data_info.json",
+             "infrastructure": "infrastructure-side/data_info.json",
+             "cooperative": "cooperative/data_info.json"}
+SPLIT_FILE = "cooperative-split-data-spd.json"
+LABEL_KINDS = ("vehicle", "infrastructure", "cooperative")
+_REQUIRED = {"vehicle": ("frame_id", "sequence_id", "pointcloud_timestamp"),
+             "infrastructure": ("frame_id", "sequence_id", "pointcloud_timestamp"),
+             "cooperative": ("vehicle_frame", "infrastructure_frame", "vehicle_sequence",
+                             "infrastructure_sequence", "system_error_offset")}
+_TO_CAMERA_KEY = {"vehicle": "calib_lidar_to_camera_path",
+                  "infrastructure": "calib_virtuallidar_to_camera_path"}
+_BOX_KEYS = ("token", "type", "track_id", "3d_dimensions", "3d_location", "rotation")
+_COOP_KEYS = ("from_side", "veh_pointcloud_timestamp", "inf_pointcloud_timestamp", "veh_frame_id",
+              "inf_frame_id", "veh_track_id", "inf_track_id", "veh_token", "inf_token")
+_TOKEN_NAMESPACE = uuid.UUID("6ba7b811-9dad-11d1-80b4-00c04fd430c8")  # uuid.NAMESPACE_URL
+
+
+# --------------------------------------------------------------------------- records
+@dataclass
+class Box3D:
+    """One labelled object in the label file's LiDAR frame.
+
+    Attributes:
+        type: SPD class name (Car, Truck, Van, Bus, Pedestrian, Cyclist, ...).
+        track_id: tracking id string ("-1" when the file has none).
+        x, y, z: geometric centre, metres. l, w, h: length (along the heading), width,
+            height, metres. yaw: rotation about +z, radians (0 = length along +x).
+        token: the object's UUID string ("" when absent).
+        extra: every other key of the record (truncated_state, 2d_box, from_side, ...).
+    """
+
+    type: str
+    track_id: str
+    x: float
+    y: float
+    z: float
+    l: float  # noqa: E741 -- the format's own name
+    w: float
+    h: float
+    yaw: float
+    token: str = ""
+    extra: dict = field(default_factory=dict)
+
+
+@dataclass
+class Lane:
+    """One map lane, world frame, metres. Polylines are (N, 2) float64 arrays."""
+
+    id: str
+    centerline: np.ndarray
+    left_boundary: np.ndarray
+    right_boundary: np.ndarray
+    lane_type: str = "CITY_DRIVING"
+    turn_direction: str = "NONE"
+    is_intersection: bool = False
+    predecessors: list = field(default_factory=list)
+    successors: list = field(default_factory=list)
+
+
+@dataclass
+class MapData:
+    """A vector map: lanes and (N, 2) junction and crosswalk polygons, world frame, metres."""
+
+    lanes: list = field(default_factory=list)
+    junctions: list = field(default_factory=list)
+    crosswalks: list = field(default_factory=list)
+
+
+@dataclass
+class CoopPair:
+    """A cooperative/data_info.json record: vehicle frame, its infra partner, offset (dx, dy) m."""
+
+    vehicle_frame: str
+    infrastructure_frame: str
+    vehicle_sequence: str
+    infrastructure_sequence: str
+    offset: tuple = (0.0, 0.0)
+
+
+# --------------------------------------------------------------------------- small parsers
+def frame_key(frame_id: str):
+    """Sort key of a frame id: numeric for digit strings, else lexical after them."""
+    return (0, int(frame_id), frame_id) if frame_id.isdigit() else (1, 0, frame_id)
+
+
+def _read_json(path: Path):
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} does not exist")
+    try:
+        with open(path, encoding="utf-8") as f:
+            return json.load(f)
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path}: invalid JSON ({err})") from None
+
+
+def _micros(value, where: str) -> int:
+    """A timestamp of integer microseconds given as a string (or an int)."""
+    if isinstance(value, bool) or not isinstance(value, (str, int)):
+        raise ValueError(f"{where}: timestamp must be a string of microseconds, got {value!r}")
+    text = str(value).strip()
+    if not text.isdigit():
+        raise ValueError(f"{where}: timestamp must be a string of microseconds, got {value!r}")
+    return int(text)
+
+
+def _finite(value, where: str) -> float:
+    """A finite float, or a ValueError naming ``where``."""
+    try:
+        out = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{where}: expected a number, got {value!r}") from None
+    if not math.isfinite(out):
+        raise ValueError(f"{where}: value {value!r} is not finite")
+    return out
+
+
+def _array(value, shapes: tuple, where: str) -> np.ndarray:
+    """A finite float64 array whose shape is one of ``shapes``."""
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{where}: not a numeric matrix: {value!r}") from None
+    if arr.shape not in shapes:
+        want = " or ".join("x".join(map(str, s)) for s in shapes)
+        raise ValueError(f"{where}: shape {arr.shape} is not {want}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{where}: holds non-finite values")
+    return arr
+
+
+def _transform(obj, path: Path) -> Transform3D:
+    """A Transform3D from a calibration object (``transform`` wrapper optional).
+
+    Accepts ``rotation`` 3x3 with ``translation`` 3x1, (3,) or 1x3, or a 12-value
+    ``Tr_velo_to_cam`` (3x4, row-major).
+    """
+    prefix = ""
+    if isinstance(obj, dict) and isinstance(obj.get("transform"), dict):
+        obj, prefix = obj["transform"], "transform."
+    if not isinstance(obj, dict):
+        raise ValueError(f"{path}: calibration must be a JSON object")
+    if "rotation" in obj and "translation" in obj:
+        R = _array(obj["rotation"], ((3, 3),), f"{path}: key '{prefix}rotation'")
+        t = _array(obj["translation"], ((3, 1), (3,), (1, 3)), f"{path}: key '{prefix}translation'")
+    elif "Tr_velo_to_cam" in obj:
+        m = _array(obj["Tr_velo_to_cam"], ((12,), (3, 4)), f"{path}: key '{prefix}Tr_velo_to_cam'")
+        R, t = m.reshape(3, 4)[:, :3], m.reshape(3, 4)[:, 3]
+    else:
+        raise ValueError(f"{path}: missing key '{prefix}rotation' or '{prefix}translation'")
+    det = np.linalg.det(R)
+    if abs(det - 1.0) > 0.1:
+        raise ValueError(f"{path}: key '{prefix}rotation' is not a rotation (determinant {det:.3f})")
+    return Transform3D.from_rt(R, t)
+
+
+def _intrinsics(obj, path: Path) -> np.ndarray:
+    """(3, 3) K from ``cam_K`` (9 floats, row-major) or, failing that, ``P`` (12 floats, 3x4)."""
+    if not isinstance(obj, dict):
+        raise ValueError(f"{path}: camera intrinsics must be a JSON object")
+    if "cam_K" in obj:
+        return _array(obj["cam_K"], ((9,), (3, 3)), f"{path}: key 'cam_K'").reshape(3, 3)
+    if "P" in obj:
+        return _array(obj["P"], ((12,), (3, 4)), f"{path}: key 'P'").reshape(3, 4)[:, :3].copy()
+    raise ValueError(f"{path}: missing key 'cam_K' (or 'P')")
+
+
+def _box(obj, where: str) -> Box3D:
+    """One label record -> Box3D; keys by name, any order."""
+    if not isinstance(obj, dict):
+        raise ValueError(f"{where}: label must be a JSON object")
+    for key in ("type", "3d_dimensions", "3d_location", "rotation"):
+        if key not in obj:
+            raise ValueError(f"{where}: missing key '{key}'")
+    dims, loc = obj["3d_dimensions"], obj["3d_location"]
+    for key, sub, names in (("3d_dimensions", dims, "lwh"), ("3d_location", loc, "xyz")):
+        if not isinstance(sub, dict) or any(n not in sub for n in names):
+            raise ValueError(f"{where}: key '{key}' must hold {', '.join(names)}, got {sub!r}")
+    l, w, h = (_finite(dims[n], f"{where}: key '3d_dimensions.{n}'") for n in "lwh")
+    if min(l, w, h) < 0:
+        raise ValueError(f"{where}: key '3d_dimensions' has a negative size {dims!r}")
+    x, y, z = (_finite(loc[n], f"{where}: key '3d_location.{n}'") for n in "xyz")
+    yaw = _finite(obj["rotation"], f"{where}: key 'rotation'")
+    extra = {k: v for k, v in obj.items() if k not in _BOX_KEYS}
+    return Box3D(str(obj["type"]), str(obj.get("track_id", "-1")), x, y, z, l, w, h, yaw,
+                 str(obj.get("token", "")), extra)
+
+
+def _points2d(seq, where: str) -> np.ndarray:
+    """A polyline of "(x, y)" strings (or [x, y] pairs) -> (N, 2) float64."""
+    if seq is None:
+        return np.zeros((0, 2))
+    if not isinstance(seq, list):
+        raise ValueError(f"{where}: expected a list of points, got {type(seq).__name__}")
+    out = np.zeros((len(seq), 2))
+    for k, p in enumerate(seq):
+        parts = p.strip().strip("()").split(",") if isinstance(p, str) else p
+        if not isinstance(parts, (list, tuple)) or len(parts) < 2:
+            raise ValueError(f"{where}[{k}]: not an \"(x, y)\" point: {p!r}")
+        out[k] = [_finite(parts[0], f"{where}[{k}]"), _finite(parts[1], f"{where}[{k}]")]
+    return out
+
+
+def _flag(value) -> bool:
+    if isinstance(value, str):
+        return value.strip().lower() in ("true", "1", "yes")
+    return bool(value)
+
+
+def _elements(obj, key: str, path: Path) -> list[tuple[str, dict]]:
+    """(id, element) pairs of a map layer stored as {id: element} (or a list with "id")."""
+    layer = obj.get(key) or {}
+    if isinstance(layer, list):
+        layer = {str(e.get("id", k)) if isinstance(e, dict) else str(k): e for k, e in enumerate(layer)}
+    if not isinstance(layer, dict):
+        raise ValueError(f"{path}: key '{key}' must be an object of elements")
+    for k, e in layer.items():
+        if not isinstance(e, dict):
+            raise ValueError(f"{path}: key '{key}.{k}' must be an object")
+    return [(str(k), e) for k, e in layer.items()]
+
+
+def _lane(lane_id: str, e: dict, where: str) -> Lane:
+    return Lane(id=lane_id,
+                centerline=_points2d(e.get("centerline"), f"{where}.centerline"),
+                left_boundary=_points2d(e.get("left_boundary"), f"{where}.left_boundary"),
+                right_boundary=_points2d(e.get("right_boundary"), f"{where}.right_boundary"),
+                lane_type=str(e.get("lane_type", "")), turn_direction=str(e.get("turn_direction", "")),
+                is_intersection=_flag(e.get("is_intersection", False)),
+                predecessors=[str(p) for p in e.get("predecessors") or []],
+                successors=[str(s) for s in e.get("successors") or []])
+
+
+def _polygons(obj, key: str, path: Path) -> list[np.ndarray]:
+    out = []
+    for k, e in _elements(obj, key, path):
+        if "polygon" not in e:
+            raise ValueError(f"{path}: key '{key}.{k}' lacks 'polygon'")
+        out.append(_points2d(e["polygon"], f"{path}: key '{key}.{k}.polygon'"))
+    return out
+
+
+def parse_map(obj, path: Path) -> MapData:
+    """maps/*.json content -> MapData (LANE, JUNCTION, CROSSWALK layers; others ignored)."""
+    if not isinstance(obj, dict):
+        raise ValueError(f"{path}: a map file must be a JSON object")
+    lanes = [_lane(k, e, f"{path}: key 'LANE.{k}'") for k, e in _elements(obj, "LANE", path)]
+    return MapData(lanes, _polygons(obj, "JUNCTION", path), _polygons(obj, "CROSSWALK", path))
+
+
+def check_time_order(records: dict[str, dict], where: str) -> None:
+    """Within each sequence, timestamps must not decrease with the frame id.
+
+    Args:
+        records: frame_id -> data_info record (``sequence_id``, ``*_timestamp`` strings).
+        where: the data_info file, for messages.
+    Raises:
+        ValueError naming the file, the key, the sequence and the two frames.
+    """
+    by_seq: dict[str, list[str]] = {}
+    for fid, rec in records.items():
+        by_seq.setdefault(str(rec["sequence_id"]), []).append(fid)
+    for seq, fids in by_seq.items():
+        fids.sort(key=frame_key)
+        for key in ("pointcloud_timestamp", "image_timestamp"):
+            if any(key not in records[f] for f in fids):
+                continue
+            times = [_micros(records[f][key], f"{where}: frame {f} key '{key}'") for f in fids]
+            for k in range(1, len(fids)):
+                if times[k] < times[k - 1]:
+                    raise ValueError(
+                        f"{where}: key '{key}' goes backwards in sequence {seq}: frame {fids[k]} "
+                        f"({times[k]}) is earlier than frame {fids[k - 1]} ({times[k - 1]})")
+
+
+# --------------------------------------------------------------------------- reader
+class SPDLayout:
+    """Read access to a folder in the V2X-Seq-SPD layout (real or synthetic).
+
+    Attributes:
+        root: the dataset folder.
+        vehicle, infra: frame_id -> data_info record (``num_frames`` normalized to int).
+        pairs: vehicle frame id -> :class:`CoopPair`, every record of
+            cooperative/data_info.json. A pair whose ``infrastructure_frame`` is not in
+            ``infra`` stays here; the sample builder checks
+            ``pair.infrastructure_frame in layout.infra`` and treats such a pair as
+            ``infra_valid=False``.
+        missing_partners: those pairs (sorted by vehicle frame), ``len()`` counts them.
+    """
+
+    def __init__(self, root):
+        self.root = Path(root)
+        missing = [DATA_INFO[k] for k in DATA_INFO if not (self.root / DATA_INFO[k]).is_file()]
+        if missing:
+            raise FileNotFoundError(f"{self.root} is not a V2X-Seq-SPD folder: missing {', '.join(missing)}")
+        self.vehicle = self._load_side("vehicle")
+        self.infra = self._load_side("infrastructure")
+        self.pairs = self._load_pairs()
+        self.missing_partners = [p for v, p in sorted(self.pairs.items(), key=lambda kv: frame_key(kv[0]))
+                                 if p.infrastructure_frame not in self.infra]
+        self._cache: dict = {}
+        self._maps: dict[str, MapData] = {}
+
+    def __repr__(self) -> str:
+        return (f"SPDLayout({str(self.root)!r}: {len(self.vehicle)} vehicle, {len(self.infra)} infra frames, "
+                f"{len(self.pairs)} pairs, {len(self.missing_partners)} without infra frame)")
+
+    # --- data_info
+    def _records(self, kind: str) -> list[dict]:
+        path = self.root / DATA_INFO[kind]
+        data = _read_json(path)
+        if not isinstance(data, list):
+            raise ValueError(f"{path}: data_info must be a JSON array of objects")
+        for k, rec in enumerate(data):
+            if not isinstance(rec, dict):
+                raise ValueError(f"{path}: entry {k} is not an object")
+            for key in _REQUIRED[kind]:
+                if key not in rec:
+                    raise ValueError(f"{path}: entry {k} lacks key '{key}'")
+        return data
+
+    def _load_side(self, side: str) -> dict[str, dict]:
+        path = self.root / DATA_INFO[side]
+        out: dict[str, dict] = {}
+        for k, rec in enumerate(self._records(side)):
+            fid = rec["frame_id"]
+            if not isinstance(fid, str) or not fid:
+                raise ValueError(f"{path}: entry {k} key 'frame_id' must be a non-empty string, got {fid!r}")
+            if fid in out:
+                raise ValueError(f"{path}: frame_id {fid} appears twice")
+            rec = dict(rec, sequence_id=str(rec["sequence_id"]))
+            for key in ("pointcloud_timestamp", "image_timestamp"):
+                if key in rec:
+                    _micros(rec[key], f"{path}: frame {fid} key '{key}'")
+            if "num_frames" in rec:
+                try:
+                    rec["num_frames"] = int(rec["num_frames"])
+                except (TypeError, ValueError):
+                    raise ValueError(f"{path}: frame {fid} key 'num_frames' is not an integer: "
+                                     f"{rec['num_frames']!r}") from None
+            out[fid] = rec
+        check_time_order(out, str(path))
+        return out
+
+    def _load_pairs(self) -> dict[str, CoopPair]:
+        path = self.root / DATA_INFO["cooperative"]
+        out: dict[str, CoopPair] = {}
+        for k, rec in enumerate(self._records("cooperative")):
+            off = rec["system_error_offset"]
+            if not isinstance(off, dict) or "delta_x" not in off or "delta_y" not in off:
+                raise ValueError(f"{path}: entry {k} key 'system_error_offset' must hold delta_x, delta_y")
+            where = f"{path}: entry {k} key 'system_error_offset"
+            pair = CoopPair(str(rec["vehicle_frame"]), str(rec["infrastructure_frame"]),
+                            str(rec["vehicle_sequence"]), str(rec["infrastructure_sequence"]),
+                            (_finite(off["delta_x"], where + ".delta_x'"), _finite(off["delta_y"], where + ".delta_y'")))
+            if pair.vehicle_frame in out:
+                raise ValueError(f"{path}: vehicle_frame {pair.vehicle_frame} is paired twice")
+            out[pair.vehicle_frame] = pair
+        return out
+
+    def _side(self, side: str) -> dict[str, dict]:
+        if side not in SIDE_DIRS:
+            raise ValueError(f"side must be 'vehicle' or 'infrastructure', got {side!r}")
+        return self.vehicle if side == "vehicle" else self.infra
+
+    def _record(self, side: str, frame_id: str) -> dict:
+        records = self._side(side)
+        if frame_id not in records:
+            raise KeyError(f"frame {frame_id!r} is not in {self.root / DATA_INFO[side]}")
+        return records[frame_id]
+
+    def _file(self, side: str, frame_id: str, key: str) -> Path:
+        """The file a data_info entry points at (FileNotFoundError naming it when absent)."""
+        rec = self._record(side, frame_id)
+        info = self.root / DATA_INFO[side]
+        if key not in rec:
+            raise ValueError(f"{info}: frame {frame_id} lacks key '{key}'")
+        path = self.root / SIDE_DIRS[side] / str(rec[key])
+        if not path.is_file():
+            raise FileNotFoundError(f"{path} does not exist (key '{key}' of frame {frame_id} in {info})")
+        return path
+
+    # --- sequences and time
+    @staticmethod
+    def _by_sequence(records: dict[str, dict]) -> dict[str, list[str]]:
+        out: dict[str, list[str]] = {}
+        for fid, rec in records.items():
+            out.setdefault(rec["sequence_id"], []).append(fid)
+        for fids in out.values():
+            fids.sort(key=lambda f: (int(records[f]["pointcloud_timestamp"]), frame_key(f)))
+        return dict(sorted(out.items()))
+
+    def sequences(self) -> dict[str, list[str]]:
+        """sequence_id -> vehicle frame ids sorted by point-cloud time."""
+        return self._by_sequence(self.vehicle)
+
+    def infra_sequences(self) -> dict[str, list[str]]:
+        """sequence_id -> infrastructure frame ids sorted by point-cloud time."""
+        return self._by_sequence(self.infra)
+
+    def timestamp(self, side: str, frame_id: str) -> float:
+        """Point-cloud timestamp of a frame in seconds (microseconds / 1e6)."""
+        return int(self._record(side, frame_id)["pointcloud_timestamp"]) / 1e6
+
+    def intersection(self, side: str, frame_id: str) -> str:
+        """The frame's ``intersection_loc`` ("" when empty or absent)."""
+        return str(self._record(side, frame_id).get("intersection_loc") or "")
+
+    # --- calibration
+    def _calib(self, side: str, frame_id: str, key: str) -> Transform3D:
+        ck = (side, frame_id, key)
+        if ck not in self._cache:
+            path = self._file(side, frame_id, key)
+            self._cache[ck] = _transform(_read_json(path), path)
+        return self._cache[ck]
+
+    def vehicle_lidar_to_world(self, frame_id: str) -> Transform3D:
+        """Vehicle LiDAR -> world: ``p_w = R_nw (R_ln p + t_ln) + t_nw`` (format doc 4.3)."""
+        lidar_to_novatel = self._calib("vehicle", frame_id, "calib_lidar_to_novatel_path")
+        novatel_to_world = self._calib("vehicle", frame_id, "calib_novatel_to_world_path")
+        return novatel_to_world @ lidar_to_novatel
+
+    def infra_lidar_to_world(self, frame_id: str) -> Transform3D:
+        """Infrastructure virtual LiDAR -> world (``virtuallidar_to_world``)."""
+        return self._calib("infrastructure", frame_id, "calib_virtuallidar_to_world_path")
+
+    def infra_to_vehicle(self, infra_frame: str, vehicle_frame: str, offset=(0.0, 0.0)) -> Transform3D:
+        """Infra LiDAR -> vehicle LiDAR with the SPD system error offset (format doc 4.4).
+
+        ``p_veh = T_world->veh(T_inf->world(p_inf)) + [dx, dy, 0]``: the offset is added in
+        the vehicle-LiDAR frame after the whole chain.
+        """
+        chain = self.vehicle_lidar_to_world(vehicle_frame).inverse() @ self.infra_lidar_to_world(infra_frame)
+        shift = np.array([float(offset[0]), float(offset[1]), 0.0])
+        return Transform3D(chain.R, chain.t + shift)
+
+    def camera(self, side: str, frame_id: str) -> tuple[np.ndarray, Transform3D]:
+        """(K (3, 3) float64 pixels, LiDAR -> camera transform) of a frame's camera."""
+        path = self._file(side, frame_id, "calib_camera_intrinsic_path")
+        K = _intrinsics(_read_json(path), path)
+        return K, self._calib(side, frame_id, _TO_CAMERA_KEY[side])
+
+    # --- sensor data
+    def points(self, side: str, frame_id: str) -> np.ndarray:
+        """(N, 4) float32 x, y, z, intensity in the side's LiDAR frame."""
+        return read_pcd(self._file(side, frame_id, "pointcloud_path"))
+
+    def image(self, side: str, frame_id: str) -> np.ndarray:
+        """(H, W, 3) uint8 RGB camera image."""
+        path = self._file(side, frame_id, "image_path")
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise ValueError(f"{path}: not a readable image")
+        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+    def labels(self, kind: str, frame_id: str) -> list[Box3D]:
+        """Boxes of a frame: ``vehicle`` (label/lidar), ``infrastructure`` (label/virtuallidar)
+        or ``cooperative`` (cooperative/label/{vehicle_frame}.json), in that file's LiDAR frame.
+
+        Duplicate track ids (format doc 5.3) are returned as stored.
+        """
+        if kind == "cooperative":
+            path = self.root / "cooperative" / "label" / f"{frame_id}.json"
+        elif kind in SIDE_DIRS:
+            path = self._file(kind, frame_id, "label_lidar_std_path")
+        else:
+            raise ValueError(f"label kind must be one of {LABEL_KINDS}, got {kind!r}")
+        data = _read_json(path)
+        if not isinstance(data, list):
+            raise ValueError(f"{path}: a label file must be a JSON array of objects")
+        return [_box(obj, f"{path}: object {k}") for k, obj in enumerate(data)]
+
+    # --- maps and splits
+    def map(self, name: str) -> MapData:
+        """maps/{name}.json as MapData (world frame), cached."""
+        if not name:
+            raise ValueError(f"{self.root / 'maps'}: empty map name (the frame has no intersection_loc)")
+        if name not in self._maps:
+            path = self.root / "maps" / f"{name}.json"
+            self._maps[name] = parse_map(_read_json(path), path)
+        return self._maps[name]
+
+    def split_sequences(self, split: str) -> list[str]:
+        """Sorted sequence ids of a split that are present in this folder.
+
+        ``"all"`` gives every vehicle sequence; other names are read from
+        ``batch_split`` of root/cooperative-split-data-spd.json. Sequences the split lists
+        but this folder lacks are left out, so a subset of the dataset works with the
+        full split file.
+        """
+        present = self.sequences()
+        if split == "all":
+            return sorted(present)
+        path = self.root / SPLIT_FILE
+        if not path.is_file():
+            raise FileNotFoundError(f"{path} does not exist (needed for split {split!r}; split 'all' needs none)")
+        content = _read_json(path)
+        batch = content.get("batch_split") if isinstance(content, dict) else None
+        if not isinstance(batch, dict):
+            raise ValueError(f"{path}: missing object key 'batch_split'")
+        if split not in batch:
+            raise KeyError(f"{path}: key 'batch_split' has no split {split!r} (has {sorted(batch)})")
+        return sorted(str(s) for s in batch[split] if str(s) in present)
+
+
+# --------------------------------------------------------------------------- writer
+def _check_id(value, what: str) -> str:
+    if not isinstance(value, str) or not value.isdigit():
+        raise ValueError(f"{what} must be a string of digits (e.g. '000009'), got {value!r}")
+    return value
+
+
+def _rt_json(T: Transform3D) -> dict:
+    """{"rotation": 3x3, "translation": [[tx], [ty], [tz]]} as in the real calibration files."""
+    return {"rotation": np.asarray(T.R, dtype=float).tolist(),
+            "translation": [[float(v)] for v in np.asarray(T.t, dtype=float).reshape(3)]}
+
+
+def _write_json(path: Path, obj) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", encoding="utf-8") as f:
+        json.dump(obj, f)
+
+
+def _write_atomic(path: Path, obj) -> None:
+    """Write JSON to a temporary file beside ``path``, then rename it into place."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "w", encoding="utf-8") as f:
+        json.dump(obj, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _write_image(path: Path, rgb) -> None:
+    img = np.asarray(rgb)
+    if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+        raise ValueError(f"{path}: image must be (H, W, 3) uint8 RGB, got {img.shape} {img.dtype}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90]):
+        raise OSError(f"{path}: could not write the JPEG image")
+
+
+def _label_json(box: Box3D, token_seed: str) -> dict:
+    """A side-label record with every key of format doc 5.1 (zeros where ``extra`` has none)."""
+    ex = box.extra
+    rec = {"token": box.token or str(uuid.uuid3(_TOKEN_NAMESPACE, token_seed)),
+           "type": box.type, "track_id": str(box.track_id),
+           "truncated_state": ex.get("truncated_state", 0), "occluded_state": ex.get("occluded_state", 0),
+           "alpha": ex.get("alpha", 0.0),
+           "2d_box": ex.get("2d_box", {"xmin": 0.0, "ymin": 0.0, "xmax": 0.0, "ymax": 0.0}),
+           "3d_dimensions": {"l": float(box.l), "w": float(box.w), "h": float(box.h)},
+           "3d_location": {"x": float(box.x), "y": float(box.y), "z": float(box.z)},
+           "rotation": float(box.yaw)}
+    rec.update({k: v for k, v in ex.items() if k not in rec})
+    return rec
+
+
+def _split_ranges(fids: list[str]) -> list[dict]:
+    """Contiguous runs of consecutive frame ids -> valid_frames_splits entries."""
+    runs: list[list[str]] = []
+    for f in fids:
+        if runs and int(f) == int(runs[-1][-1]) + 1:
+            runs[-1].append(f)
+        else:
+            runs.append([f])
+    return [{"start_frame_id": r[0], "end_frame_id": r[-1]} for r in runs]
+
+
+def _map_json(map_data: MapData) -> dict:
+    """MapData -> maps/*.json content with "(x, y)" point strings."""
+    def pts(a):
+        return [f"({float(x)!r}, {float(y)!r})" for x, y in np.asarray(a, dtype=float).reshape(-1, 2)]
+    lanes = {ln.id: {"lane_type": ln.lane_type, "turn_direction": ln.turn_direction,
+                     "is_intersection": bool(ln.is_intersection), "has_traffic_control": False,
+                     "l_neighbor_id": None, "r_neighbor_id": None,
+                     "predecessors": list(ln.predecessors), "successors": list(ln.successors),
+                     "centerline": pts(ln.centerline), "left_boundary": pts(ln.left_boundary),
+                     "right_boundary": pts(ln.right_boundary)} for ln in map_data.lanes}
+    return {"LANE": lanes,
+            "JUNCTION": {str(k): {"polygon": pts(p)} for k, p in enumerate(map_data.junctions)},
+            "CROSSWALK": {str(k): {"polygon": pts(p)} for k, p in enumerate(map_data.crosswalks)},
+            "STOPLINE": {}}
+
+
+class SPDWriter:
+    """Writes the V2X-Seq-SPD layout (used by the simulator and by tests).
+
+    Frames, maps and the PCD/JPEG/calibration/label files are written as they are
+    added; :meth:`finalize` writes cooperative labels and the split file, then the three
+    data_info.json files last, each atomically (temporary file + rename). A writer
+    killed before :meth:`finalize` therefore leaves a folder :class:`SPDLayout` rejects.
+    """
+
+    def __init__(self, root, overwrite: bool = False):
+        self.root = Path(root)
+        if self.root.exists() and not self.root.is_dir():
+            raise NotADirectoryError(f"{self.root} exists and is not a folder")
+        if self.root.is_dir() and any(self.root.iterdir()):
+            if not overwrite:
+                raise FileExistsError(f"{self.root} is not empty (pass overwrite=True to replace its SPD layout)")
+            self._clear()
+        self.root.mkdir(parents=True, exist_ok=True)
+        self._vehicle: dict[str, dict] = {}
+        self._infra: dict[str, dict] = {}
+        self._pairs: dict[str, dict] = {}
+        self._coop: dict[str, list[Box3D]] = {}
+        self._split: dict[str, list[str]] | None = None
+
+    def _clear(self) -> None:
+        """Remove an earlier SPD layout (data_info files first); other files stay."""
+        for rel in DATA_INFO.values():
+            (self.root / rel).unlink(missing_ok=True)
+        (self.root / SPLIT_FILE).unlink(missing_ok=True)
+        for name in (*SIDE_DIRS.values(), "cooperative", "maps"):
+            shutil.rmtree(self.root / name, ignore_errors=True)
+
+    def _frame_files(self, side_dir: str, fid: str, points, image, pcd_data: str) -> Path:
+        base = self.root / side_dir
+        _write_image(base / "image" / f"{fid}.jpg", image)
+        (base / "velodyne").mkdir(parents=True, exist_ok=True)
+        write_pcd(base / "velodyne" / f"{fid}.pcd", points, data=pcd_data)
+        return base
+
+    @staticmethod
+    def _labels(base: Path, fid: str, folder: str, labels, side: str) -> None:
+        recs = [_label_json(b, f"{side}/{fid}/{k}/{b.type}/{b.track_id}") for k, b in enumerate(labels)]
+        _write_json(base / "label" / folder / f"{fid}.json", recs)
+        _write_json(base / "label" / "camera" / f"{fid}.json", recs)
+
+    @staticmethod
+    def _intrinsic_json(K) -> dict:
+        K = _array(K, ((3, 3),), "camera matrix K")
+        return {"cam_K": K.reshape(9).tolist(), "cam_D": [0.0, 0.0, 0.0, 0.0, 0.0]}
+
+    def _new_frame(self, records: dict, fid: str, seq: str, what: str) -> None:
+        _check_id(fid, f"{what} frame_id")
+        _check_id(seq, f"{what} sequence_id")
+        if fid in records:
+            raise ValueError(f"{what} frame {fid} was already added")
+
+    def add_vehicle_frame(self, frame_id, sequence_id, *, points, image, K, lidar_to_camera: Transform3D,
+                          lidar_to_novatel: Transform3D, novatel_to_world: Transform3D, labels,
+                          image_timestamp_us: int, pointcloud_timestamp_us: int, intersection: str,
+                          pcd_data: str = "binary_compressed") -> None:
+        """Write one vehicle frame and record it for vehicle-side/data_info.json.
+
+        Args:
+            points: (N, 3) or (N, 4) vehicle-LiDAR points; image: (H, W, 3) uint8 RGB;
+            K: (3, 3) intrinsics; labels: Box3D in the vehicle-LiDAR frame, written to both
+            label/lidar and label/camera; timestamps: integer microseconds.
+        """
+        self._new_frame(self._vehicle, frame_id, sequence_id, "vehicle")
+        fid, intrinsic = frame_id, self._intrinsic_json(K)
+        base = self._frame_files("vehicle-side", fid, points, image, pcd_data)
+        _write_json(base / "calib" / "camera_intrinsic" / f"{fid}.json", intrinsic)
+        _write_json(base / "calib" / "lidar_to_camera" / f"{fid}.json", _rt_json(lidar_to_camera))
+        _write_json(base / "calib" / "lidar_to_novatel" / f"{fid}.json", {"transform": _rt_json(lidar_to_novatel)})
+        _write_json(base / "calib" / "novatel_to_world" / f"{fid}.json", _rt_json(novatel_to_world))
+        self._labels(base, fid, "lidar", labels, "vehicle")
+        self._vehicle[fid] = {
+            "image_path": f"image/{fid}.jpg", "pointcloud_path": f"velodyne/{fid}.pcd",
+            "calib_camera_intrinsic_path": f"calib/camera_intrinsic/{fid}.json",
+            "calib_lidar_to_camera_path": f"calib/lidar_to_camera/{fid}.json",
+            "calib_lidar_to_novatel_path": f"calib/lidar_to_novatel/{fid}.json",
+            "calib_novatel_to_world_path": f"calib/novatel_to_world/{fid}.json",
+            "label_camera_std_path": f"label/camera/{fid}.json", "label_lidar_std_path": f"label/lidar/{fid}.json",
+            "intersection_loc": str(intersection), "image_timestamp": str(int(image_timestamp_us)),
+            "pointcloud_timestamp": str(int(pointcloud_timestamp_us)), "frame_id": fid,
+            "start_frame_id": fid, "end_frame_id": fid, "num_frames": 1, "sequence_id": sequence_id}
+
+    def add_infra_frame(self, frame_id, sequence_id, *, points, image, K, virtuallidar_to_camera: Transform3D,
+                        virtuallidar_to_world: Transform3D, labels, image_timestamp_us: int,
+                        pointcloud_timestamp_us: int, intersection: str, pcd_data: str = "binary_compressed") -> None:
+        """Write one infrastructure frame and record it (labels go to label/virtuallidar and label/camera)."""
+        self._new_frame(self._infra, frame_id, sequence_id, "infrastructure")
+        fid, intrinsic = frame_id, self._intrinsic_json(K)
+        base = self._frame_files("infrastructure-side", fid, points, image, pcd_data)
+        _write_json(base / "calib" / "camera_intrinsic" / f"{fid}.json", intrinsic)
+        _write_json(base / "calib" / "virtuallidar_to_camera" / f"{fid}.json", _rt_json(virtuallidar_to_camera))
+        _write_json(base / "calib" / "virtuallidar_to_world" / f"{fid}.json", _rt_json(virtuallidar_to_world))
+        self._labels(base, fid, "virtuallidar", labels, "infrastructure")
+        # one simulated roadside unit: camera/LiDAR identifiers are fixed strings
+        self._infra[fid] = {
+            "image_path": f"image/{fid}.jpg", "pointcloud_path": f"velodyne/{fid}.pcd",
+            "calib_camera_intrinsic_path": f"calib/camera_intrinsic/{fid}.json",
+            "calib_virtuallidar_to_camera_path": f"calib/virtuallidar_to_camera/{fid}.json",
+            "calib_virtuallidar_to_world_path": f"calib/virtuallidar_to_world/{fid}.json",
+            "label_camera_std_path": f"label/camera/{fid}.json",
+            "label_lidar_std_path": f"label/virtuallidar/{fid}.json",
+            "intersection_loc": str(intersection), "camera_ip": "127_0_0_1", "camera_id": "0", "lidar_id": "0",
+            "image_timestamp": str(int(image_timestamp_us)), "pointcloud_timestamp": str(int(pointcloud_timestamp_us)),
+            "frame_id": fid, "valid_frames_splits": [], "num_frames": 1, "sequence_id": sequence_id}
+
+    def add_pair(self, vehicle_frame, infrastructure_frame, sequence_id, offset=(0.0, 0.0)) -> None:
+        """Record a cooperative pair; ``offset`` is the system error (dx, dy) in metres."""
+        _check_id(vehicle_frame, "vehicle_frame")
+        _check_id(infrastructure_frame, "infrastructure_frame")
+        _check_id(sequence_id, "pair sequence_id")
+        if vehicle_frame in self._pairs:
+            raise ValueError(f"vehicle frame {vehicle_frame} was already paired")
+        dx, dy = (_finite(v, f"system_error_offset of pair {vehicle_frame}") for v in offset)
+        self._pairs[vehicle_frame] = {
+            "vehicle_frame": vehicle_frame, "infrastructure_frame": infrastructure_frame,
+            "vehicle_sequence": sequence_id, "infrastructure_sequence": sequence_id,
+            "system_error_offset": {"delta_x": dx, "delta_y": dy}}
+
+    def add_cooperative_labels(self, vehicle_frame, boxes) -> None:
+        """Cooperative boxes of a vehicle frame (vehicle-LiDAR frame); written by :meth:`finalize`.
+
+        ``Box3D.extra`` may hold from_side, veh_/inf_ track ids, tokens, frame ids and
+        timestamps; missing ones are filled from the frame and its pair ("-1" when absent).
+        """
+        _check_id(vehicle_frame, "vehicle_frame")
+        self._coop[vehicle_frame] = list(boxes)
+
+    def add_map(self, name: str, map_data: MapData) -> None:
+        """Write maps/{name}.json."""
+        if not name or "/" in name or "\\" in name:
+            raise ValueError(f"map name must be a plain file stem, got {name!r}")
+        _write_json(self.root / "maps" / f"{name}.json", _map_json(map_data))
+
+    def set_split(self, split: dict) -> None:
+        """Sequence ids per split name, written as ``batch_split`` by :meth:`finalize`."""
+        if not isinstance(split, dict):
+            raise ValueError(f"split must be a dict of split name -> sequence ids, got {type(split).__name__}")
+        self._split = {str(k): [_check_id(s, f"split {k!r} sequence id") for s in v] for k, v in split.items()}
+
+    # --- finalize
+    def _coop_json(self, vf: str, boxes: list[Box3D]) -> list[dict]:
+        pair = self._pairs.get(vf, {})
+        inf = pair.get("infrastructure_frame", "-1")
+        veh_ts = self._vehicle[vf]["pointcloud_timestamp"]
+        inf_ts = self._infra[inf]["pointcloud_timestamp"] if inf in self._infra else "-1"
+        out = []
+        for k, b in enumerate(boxes):
+            rec = _label_json(b, f"cooperative/{vf}/{k}/{b.type}/{b.track_id}")
+            seen_by_vehicle = b.extra.get("from_side", "veh") != "inf"
+            defaults = {"from_side": "veh", "veh_pointcloud_timestamp": veh_ts, "inf_pointcloud_timestamp": inf_ts,
+                        "veh_frame_id": vf, "inf_frame_id": inf,
+                        "veh_track_id": rec["track_id"] if seen_by_vehicle else "-1", "inf_track_id": "-1",
+                        "veh_token": rec["token"] if seen_by_vehicle else "-1", "inf_token": "-1"}
+            for key in _COOP_KEYS:
+                rec[key] = b.extra.get(key, defaults[key])
+            out.append(rec)
+        return out
+
+    @staticmethod
+    def _fill_sequences(records: dict[str, dict], infra: bool) -> list[dict]:
+        """data_info records sorted by frame id with start/end_frame_id, num_frames filled."""
+        by_seq: dict[str, list[str]] = {}
+        for fid, rec in records.items():
+            by_seq.setdefault(rec["sequence_id"], []).append(fid)
+        for fids in by_seq.values():
+            fids.sort(key=frame_key)
+            for fid in fids:
+                rec = records[fid]
+                rec["num_frames"] = len(fids)
+                if infra:
+                    rec["valid_frames_splits"] = _split_ranges(fids)
+                else:
+                    rec["start_frame_id"], rec["end_frame_id"] = fids[0], fids[-1]
+        return [records[f] for f in sorted(records, key=frame_key)]
+
+    def _split_json(self) -> dict:
+        """The split file: batch_split plus the frame lists of its sequences (real file schema)."""
+        def frames(records, split_seqs):
+            return sorted((f for f, r in records.items() if r["sequence_id"] in split_seqs), key=frame_key)
+        out = {"batch_split": self._split, "vehicle_split": {}, "infrastructure_split": {}, "cooperative_split": {}}
+        for name, seqs in self._split.items():
+            seqs = set(seqs)
+            out["vehicle_split"][name] = frames(self._vehicle, seqs)
+            out["infrastructure_split"][name] = frames(self._infra, seqs)
+            out["cooperative_split"][name] = sorted(
+                (v for v, p in self._pairs.items() if p["vehicle_sequence"] in seqs), key=frame_key)
+        return out
+
+    def finalize(self) -> None:
+        """Write cooperative labels, the split file, then the three data_info.json files (last, atomic)."""
+        for what, frames in (("pair", self._pairs), ("cooperative labels", self._coop)):
+            unknown = sorted(set(frames) - set(self._vehicle), key=frame_key)
+            if unknown:
+                raise ValueError(f"{what} given for vehicle frames never added: {unknown[:5]}")
+        check_time_order(self._vehicle, str(self.root / DATA_INFO["vehicle"]))
+        check_time_order(self._infra, str(self.root / DATA_INFO["infrastructure"]))
+        for vf, boxes in self._coop.items():
+            _write_json(self.root / "cooperative" / "label" / f"{vf}.json", self._coop_json(vf, boxes))
+        if self._split is not None:
+            _write_json(self.root / SPLIT_FILE, self._split_json())
+        pairs = [self._pairs[v] for v in sorted(self._pairs, key=frame_key)]
+        _write_atomic(self.root / DATA_INFO["vehicle"], self._fill_sequences(self._vehicle, infra=False))
+        _write_atomic(self.root / DATA_INFO["infrastructure"], self._fill_sequences(self._infra, infra=True))
+        _write_atomic(self.root / DATA_INFO["cooperative"], pairs)
