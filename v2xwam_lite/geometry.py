@@ -116,6 +116,80 @@ def points_in_boxes_2d(px, py, x, y, length, width, yaw):
     return (lib.abs(lon) <= length[..., None, :] / 2) & (lib.abs(lat) <= width[..., None, :] / 2)
 
 
+# --------------------------------------------------------------------------- ego footprint
+EGO_LENGTH = 4.084        # metres, the ego footprint of the UniAD/UniV2X planning evaluation
+EGO_WIDTH = 1.85          # metres, same source
+EGO_CENTER_AHEAD = 0.5    # metres: footprint centre ahead of the waypoint along the heading, same source
+# not given in the paper; chosen because below 5 cm per 0.5 s step (0.1 m/s) a heading is pose jitter
+HEADING_MIN_STEP = 0.05
+
+
+def trajectory_headings(traj: torch.Tensor, min_step: float = HEADING_MIN_STEP) -> torch.Tensor:
+    """Yaw of each waypoint from consecutive waypoints, ``p_0 = 0`` (the current ego origin).
+
+    Where a displacement is shorter than ``min_step`` the previous heading is kept (0 at the
+    start), so a standing vehicle keeps its last direction.
+
+    Args:
+        traj: (..., T, 2) waypoints in metres.
+    Returns:
+        (..., T) yaw in radians (counter-clockwise from +x).
+    """
+    prev = torch.cat([torch.zeros_like(traj[..., :1, :]), traj[..., :-1, :]], dim=-2)
+    d = traj - prev                                                  # (..., T, 2)
+    moving = torch.linalg.vector_norm(d, dim=-1) > min_step          # (..., T)
+    safe = torch.where(moving[..., None], d, torch.tensor([1.0, 0.0], dtype=d.dtype, device=d.device))
+    raw = torch.atan2(safe[..., 1], safe[..., 0])                    # (..., T)
+    yaw, out = torch.zeros_like(raw[..., 0]), []
+    for t in range(raw.shape[-1]):
+        yaw = torch.where(moving[..., t], raw[..., t], yaw)
+        out.append(yaw)
+    return torch.stack(out, dim=-1)
+
+
+def ego_boxes(traj: torch.Tensor, min_step: float = HEADING_MIN_STEP) -> torch.Tensor:
+    """Ego footprints along a trajectory as oriented boxes (x, y, length, width, yaw).
+
+    The 4.084 x 1.85 m footprint is centred ``EGO_CENTER_AHEAD`` metres ahead of each waypoint
+    along the heading of :func:`trajectory_headings`.
+
+    Args:
+        traj: (..., T, 2) waypoints in metres.
+    Returns:
+        (..., T, 5) boxes.
+    """
+    yaw = trajectory_headings(traj, min_step)                        # (..., T)
+    cx = traj[..., 0] + EGO_CENTER_AHEAD * torch.cos(yaw)
+    cy = traj[..., 1] + EGO_CENTER_AHEAD * torch.sin(yaw)
+    length = torch.full_like(cx, EGO_LENGTH)
+    width = torch.full_like(cx, EGO_WIDTH)
+    return torch.stack([cx, cy, length, width, yaw], dim=-1)
+
+
+def box_overlap_depth(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Separating-axis overlap of oriented boxes: the smallest overlap over the four box axes.
+
+    Positive values are the penetration depth (metres) along the axis of least overlap and the
+    boxes intersect exactly when it is > 0; negative values mean a separating axis exists
+    (their magnitude is a lower bound on the gap). Differentiable almost everywhere.
+
+    Args:
+        a, b: (..., 5) boxes x, y, length, width, yaw (broadcastable).
+    Returns:
+        (...) overlap depth in metres.
+    """
+    ua = torch.stack([torch.cos(a[..., 4]), torch.sin(a[..., 4])], -1)   # (..., 2) a's length axis
+    ub = torch.stack([torch.cos(b[..., 4]), torch.sin(b[..., 4])], -1)
+    va, vb = torch.stack([-ua[..., 1], ua[..., 0]], -1), torch.stack([-ub[..., 1], ub[..., 0]], -1)
+    centre = b[..., :2] - a[..., :2]                                     # (..., 2)
+    depths = []
+    for n in torch.broadcast_tensors(ua, va, ub, vb):
+        ra = a[..., 2] / 2 * (ua * n).sum(-1).abs() + a[..., 3] / 2 * (va * n).sum(-1).abs()
+        rb = b[..., 2] / 2 * (ub * n).sum(-1).abs() + b[..., 3] / 2 * (vb * n).sum(-1).abs()
+        depths.append(ra + rb - (centre * n).sum(-1).abs())
+    return torch.stack(depths, -1).amin(-1)
+
+
 # --------------------------------------------------------------------------- BEV grid
 class BEVGrid:
     """Metric <-> cell conversions for the BEV grid of a :class:`GridConfig`.
