@@ -54,7 +54,8 @@ class Transform3D:
     def apply(self, points: np.ndarray) -> np.ndarray:
         """Transform (N, 3+) points; columns after the third are passed through."""
         pts = np.asarray(points)
-        xyz = pts[:, :3].astype(np.float64) @ self.R.T + self.t
+        # einsum, not @: a (N, 3) x (3, 3) product through threaded BLAS is ~8x slower here
+        xyz = np.einsum("ij,nj->ni", self.R, pts[:, :3].astype(np.float64)) + self.t
         if pts.shape[1] == 3:
             return xyz
         return np.concatenate([xyz, pts[:, 3:]], axis=1)
