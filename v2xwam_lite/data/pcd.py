@@ -385,36 +385,56 @@ def read_pcd(path) -> np.ndarray:
     return out[~np.isnan(out).any(axis=1)]
 
 
-def _header_text(n: int, data: str) -> str:
+PRECISIONS = {
+    # name: (SIZE, TYPE, numpy dtypes of x, y, z, intensity)
+    "float32": ("4 4 4 4", "F F F F", ("<f4", "<f4", "<f4", "<f4")),
+    # coordinates as float16 (6 cm steps at 100 m, far below a 0.78 m BEV cell) and 0-255 intensity as
+    # uint8: 7 bytes a point instead of 16, for shipping small subsets
+    "half": ("2 2 2 1", "F F F U", ("<f2", "<f2", "<f2", "u1")),
+}
+
+
+def _header_text(n: int, data: str, precision: str = "float32") -> str:
+    size, types, _ = PRECISIONS[precision]
     return ("# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z intensity\n"
-            "SIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 1\n"
+            f"SIZE {size}\nTYPE {types}\nCOUNT 1 1 1 1\n"
             f"WIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA {data}\n")
 
 
-def write_pcd(path, points, data: str = "binary") -> None:
-    """Write points as a PCD v0.7 file with float32 fields ``x y z intensity``.
+def write_pcd(path, points, data: str = "binary", precision: str = "float32") -> None:
+    """Write points as a PCD v0.7 file with fields ``x y z intensity``.
 
     Args:
         path: output file.
         points: (N, 3) or (N, 4) array x, y, z[, intensity]; intensity 0 when absent.
         data: ``"ascii"``, ``"binary"`` or ``"binary_compressed"``.
+        precision: ``"float32"`` (four float32 fields) or ``"half"`` (float16 x, y, z and
+            uint8 intensity, clipped to 0-255).
     """
     if data not in ENCODINGS:
         raise ValueError(f"{path}: unknown PCD DATA encoding {data!r} (expected one of {ENCODINGS})")
+    if precision not in PRECISIONS:
+        raise ValueError(f"{path}: unknown PCD precision {precision!r} (expected one of {tuple(PRECISIONS)})")
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] not in (3, 4):
         raise ValueError(f"{path}: points must be (N, 3) or (N, 4), got shape {pts.shape}")
-    table = np.zeros((pts.shape[0], 4), dtype="<f4")  # (N, 4)
-    table[:, :pts.shape[1]] = pts
-    head = _header_text(table.shape[0], data).encode("ascii")
+    dtypes = PRECISIONS[precision][2]
+    cols = [pts[:, k] if k < pts.shape[1] else np.zeros(len(pts)) for k in range(4)]
+    if precision == "half":
+        cols[3] = np.clip(np.rint(cols[3]), 0, 255)
+    table = np.empty(len(pts), dtype=[(n, t) for n, t in zip("xyzi", dtypes)])  # (N,) records
+    for name, col in zip("xyzi", cols):
+        table[name] = col
+    head = _header_text(len(pts), data, precision).encode("ascii")
     if data == "ascii":
         buf = io.BytesIO()
-        np.savetxt(buf, table, fmt="%.9g")  # 9 significant digits: float32 round trip is exact
+        fmt = ["%.9g"] * 3 + (["%d"] if precision == "half" else ["%.9g"])  # float32 round trip is exact
+        np.savetxt(buf, np.stack([table[n].astype(np.float64) for n in "xyzi"], 1), fmt=fmt)
         body = buf.getvalue()
     elif data == "binary":
         body = table.tobytes()
     else:
-        block = np.ascontiguousarray(table.T).tobytes()  # column-wise: all x, then all y, ...
+        block = b"".join(np.ascontiguousarray(table[n]).tobytes() for n in "xyzi")  # all x, then all y, ...
         packed = lzf_compress(block)
         body = struct.pack("<II", len(packed), len(block)) + packed
     Path(path).write_bytes(head + body)

@@ -630,8 +630,9 @@ class SPDWriter:
     killed before :meth:`finalize` therefore leaves a folder :class:`SPDLayout` rejects.
     """
 
-    def __init__(self, root, overwrite: bool = False):
+    def __init__(self, root, overwrite: bool = False, pcd_precision: str = "float32"):
         self.root = Path(root)
+        self.pcd_precision = pcd_precision  # "float32" or "half" (see pcd.PRECISIONS)
         if self.root.exists() and not self.root.is_dir():
             raise NotADirectoryError(f"{self.root} exists and is not a folder")
         if self.root.is_dir() and any(self.root.iterdir()):
@@ -657,7 +658,7 @@ class SPDWriter:
         base = self.root / side_dir
         _write_image(base / "image" / f"{fid}.jpg", image)
         (base / "velodyne").mkdir(parents=True, exist_ok=True)
-        write_pcd(base / "velodyne" / f"{fid}.pcd", points, data=pcd_data)
+        write_pcd(base / "velodyne" / f"{fid}.pcd", points, data=pcd_data, precision=self.pcd_precision)
         return base
 
     @staticmethod

@@ -1,0 +1,306 @@
+"""The scene simulator: files, geometry, occlusion, calibration, timing and determinism.
+
+One small scene (8 s, sparse beams, small images) is synthesized once per module and read
+back through SPDLayout like real data; the geometric tests build their inputs directly.
+"""
+import json
+import math
+
+import numpy as np
+import pytest
+
+from v2xwam_lite.data import synth as S
+from v2xwam_lite.data.spd import SIDE_DIRS, SPDLayout
+from v2xwam_lite.geometry import Transform3D
+
+FAST = dict(ego_beams=16, ego_az_step_deg=1.5, rsu_beams=20, rsu_az_step_deg=1.5, image_width=160,
+            image_height=90, attempts=1, offset_fraction=1.0, calib_error_fraction=0.3)
+
+
+@pytest.fixture(scope="module")
+def synth_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synth") / "spd"
+    summary = S.synthesize(root, scenes=1, seed=3, duration_s=8.0, progress=False, **FAST)
+    return root, summary
+
+
+@pytest.fixture(scope="module")
+def layout(synth_dir):
+    return SPDLayout(synth_dir[0])
+
+
+@pytest.fixture(scope="module")
+def meta(synth_dir):
+    return json.loads((synth_dir[0] / S.META_FILE).read_text())
+
+
+# --------------------------------------------------------------------------- files
+def test_every_data_info_path_exists(layout):
+    for side, records in (("vehicle", layout.vehicle), ("infrastructure", layout.infra)):
+        for fid, rec in records.items():
+            for key, value in rec.items():
+                if key.endswith("_path"):
+                    assert (layout.root / SIDE_DIRS[side] / value).is_file(), (side, fid, key)
+    for vf, pair in layout.pairs.items():
+        assert pair.infrastructure_frame in layout.infra
+        assert (layout.root / "cooperative" / "label" / f"{vf}.json").is_file()
+    name = layout.intersection("vehicle", next(iter(layout.vehicle)))
+    m = layout.map(name)
+    assert name.startswith("synth_cross_") and len(m.junctions) == 1 and len(m.crosswalks) == 4
+    assert {ln.turn_direction for ln in m.lanes} == {"NO_TURN", "LEFT_TURN", "RIGHT_TURN"}
+
+
+def test_keyframes_keep_10hz_ids_and_timestamps(layout):
+    (seq, frames), = layout.sequences().items()
+    assert len(frames) == 16 and [int(f) for f in frames] == list(range(0, 80, 5))
+    t = np.array([layout.timestamp("vehicle", f) for f in frames])
+    assert np.allclose(np.diff(t), 0.5, atol=0.004)
+
+
+def test_calibration_and_camera_geometry(layout):
+    vf = next(iter(layout.vehicle))
+    rel = layout.vehicle[vf]["calib_lidar_to_novatel_path"]
+    t = json.loads((layout.root / "vehicle-side" / rel).read_text())["transform"]["translation"]
+    assert np.allclose(np.ravel(t), [S.LIDAR_ON_NOVATEL[0], 0.0, 1.8])  # roof LiDAR 1.8 m above ground
+    K, lidar_to_cam = layout.camera("vehicle", vf)
+    assert K[0, 2] == pytest.approx(80) and K[1, 2] == pytest.approx(45)
+    forward = lidar_to_cam.R @ np.array([1.0, 0.0, 0.0])              # LiDAR x is the camera's depth axis
+    assert forward[2] > 0.99
+    world = layout.vehicle_lidar_to_world(vf).t
+    assert 2200 < world[0] < 3000 and 1300 < world[1] < 2100          # real-data-like world offset
+    assert layout.image("vehicle", vf).shape == (90, 160, 3)
+
+
+# --------------------------------------------------------------------------- labels
+def _static_tracks(meta):
+    return [a for a in meta["scenes"][0]["actors"] if a["behaviour"] in ("parked", "stand")]
+
+
+def test_static_actor_agrees_between_sides(layout, meta):
+    """Vehicle and infra labels of a parked actor land on the same world point (no calib error)."""
+    static = _static_tracks(meta)
+    checked = injected = 0
+    for pair in meta["scenes"][0]["pairs"]:
+        vf, inf = pair["vehicle_frame"], pair["infrastructure_frame"]
+        veh = {b.track_id: b for b in layout.labels("vehicle", vf)}
+        rsu = {b.track_id: b for b in layout.labels("infrastructure", inf)}
+        inf_to_veh = layout.infra_to_vehicle(inf, vf, layout.pairs[vf].offset)
+        v2w = layout.vehicle_lidar_to_world(vf)
+        for a in static:
+            if a["veh_track_id"] in veh and a["inf_track_id"] in rsu:
+                vb, ib = veh[a["veh_track_id"]], rsu[a["inf_track_id"]]
+                p_v = v2w.apply(np.array([[vb.x, vb.y, vb.z]]))[0]
+                p_i = (v2w @ inf_to_veh).apply(np.array([[ib.x, ib.y, ib.z]]))[0]
+                err = np.linalg.norm(p_v - p_i)
+                if pair["calib_error"] is None:
+                    assert err < 0.03
+                    checked += 1
+                else:                           # off by exactly the injected error (Rz - I) R p + e
+                    assert err == pytest.approx(_injected(layout, inf, ib, pair["calib_error"]), abs=0.03)
+                    injected += 1
+    assert checked >= 3 and injected >= 1
+
+
+def _injected(layout, inf, box, ce):
+    """World displacement an injected (dx, dy, dyaw) gives a point of the infra frame."""
+    v = layout.infra_lidar_to_world(inf).R @ np.array([box.x, box.y, box.z])   # R_err p = Rz R p
+    Rz = Transform3D.from_pose2d(0.0, 0.0, math.radians(ce["dyaw_deg"])).R
+    return float(np.linalg.norm(v - Rz.T @ v + np.array([ce["dx"], ce["dy"], 0.0])))
+
+
+def test_written_calibration_closes_the_chain():
+    """chain(written) + offset equals the true infra -> vehicle map (format doc 4.4)."""
+    true_inf = Transform3D.from_pose2d(2610.0, 1705.0, 0.7, 26.0)
+    veh = Transform3D.from_pose2d(2590.0, 1690.0, -1.2, 21.8)
+    offset = (0.42, -0.31)
+    written = S.written_infra_calib(true_inf, veh, offset)
+    p = np.array([[3.0, -4.0, -5.0], [30.0, 2.0, -6.0]])
+    chain = veh.inverse() @ written
+    assert np.allclose(chain.apply(p) + [offset[0], offset[1], 0.0], (veh.inverse() @ true_inf).apply(p))
+    bad = S.written_infra_calib(true_inf, veh, offset, (1.0, 0.0, math.radians(3.0)))
+    assert abs(bad.yaw - written.yaw - math.radians(3.0)) < 1e-9
+    assert np.allclose(bad.t - written.t, [1.0, 0.0, 0.0])
+
+
+def test_ego_points_lie_on_a_labelled_box(layout):
+    best = None
+    for vf in layout.vehicle:
+        pts = layout.points("vehicle", vf)
+        for b in layout.labels("vehicle", vf):
+            if b.type in ("Car", "Van", "Truck", "Bus"):
+                inside = _in_box(pts, b, 0.5) & (pts[:, 2] > -1.8 + 0.15)   # near the box, above the ground
+                if best is None or inside.sum() > best[2].sum():
+                    best = (pts, b, inside)
+    pts, b, near = best
+    assert near.sum() >= 20
+    assert _in_box(pts[near], b, 0.1).mean() > 0.99      # 2 cm range noise: every return is on the box
+
+
+def _in_box(pts, b, margin):
+    c, s = math.cos(b.yaw), math.sin(b.yaw)
+    dx, dy = pts[:, 0] - b.x, pts[:, 1] - b.y
+    lon, lat = c * dx + s * dy, -s * dx + c * dy
+    return (np.abs(lon) <= b.l / 2 + margin) & (np.abs(lat) <= b.w / 2 + margin) & \
+        (np.abs(pts[:, 2] - b.z) <= b.h / 2 + margin)
+
+
+def test_ego_never_labelled_on_the_vehicle_side(layout, meta):
+    ego = meta["scenes"][0]["actors"][0]
+    assert ego["ego"]
+    seen_by_rsu = 0
+    for vf, pair in layout.pairs.items():
+        assert ego["veh_track_id"] not in {b.track_id for b in layout.labels("vehicle", vf)}
+        assert ego["coop_track_id"] not in {b.track_id for b in layout.labels("cooperative", vf)}
+        seen_by_rsu += ego["inf_track_id"] in {b.track_id for b in layout.labels("infrastructure",
+                                                                                 pair.infrastructure_frame)}
+    assert seen_by_rsu > 0
+
+
+def test_cooperative_ids_are_consistent(layout, meta):
+    by_coop = {a["coop_track_id"]: a for a in meta["scenes"][0]["actors"]}
+    sides = set()
+    for vf, pair in layout.pairs.items():
+        veh = {b.track_id for b in layout.labels("vehicle", vf)}
+        inf = {b.track_id for b in layout.labels("infrastructure", pair.infrastructure_frame)}
+        for b in layout.labels("cooperative", vf):
+            a, ex = by_coop[b.track_id], b.extra
+            assert ex["veh_track_id"] in (a["veh_track_id"], "-1") and ex["inf_track_id"] in (a["inf_track_id"], "-1")
+            assert (ex["veh_track_id"] != "-1") == (ex["from_side"] != "inf") == (ex["veh_track_id"] in veh)
+            assert (ex["inf_track_id"] != "-1") == (ex["from_side"] != "veh") == (ex["inf_track_id"] in inf)
+            assert b.token == (ex["veh_token"] if ex["veh_token"] != "-1" else ex["inf_token"])
+            sides.add(ex["from_side"])
+    assert sides >= {"coop", "inf"}
+
+
+# --------------------------------------------------------------------------- sensors
+def _car(x, y, yaw):
+    return [x, y, 0.75, 4.5, 1.9, 1.5, yaw]
+
+
+def test_building_hides_a_car_from_the_ego_but_not_from_the_rsu():
+    """A corner block between the ego's arm and the crossing arm blocks every ray to the car."""
+    opt = S.SynthOptions()
+    j = S.build_junction("cross", np.random.default_rng(0), opt, "t")
+    j.rsu_xy, j.rsu_yaw = np.array([8.5, 8.5]), -0.75 * math.pi          # north-east corner, facing the centre
+    car = _car(30.0, 1.75, math.pi)                                      # east arm, driving west
+    block = [25.0, -25.0, 6.0, 28.0, 28.0, 12.0, 0.0]                    # x 11..39, y -39..-11, 12 m tall
+    ego = S.ego_lidar_pose(1.75, -30.0, math.pi / 2, opt)               # south arm, 30 m out, heading north
+    # every sight line from the ego LiDAR to the car crosses x = 11 at y in -20..-18: inside the block
+    rsu = S.rsu_lidar_pose(j)
+    intens = np.array([80.0, 70.0])
+
+    def hits_on_car(pose, dirs, boxes):
+        _, hit = S.lidar_scan(pose.t, pose.yaw, dirs, np.array(boxes), intens[:len(boxes)], j,
+                              np.random.default_rng(1), 120.0)
+        return int((hit == 0).sum())
+    assert hits_on_car(ego, S.ego_beam_dirs(opt), [car, block]) == 0
+    assert hits_on_car(ego, S.ego_beam_dirs(opt), [car]) > 2             # the block is what hides it
+    assert hits_on_car(rsu, S.rsu_beam_dirs(opt), [car, block]) > 10
+
+
+def test_ray_box_distances_closed_form():
+    origin = np.zeros(3)
+    dirs = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], dtype=np.float32)
+    boxes = np.array([[5.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0], [5.0, 0.0, 0.0, 1.0, 1.0, 1.0, math.pi / 4]])
+    t = S.ray_box_distances(origin, dirs, boxes)
+    assert t[0, 0] == pytest.approx(4.5, abs=1e-5)
+    assert t[1, 0] == pytest.approx(5.0 - math.sqrt(0.5), abs=1e-5)  # the rotated box's corner
+    assert np.isinf(t[:, 1]).all()
+
+
+def test_ground_material_and_intensity_by_material():
+    j = S.build_junction("cross", np.random.default_rng(0), S.SynthOptions(), "t")
+    stripe_q = -j.opt.half_road + 0.3                   # inside the first zebra stripe
+    xy = np.array([[50.0, 1.75], [50.0, 9.0], [11.5, stripe_q]])      # lane, sidewalk, crosswalk stripe
+    assert list(j.ground_material(xy)) == [0, 1, 2]
+    pts, hit = S.lidar_scan(np.array([1.75, -40.0, 1.8]), math.pi / 2, S.ego_beam_dirs(j.opt), np.zeros((0, 7)),
+                            np.zeros(0), j, np.random.default_rng(0), 90.0)
+    assert (hit == -1).all() and 0 <= pts[:, 3].min() and pts[:, 3].max() <= 255
+    assert np.allclose(pts[:, 2], -1.8, atol=0.1)        # every return is on the ground 1.8 m below
+
+
+# --------------------------------------------------------------------------- traffic and time
+def test_ego_waits_for_hidden_cross_traffic():
+    """The privileged expert yields to a car it cannot see; without the car it goes earlier."""
+    opt = S.SynthOptions()
+    j = S.build_junction("cross", np.random.default_rng(0), opt, "t")
+
+    def enter_time(with_car: bool) -> float:
+        rng = np.random.default_rng(5)
+        ego = S._new_actor(rng, 0, "Car", "drive", is_ego=True, arm_in=3, path=j.route(3, 1))
+        ego.size, ego.driver = S.EGO_SIZE, (10.0, 1.8, 2.0, 1.4, 2.0, 2.0)
+        ego.s, ego.v = opt.arm_length - opt.stop_r - 35.0, 8.0
+        actors = [ego]
+        if with_car:
+            car = S._new_actor(rng, 1, "Car", "drive", arm_in=0, path=j.route(0, 2))
+            car.driver = (11.0, 2.0, 2.0, 1.3, 2.0, 2.2)
+            car.s, car.v = opt.arm_length - opt.stop_r - 42.0, 11.0
+            actors.append(car)
+        S._prepare(j, actors)
+        scene = S.Scene(0, j, "follow", "follow", 3, actors, 12.0)
+        return S.ego_timing(scene, S.simulate(scene, 12.0))["enter_s"]
+    alone, yielding = enter_time(False), enter_time(True)
+    assert alone < 5.0 and yielding > alone + 1.0
+
+
+def test_infra_time_offsets_distribution():
+    dt = S.infra_time_offsets(np.random.default_rng(0), 20000, 0.15)
+    stale = np.abs(dt) >= 0.15
+    assert 0.08 < stale.mean() < 0.22 and np.abs(dt).max() <= 0.6 + 1e-9
+    assert np.median(np.abs(dt[~stale])) < 0.09
+    t_inf = np.arange(len(dt)) * S.FRAME_DT + dt
+    assert np.diff(t_inf).min() >= 0.05 - 1e-9           # infra timestamps keep increasing
+
+
+def test_scene_plan_and_splits_cover_kinds_and_commands():
+    plans = [S.scene_plan(i) for i in range(8)]
+    assert len(set(plans)) == 8                          # all 2 x 4 (junction, command) pairs
+    split = S.assign_splits(plans, 0.25, seed=0)
+    assert len(split["val"]) == 2 and sorted(split["train"] + split["val"]) == list(range(8))
+    for name in ("train", "val"):
+        assert {plans[i][0] for i in split[name]} == {"cross", "tee"}
+    assert {plans[i][1] for i in split["train"]} == set(S.COMMANDS)
+    assert len({plans[i][1] for i in split["val"]}) == 2
+
+
+# --------------------------------------------------------------------------- determinism and safety
+def test_same_seed_gives_the_same_bytes(synth_dir, tmp_path):
+    root = synth_dir[0]
+    again = tmp_path / "again"
+    S.synthesize(again, scenes=1, seed=3, duration_s=8.0, progress=False, **FAST)
+    for rel in ("vehicle-side/velodyne/000035.pcd", "infrastructure-side/label/virtuallidar/000038.json",
+                "cooperative/label/000035.json", "vehicle-side/image/000035.jpg"):
+        assert (again / rel).read_bytes() == (root / rel).read_bytes(), rel
+    rel = "vehicle-side/velodyne/000000.pcd"
+    assert (again / rel).read_bytes() != _other_seed(tmp_path)
+
+
+def _other_seed(tmp_path):
+    S.synthesize(tmp_path / "seed4", scenes=1, seed=4, duration_s=1.0, progress=False, **FAST)
+    return (tmp_path / "seed4" / "vehicle-side/velodyne/000000.pcd").read_bytes()
+
+
+def test_keyframe_files_equal_those_of_the_full_rate_run(tmp_path):
+    key, full = tmp_path / "key", tmp_path / "full"
+    S.synthesize(key, scenes=1, seed=2, duration_s=2.0, progress=False, **FAST)
+    S.synthesize(full, scenes=1, seed=2, duration_s=2.0, keyframes_only=False, progress=False, **FAST)
+    assert sorted(SPDLayout(full).vehicle) == [f"{k:06d}" for k in range(20)]
+    assert sorted(SPDLayout(key).vehicle) == ["000000", "000005", "000010", "000015"]
+    for rel in ("vehicle-side/velodyne/000010.pcd", "infrastructure-side/velodyne/000013.pcd",
+                "cooperative/label/000015.json"):
+        assert (full / rel).read_bytes() == (key / rel).read_bytes(), rel
+
+
+def test_refuses_a_non_empty_folder_unless_overwrite(tmp_path):
+    (tmp_path / "keep.txt").write_text("x")
+    with pytest.raises(FileExistsError):
+        S.synthesize(tmp_path, scenes=1, duration_s=1.0, progress=False, **FAST)
+    summary = S.synthesize(tmp_path, scenes=1, duration_s=1.0, overwrite=True, progress=False, **FAST)
+    assert summary["vehicle_frames"] == 2 and len(SPDLayout(tmp_path).pairs) == 2
+
+
+def test_bad_options_raise_naming_the_key(tmp_path):
+    with pytest.raises(ValueError, match="ego_bems"):
+        S.synthesize(tmp_path / "a", scenes=1, ego_bems=8)
+    with pytest.raises(ValueError, match="dropout"):
+        S.synthesize(tmp_path / "b", scenes=1, dropout=1.5)
