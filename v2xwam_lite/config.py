@@ -84,6 +84,8 @@ class ModelConfig(_Replace):
     token_patch: int = 4        # not given in the paper; conv tokenizer stride on the 64 x 64 F^c (16 x 16 = 256 tokens)
     corr_radius: int = 3        # not given in the paper; Omega = (2r+1)^2 displacements = +-3.5 m x +-2.3 m at 64 x 64
     ms_depth: int = 2           # not given in the paper; scales of each multi-scale core (full, 1/2, ...)
+    core_channels: int = 0      # per-horizon occupancy/flow core width (0: world_channels); not given in the paper; chosen because its T copies dominate CPU cost
+    decoder_channels: int = 0   # width of H^o, H^v on the full grid (0: hr_channels); not given in the paper; chosen because T maps at 128 x 128 per branch dominate CPU cost
 
     # message (Sec. 3.2.2 and 4.1.2)
     msg_channels: int = 12      # C_m
@@ -138,7 +140,7 @@ class ModelConfig(_Replace):
         """Paper grid, horizons and message; widths shrunk for CPU training."""
         return ModelConfig(d_model=64, heads=4, n_latents=32, world_channels=32, bev_channels=32,
                            img_channels=16, hr_channels=8, resampler_layers=1, planner_layers=1,
-                           token_patch=8)
+                           token_patch=8, core_channels=8, decoder_channels=4)
 
     @staticmethod
     def tiny() -> "ModelConfig":
@@ -255,6 +257,7 @@ class TrainConfig(_Replace):
     warmup_frac: float = 0.06
     grad_clip: float = 2.0
     ema_decay: float = 0.999
+    ema_warmup: bool = True     # decay min(0.999, (1+n)/(10+n)); not given in the paper; chosen because short CPU runs would otherwise evaluate near-initial weights
     epochs: int = 40
     patience: int = 8
     seed: int = 0
