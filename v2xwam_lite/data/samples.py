@@ -57,10 +57,14 @@ VEHICLE_CLASSES = ("Car", "Truck", "Van", "Bus")
 DYNAMIC_CLASSES = VEHICLE_CLASSES + ("Pedestrian", "Cyclist", "Tricyclist", "Motorcyclist", "Barrowlist")
 EGO_LENGTH, EGO_WIDTH = 4.084, 1.85     # ego footprint, metres (format doc section 4.2)
 MATCH_TOL = 0.06                        # seconds: a frame within this of the wanted time is taken
+# Roadside frames arrive with their own latency, which drifts from frame to frame (tens to hundreds
+# of ms), so their history is matched within half a step: the nearest roadside sweep to each wanted
+# time, as a receiver buffering messages would use. Each is placed in the ego frame by its own pose.
+INFRA_MATCH_TOL = 0.25
 FOLLOW, LEFT, RIGHT, STOP = 0, 1, 2, 3
 TURN_DEG = 35.0                         # heading change that makes a turn command
 STOP_DIST = 15.0                        # metres: a destination this close means stop
-CACHE_VERSION = 1
+CACHE_VERSION = 2                       # bump whenever the builder changes what a sample holds
 _NO_TRACK = ("", "-1")
 
 
@@ -316,7 +320,8 @@ class SPDDataset(Dataset):
             return none
         frames, times = infra_seqs[pair.infrastructure_sequence]
         t_inf = self.layout.timestamp("infrastructure", pair.infrastructure_frame)
-        hist = [nearest_frame(times, frames, t_inf - k * self.step_dt) for k in range(self.history - 1, -1, -1)]
+        hist = [nearest_frame(times, frames, t_inf - k * self.step_dt, INFRA_MATCH_TOL)
+                for k in range(self.history - 1, -1, -1)]
         hist = [f if f is not None and self._has_files("infrastructure", f, (needed[0], needed[2])) else None
                 for f in hist]
         hist[-1] = pair.infrastructure_frame
@@ -527,7 +532,8 @@ class SPDDataset(Dataset):
         """Hash of everything that shapes a sample: grid, H, T, step, image size, tau_c, root."""
         cfg = {"grid": self.grid_cfg.to_dict(), "history": self.history, "horizon": self.horizon,
                "step_dt": self.step_dt, "img_size": self.img_size, "tau_c": self.tau_c,
-               "root": str(self.root.resolve()), "version": CACHE_VERSION}
+               "match_tol": [MATCH_TOL, INFRA_MATCH_TOL], "root": str(self.root.resolve()),
+               "version": CACHE_VERSION}
         return hashlib.sha256(json.dumps(cfg, sort_keys=True).encode()).hexdigest()[:16]
 
     def cache_path(self, index: int) -> Path:
