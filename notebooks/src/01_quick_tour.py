@@ -1,0 +1,197 @@
+# %% [markdown]
+# # 01 · Quick tour: V2X-WAM on one sample
+#
+# **What this notebook teaches.** The whole V2X-WAM pipeline on one cooperative sample, with the
+# trained lite checkpoint: the inputs of the ego vehicle and the roadside unit (RSU), the compressed
+# message the RSU sends, the multimodal plan, the predicted future world (occupancy and flow) and the
+# refined plan. Later notebooks open each box; this one shows how they fit together.
+#
+# **Prerequisites.** Python and a little PyTorch. Nothing from the other notebooks.
+#
+# **Frames.** Everything is in the current ego frame: x forward, y left, metres. BEV figures are drawn
+# forward-up (x up the page, y to the left), as a driver sees the road.
+#
+# > All numbers in this notebook come from our synthetic benchmark (`data_samples/`, written by our
+# > simulator in the V2X-Seq-SPD layout) and a small CPU-trained model. They are not the paper's
+# > results on the real V2X-Seq-SPD data.
+
+# %%
+from v2xwam_lite.notebooks import setup
+
+setup()
+
+# %%
+import matplotlib.pyplot as plt
+import torch
+
+from v2xwam_lite import viz
+from v2xwam_lite.geometry import BEVGrid
+from v2xwam_lite.metrics import l2_error
+from v2xwam_lite.model.comm import dequantize_int8, message_nbytes
+from v2xwam_lite.notebooks import batch_of, load_default_model, open_dataset, pick, sample_commands
+
+# %% [markdown]
+# ## 1. The trained model and one validation sample
+#
+# `load_default_model` reads the shipped checkpoint (its exponential-moving-average weights) and the
+# model configuration stored with it. The lite preset keeps the paper's grid (128 x 128 cells over
+# x in [-50, 100] m, y in [-50, 50] m), horizons (H = 4 past frames, T = 10 future steps of 0.5 s)
+# and message size, with narrower layers so that it trains on a CPU.
+
+# %%
+model, cfg = load_default_model()
+grid = BEVGrid(cfg.grid)
+ds = open_dataset("val", cfg)
+print(f"validation samples: {len(ds)}")
+print(f"parameters: {sum(p.numel() for p in model.parameters()):,}")
+print(grid)
+
+# %% [markdown]
+# We take a left turn if the split has one (route command 1), otherwise the first sample.
+
+# %%
+commands = sample_commands(ds)
+index = next((i for i, c in enumerate(commands) if c == 1), 0)
+sample = ds[index]
+batch = batch_of([sample])
+names = {0: "follow", 1: "left", 2: "right", 3: "stop"}
+print(f"sample {index}: command {names[int(sample['command'])]}, "
+      f"roadside message present: {bool(sample['infra_valid'])}")
+
+# %% [markdown]
+# ## 2. The inputs $\mathcal{X}_t$ (eq:input)
+#
+# $$\mathcal{X}_t = \{\mathbf{I}^e_t, \mathbf{I}^i_t, \mathbf{B}^e_{t-H+1:t}, \mathbf{B}^i_{t-H+1:t},
+# \mathbf{P}^{hist}_t, \mathbf{s}_t, r_t, \mathbf{g}_t, \mathbf{M}^{drv}_t\}$$
+#
+# Two camera images, two LiDAR BEV histories (both already in the current ego frame), the past ego
+# positions, the ego state, the route command, the vehicle-RSU pair geometry and the drivable area.
+# `SPDDataset.build_inputs` assembles them from the files; a dataset item adds the training targets.
+
+# %%
+inputs = ds.build_inputs(ds.specs[index])  # eq:input
+print(", ".join(f"{k} {tuple(v.shape)}" for k, v in inputs.items()))
+assert all(torch.equal(v, sample[k]) for k, v in inputs.items())
+
+# %%
+fig, ax = plt.subplots(2, 3, figsize=(12, 7.5))
+viz.camera_image(ax[0, 0], inputs["img_ego"], "ego camera I^e")
+viz.camera_image(ax[0, 1], inputs["img_inf"], "roadside camera I^i")
+viz.bev_image(ax[0, 2], inputs["drivable"][0], grid, cmap="Greys", vmin=0, vmax=1.5, title="drivable area M_drv")
+viz.bev_image(ax[1, 0], inputs["bev_ego"][-1, 0], grid, cmap="Blues", vmin=0, vmax=1,
+              title="ego LiDAR BEV (occupancy, now)")
+viz.bev_image(ax[1, 1], inputs["bev_inf"][-1, 0], grid, cmap="Reds", vmin=0, vmax=1,
+              title="RSU LiDAR BEV in the ego frame")
+viz.trajectories(ax[1, 2], gt=inputs["ego_hist"][:-1], title="past ego positions P_hist", legend=False)
+fig.tight_layout()
+plt.show()
+
+# %%
+vx, vy, ax_, ay, yaw_rate = sample["ego_state"].tolist()
+dx, dy, sin_p, cos_p, dt, kappa = sample["pair_geometry"].tolist()
+print(f"ego state s_t: v = ({vx:.2f}, {vy:.2f}) m/s, a = ({ax_:.2f}, {ay:.2f}) m/s^2, yaw rate {yaw_rate:.3f} rad/s")
+print(f"pair geometry g_t: RSU at ({dx:.1f}, {dy:.1f}) m, dt = {dt:.3f} s, kappa = {kappa:.3f}")
+
+# %% [markdown]
+# ## 3. One forward pass (eq:wam_factorization)
+#
+# $$\mathbf{Z} = f_{scene}(\mathcal{X}_t), \quad
+# (\hat{\mathbf{P}}^{(0)}, \hat{\mathbf{A}}, \mathbf{Q}) = f_{plan}(\mathbf{Z}, \mathbf{s}_t), \quad
+# (\hat{\mathbf{O}}, \hat{\mathbf{V}}, \mathbf{W}) = f_{world}(\mathbf{Z}, \hat{\mathbf{P}}^{(0)}, \hat{\mathbf{A}}), \quad
+# \hat{\mathbf{P}} = f_{ref}(\hat{\mathbf{P}}^{(0)}, \mathbf{Q}, \mathbf{W})$$
+#
+# The scene encoder builds shared latents; the planner proposes K candidate trajectories and selects
+# one; the world model predicts the future *given that action*; the refiner corrects the action from
+# its predicted consequences. `V2XWAM.forward` runs all four and returns one dictionary.
+
+# %%
+with torch.no_grad():
+    out = model(batch)
+one = pick(out)
+for key in ("modes", "traj_prelim", "traj", "occ", "flow", "reliability", "message_q"):
+    print(f"{key:12s} {tuple(out[key].shape)}")
+
+# %% [markdown]
+# ## 4. The roadside message
+#
+# The RSU does not send its point cloud. It sends a 12 x 64 x 64 feature map quantized to INT8, one
+# float32 scale per channel (notebook 03). Here are four of its channels after dequantization,
+# drawn over the area of the BEV grid they cover.
+
+# %%
+received = dequantize_int8(out["message_q"], out["message_scales"])[0]  # (C_m, H_m, W_m)
+fig, axes = plt.subplots(1, 4, figsize=(12, 3.6))
+viz.message_channels(axes, received, grid)
+fig.tight_layout()
+plt.show()
+nbytes = out["message_bytes"]
+print(f"bytes per message: {nbytes:,}; at {cfg.comm_hz:g} Hz: {nbytes * cfg.comm_hz:,.0f} B/s")
+
+# %% [markdown]
+# ## 5. The plan: candidates, preliminary plan, refined plan
+#
+# The planner's six candidates are built around a constant-velocity prior (notebook 05). The
+# highest-scoring one is the preliminary plan $\hat{\mathbf{P}}^{(0)}$; the refiner adds a small,
+# bounded correction from the predicted world to give $\hat{\mathbf{P}}$.
+
+# %%
+fig, ax = plt.subplots(figsize=(5.5, 6))
+viz.trajectories(ax, gt=sample["traj"], prelim=one["traj_prelim"], refined=one["traj"], modes=one["modes"],
+                 cv_prior=one["cv_prior"], selected=int(one["mode_index"]), title="plans, ego frame")
+plt.show()
+
+# %%
+valid = batch["traj_valid"]
+for name, key in (("preliminary", "traj_prelim"), ("refined", "traj")):
+    l2 = l2_error(out[key], batch["traj"], valid)
+    print(f"{name:12s} L2: 1 s {l2['1s']:.2f} m, 2 s {l2['2s']:.2f} m, 3 s {l2['3s']:.2f} m")
+print(f"largest refinement correction: {one['traj_delta'].abs().max():.3f} m")
+
+# %% [markdown]
+# ## 6. The predicted future world
+#
+# Occupancy probabilities $\hat{\mathbf{O}}_\tau$ at 1, 2 and 3 s (red; black outline at the 0.30
+# threshold) against the true occupancy (blue outline), and the predicted flow $\hat{\mathbf{V}}_\tau$
+# (metres moved in the last 0.5 s) where the model predicts occupancy.
+
+# %%
+fig, ax = plt.subplots(1, 4, figsize=(15, 4.6))
+for a, step in zip(ax[:3], cfg.report_steps):
+    viz.occupancy_panel(a, one["occ"][step - 1], grid, gt=sample["occ"][step - 1], background=sample["drivable"][0],
+                        title=f"occupancy at {step * cfg.step_dt:g} s")
+last = cfg.report_steps[-1] - 1
+viz.flow_panel(ax[3], one["flow"][last], grid, mask=one["occ"][last] > 0.3, stride=2, background=one["occ"][last],
+               title=f"flow at {cfg.report_steps[-1] * cfg.step_dt:g} s")
+fig.tight_layout()
+plt.show()
+
+# %% [markdown]
+# ## 7. Checks
+#
+# The output keeps the interfaces the rest of the library relies on.
+
+# %%
+T, K = cfg.horizon, cfg.modes
+assert out["modes"].shape == (1, K, T, 2) and out["traj"].shape == (1, T, 2)
+assert torch.equal(out["traj_prelim"][0], out["modes"][0, out["mode_index"][0]])  # P(0) is the selected candidate
+assert torch.allclose(out["traj"], (out["traj_prelim"] + out["traj_delta"]).clamp(-100.0, 100.0), atol=1e-5)
+assert 0.0 <= float(out["occ"].min()) and float(out["occ"].max()) <= 1.0
+assert out["message_bytes"] == message_nbytes(12, 64, 64) == 49_200
+assert out["message_q"].dtype == torch.int8
+
+# %% [markdown]
+# ## What we checked
+#
+# * The model reads the nine inputs of eq:input, all in the current ego frame.
+# * One forward pass gives K = 6 candidates, a preliminary plan equal to the selected candidate, a
+#   refined plan equal to the preliminary plan plus a bounded correction, occupancy probabilities in
+#   [0, 1] and flow for T = 10 steps.
+# * The roadside message is an INT8 tensor of 12 x 64 x 64 values plus 12 scales: 49,200 bytes.
+#
+# ## Exercises
+#
+# 1. Pick a right turn (`command == 2`) and a stop sample and compare their candidate fans.
+# 2. Set `batch["infra_valid"][:] = False` and run the model again: which outputs change, and by how
+#    much does the 3 s occupancy change near the junction?
+# 3. Run `model(batch, mute_world_message=True)`: the planner still sees the message, the world
+#    model does not. Compare the preliminary and refined plans with those above.

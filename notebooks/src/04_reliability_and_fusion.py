@@ -1,0 +1,257 @@
+# %% [markdown]
+# # 04 · Reliability and cooperative fusion
+#
+# **What this notebook teaches.** How the ego decides how much to trust the roadside message
+# (paper Sec. 3.2.2, eq:pair_geometry to eq:world_feature):
+#
+# 1. the pair geometry $\mathbf{g}_t$ between the ego and the roadside unit (RSU);
+# 2. the temporal confidence $\kappa_t$, which falls with the timestamp offset;
+# 3. what a calibration error does to the RSU point cloud;
+# 4. the learned spatial reliability map $\mathbf{R}_{spa}$ on that frame;
+# 5. the effective message $\widetilde{\mathbf{C}}^i = \kappa_t \mathbf{R}_{spa} \odot \mathbf{C}^d$;
+# 6. the cooperative scene feature $\mathbf{F}^c$ and the geometry feature $\mathbf{F}^w$ built from it;
+# 7. a widget for the timestamp offset and the time constant $\tau_c$.
+#
+# **Prerequisites.** Notebooks 01 to 03.
+#
+# > All numbers in this notebook come from our synthetic benchmark (`data_samples/`, written by our
+# > simulator in the V2X-Seq-SPD layout) and our CPU-trained lite model, not from the paper's real
+# > V2X-Seq-SPD data. The simulator's record `synth_meta.json` tells us which RSU frames carry an
+# > injected calibration error.
+
+# %%
+from v2xwam_lite.notebooks import setup
+
+setup()
+
+# %%
+import dataclasses
+
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+from IPython.display import display
+
+from v2xwam_lite import viz
+from v2xwam_lite.data import points_to_bev
+from v2xwam_lite.geometry import BEVGrid
+from v2xwam_lite.model.fusion import effective_message, pair_geometry, temporal_confidence
+from v2xwam_lite.notebooks import (above_ground, batch_of, calibration_errors, clouds_in_ego, ground_height,
+                                   load_default_model, open_dataset)
+from v2xwam_lite.widgets import reliability_explorer, reliability_figure
+
+# %%
+model, cfg = load_default_model()
+grid = BEVGrid(cfg.grid)
+ds = open_dataset("val", cfg)
+layout = ds.layout
+errors = calibration_errors()
+index = next((i for i, s in enumerate(ds.specs) if s.infra is not None and s.frame in errors), None)
+assert index is not None, "a validation frame carries an injected RSU calibration error"
+spec = ds.specs[index]
+sample = ds[index]
+batch = batch_of([sample])
+e = errors[spec.frame]
+print(f"sample {index} (vehicle frame {spec.frame}): injected RSU calibration error "
+      f"dx {e['dx']:.2f} m, dy {e['dy']:.2f} m, dyaw {e['dyaw_deg']:.2f} deg")
+
+# %% [markdown]
+# ## 1. Pair geometry (eq:pair_geometry)
+#
+# $$\mathbf{g}_t = [\Delta x, \Delta y, \sin\Delta\psi, \cos\Delta\psi, \Delta t, \kappa_t]$$
+#
+# $(\Delta x, \Delta y)$ and $\Delta\psi$ are the RSU LiDAR's position and heading in the current ego
+# frame (from the calibration chain and the pair's offset), $\Delta t = t_{inf} - t_{veh}$ the
+# timestamp difference. The sample builder computes it; we recompute it from the layout.
+
+# %%
+inf_to_ego = layout.infra_to_vehicle(spec.infra, spec.frame, spec.offset)
+dt = layout.timestamp("infrastructure", spec.infra) - layout.timestamp("vehicle", spec.frame)
+g = pair_geometry(inf_to_ego.t[0], inf_to_ego.t[1], inf_to_ego.yaw, dt, cfg.tau_c)
+print("g_t =", " ".join(f"{v:.3f}" for v in g.tolist()))
+assert torch.allclose(g, sample["pair_geometry"], atol=1e-4)
+
+# %%
+ego_pts, rsu_pts = clouds_in_ego(ds, spec)
+fig, ax = plt.subplots(figsize=(6, 7))
+viz.points_bev(ax, ego_pts, rsu_pts, grid, title="ego and RSU; the RSU pose in the ego frame")
+viz.pose_arrow(ax, float(g[0]), float(g[1]), inf_to_ego.yaw, length=12.0)
+plt.show()
+
+# %% [markdown]
+# ## 2. Temporal confidence (eq:temporal_confidence)
+#
+# $$\kappa_t = \exp\Big(-\frac{|\Delta t|}{\tau_c}\Big)$$
+#
+# The paper does not give $\tau_c$; our configs use $\tau_c = 0.5$ s, so a message 0.1 s old keeps
+# $\kappa = 0.82$ and one 0.5 s old $0.37$. In our data most RSU frames are a few tens of milliseconds
+# off, and stale episodes lag by 150 to 600 ms.
+
+# %%
+offsets = np.array([layout.timestamp("infrastructure", p.infrastructure_frame) - layout.timestamp("vehicle", v)
+                    for v, p in layout.pairs.items()])
+kappas = temporal_confidence(offsets, cfg.tau_c)
+print(f"{len(offsets)} pairs: |dt| median {np.median(np.abs(offsets)):.3f} s, max {np.abs(offsets).max():.3f} s; "
+      f"kappa < 0.5 in {np.mean(kappas < 0.5):.3f} of them")
+assert abs(temporal_confidence(dt, cfg.tau_c) - float(sample["pair_geometry"][5])) < 1e-5
+
+# %%
+fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
+ax[0].hist(offsets, bins=40, color="tab:blue")
+ax[0].set_xlabel("t_inf - t_veh (s)")
+ax[0].set_ylabel("pairs")
+viz.kappa_curve(ax[1], cfg.tau_c, dt_max=0.8, dt_mark=dt)
+fig.tight_layout()
+plt.show()
+
+# %% [markdown]
+# ## 3. A frame with a calibration error
+#
+# In this frame the RSU calibration written to disk is wrong by the error printed above, so the RSU
+# returns land displaced from the ego's returns of the same walls and cars. We draw the cells holding
+# returns at least 0.5 m above the ground: magenta where both sensors agree, blue (ego) and red (RSU)
+# copies of one structure where they do not. On the right, a frame of the same scene whose
+# calibration is correct.
+
+# %%
+def elevated_bev(spec):
+    """Occupancy of returns 0.5 m above the ground, (ego, RSU) in the ego frame of ``spec``."""
+    ego, rsu = clouds_in_ego(ds, spec)
+    ground = ground_height(ego)
+    return tuple(points_to_bev(above_ground(p, ground, 0.5), grid)[0] for p in (ego, rsu))
+
+same_scene = [s for s in ds.specs if s.sequence == spec.sequence and s.infra is not None]
+clean = next((s for s in same_scene if s.frame not in errors), None)
+assert clean is not None, "the scene of the chosen frame also has a frame with a correct calibration"
+fig, ax = plt.subplots(1, 2, figsize=(10, 6))
+viz.bev_overlay(ax[0], *elevated_bev(spec), grid, title=f"frame {spec.frame}: calibration error")
+viz.bev_overlay(ax[1], *elevated_bev(clean), grid, title=f"frame {clean.frame}: correct calibration")
+for a in ax:
+    a.set_xlim(40, -40)
+    a.set_ylim(-30, 70)
+fig.tight_layout()
+plt.show()
+
+# %% [markdown]
+# ## 4. Learned spatial reliability (eq:spatial_reliability)
+#
+# $$\mathbf{R}_{spa} = \sigma\big(f_{rel}([\mathbf{G}^e; \mathbf{C}^d])\big)$$
+#
+# A small convolutional head compares the ego temporal feature $\mathbf{G}^e$ with the decoded
+# message $\mathbf{C}^d$ at every location of the 64 x 64 feature grid. We run the encoders, the
+# message channel and $f_{rel}$ one by one, and compare with the full model's output.
+
+# %%
+scene = model.scene
+with torch.no_grad():
+    enc = scene.agents(batch["bev_ego"], batch["img_ego"], batch["bev_inf"], batch["img_inf"])
+    c_dec = scene.channel(enc["I"])["C_d"]  # (1, C_b, h, w) decoded message
+    r_spa_map = scene.spatial_reliability(enc["G_e"], c_dec)  # (1, 1, h, w)
+    out = model(batch)
+r_spa = r_spa_map[0, 0]  # (h, w)
+print(f"R_spa: {tuple(r_spa.shape)}, mean {r_spa.mean():.3f}, min {r_spa.min():.3f}, max {r_spa.max():.3f}")
+assert torch.allclose(r_spa_map, out["reliability"], atol=1e-5)
+assert 0.0 <= float(r_spa.min()) and float(r_spa.max()) <= 1.0
+
+# %% [markdown]
+# A controlled experiment on the same frame: we add a known extra translation to the pair's
+# `system_error_offset` (which moves every RSU point by that much in the ego frame), rebuild the
+# inputs and read the mean of $\mathbf{R}_{spa}$. Whether, and how strongly, it falls with the
+# misalignment is what $f_{rel}$ has learned from the calibration errors in the training data.
+
+# %%
+def mean_reliability(extra_x):
+    shifted = dataclasses.replace(spec, offset=(spec.offset[0] + extra_x, spec.offset[1]))
+    with torch.no_grad():
+        return float(model(batch_of([ds.build_inputs(shifted)]))["reliability"].mean())
+
+shifts = [0.0, 1.0, 2.0, 4.0, 8.0]
+means = [mean_reliability(s) for s in shifts]
+print("extra shift (m):   ", "  ".join(f"{s:5.1f}" for s in shifts))
+print("mean R_spa:        ", "  ".join(f"{m:5.3f}" for m in means))
+
+# %%
+fig, ax = plt.subplots(1, 2, figsize=(10, 4.6))
+viz.reliability_map(ax[0], r_spa, grid, infra_xy=g[:2], title="R_spa on the frame with a calibration error")
+ax[1].plot(shifts, means, "o-")
+ax[1].set_xlabel("extra RSU shift along x (m)")
+ax[1].set_ylabel("mean R_spa")
+fig.tight_layout()
+plt.show()
+
+# %% [markdown]
+# ## 5. Effective message (eq:effective_message)
+#
+# $$\mathbf{R} = \kappa_t \mathbf{R}_{spa}, \qquad \widetilde{\mathbf{C}}^i = \mathbf{R} \odot \mathbf{C}^d$$
+#
+# The library's `effective_message` applies both reliabilities to the decoded message; the total
+# reliability must equal the model's `reliability_total`.
+
+# %%
+kappa = batch["pair_geometry"][:, 5]
+c_eff, r_total = effective_message(c_dec, r_spa_map, kappa, batch["infra_valid"])
+print(f"kappa_t = {float(kappa):.3f}; ||C~|| / ||C^d|| = {c_eff.norm() / c_dec.norm():.3f}")
+assert torch.allclose(r_total, out["reliability_total"], atol=1e-6)
+assert torch.allclose(r_total, kappa * out["reliability"], atol=1e-6)
+
+# %% [markdown]
+# ## 6. Scene fusion and the world feature (eq:scene_fusion, eq:world_feature)
+#
+# $$\mathbf{F}^c = \mathbf{E} + f_{fus}([\mathbf{E}; \widetilde{\mathbf{C}}^i; \mathbf{F}^{map}]), \qquad
+# \mathbf{F}^w = f_{geo}([\mathbf{G}^e; \widetilde{\mathbf{C}}^i]) + \alpha_w \mathbf{F}^c, \quad \alpha_w = \sigma(\eta_w)$$
+#
+# $\mathbf{F}^c$ feeds the tokens the planner reads; $\mathbf{F}^w$ keeps geometry for the world
+# model. To see where the message matters we build both with $\widetilde{\mathbf{C}}^i$ and with it
+# set to zero, and map the size of the difference.
+
+# %%
+with torch.no_grad():
+    f_map = scene.map_encoder(batch["drivable"])
+    f_c = scene.fusion(enc["E"], f_map, c_eff)  # eq:scene_fusion
+    f_w = scene.world_feature(enc["G_e"], f_c, c_eff)  # eq:world_feature
+    f_c0 = scene.fusion(enc["E"], f_map, torch.zeros_like(c_eff))
+    f_w0 = scene.world_feature(enc["G_e"], f_c0, torch.zeros_like(c_eff))
+    reference = scene(batch)
+assert torch.allclose(f_c, reference["F_c"], atol=1e-5) and torch.allclose(f_w, reference["F_w"], atol=1e-5)
+print(f"alpha_w = {float(scene.world_feature.alpha.detach()):.3f}")
+print(f"message share: ||F^c - F^c(0)|| / ||F^c|| = {(f_c - f_c0).norm() / f_c.norm():.3f}, "
+      f"||F^w - F^w(0)|| / ||F^w|| = {(f_w - f_w0).norm() / f_w.norm():.3f}")
+
+# %%
+fig, ax = plt.subplots(1, 2, figsize=(10, 4.6))
+viz.bev_image(ax[0], (f_c - f_c0)[0].norm(dim=0), grid, cmap="magma", title="||F^c - F^c(C~ = 0)||", colorbar=True)
+viz.bev_image(ax[1], (f_w - f_w0)[0].norm(dim=0), grid, cmap="magma", title="||F^w - F^w(C~ = 0)||", colorbar=True)
+fig.tight_layout()
+plt.show()
+
+# %% [markdown]
+# ## 7. Widget: timestamp offset and $\tau_c$
+#
+# The learned map $\mathbf{R}_{spa}$ stays fixed; the offset and $\tau_c$ scale the whole message
+# through $\kappa_t$. The static figure is this frame's offset with our $\tau_c$.
+
+# %%
+display(reliability_figure(r_spa, grid, dt, cfg.tau_c, infra_xy=g[:2])[0])
+
+# %%
+# NBVAL_IGNORE_OUTPUT
+reliability_explorer(r_spa, grid, dt=round(dt, 2), tau_c=cfg.tau_c, infra_xy=g[:2])
+
+# %% [markdown]
+# ## What we checked
+#
+# * The sample's $\mathbf{g}_t$ equals `pair_geometry` recomputed from the calibration chain, and its
+#   $\kappa_t$ equals $\exp(-|\Delta t|/\tau_c)$.
+# * $\mathbf{R}_{spa}$ is a map in [0, 1]; the model's total reliability is exactly
+#   $\kappa_t \mathbf{R}_{spa}$, and `effective_message` reproduces it.
+# * Recomputing $\mathbf{F}^c$ and $\mathbf{F}^w$ with the library's fusion modules gives the scene
+#   encoder's own features.
+#
+# ## Exercises
+#
+# 1. Repeat the shift experiment on a frame *without* an injected calibration error, and with shifts
+#    along y. Is the learned reliability more sensitive along one axis?
+# 2. With the widget, find the offset at which $\kappa_t$ halves for $\tau_c = 0.5$ s. Check it against
+#    $\tau_c \ln 2$.
+# 3. Train a short model with `ModelConfig.lite().replace(reliability=False)` (R = 1) and compare how
+#    much of $\mathbf{F}^w$ the message changes on this frame.

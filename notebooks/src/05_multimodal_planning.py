@@ -1,0 +1,224 @@
+# %% [markdown]
+# # 05 · Multimodal planning
+#
+# **What this notebook teaches.** How V2X-WAM proposes several plans and picks one (paper Sec. 3.3,
+# eq:planning_query to eq:action_sequence):
+#
+# 1. the planning queries, one per mode and future step;
+# 2. the constant-velocity prior every candidate starts from;
+# 3. the progress factor that stretches or shrinks the prior per mode;
+# 4. the horizon-shaped residual that bends it into a manoeuvre;
+# 5. the mode scores, the selected preliminary plan and its action sequence;
+#
+# on a left-turn, a straight and a right-turn sample.
+#
+# **Prerequisites.** Notebook 01 (the forward pass). The scene latents $\mathbf{Z}$ come from the
+# scene encoder of notebooks 02 to 04.
+#
+# > All numbers in this notebook come from our synthetic benchmark (`data_samples/`, written by our
+# > simulator in the V2X-Seq-SPD layout) and our CPU-trained lite model, not from the paper's real
+# > V2X-Seq-SPD data.
+
+# %%
+from v2xwam_lite.notebooks import setup
+
+setup()
+
+# %%
+import matplotlib.pyplot as plt
+import torch
+from IPython.display import display
+
+from v2xwam_lite import viz
+from v2xwam_lite.model.planner import action_sequence, cv_prior, horizon_fraction
+from v2xwam_lite.notebooks import batch_of, load_default_model, samples_by_command
+from v2xwam_lite.widgets import mode_explorer, mode_figure
+
+# %% [markdown]
+# ## 1. Three samples and their scene latents
+#
+# We take one sample per route command, left (1), straight (0) and right (2): for the turns the one
+# whose true path ends farthest to the side, so that the manoeuvre happens within the 5 s horizon.
+
+# %%
+model, cfg = load_default_model()
+planner = model.planner
+picks = samples_by_command(cfg, commands=(1, 0, 2))
+assert set(picks) == {0, 1, 2}, "the data holds a left, a straight and a right sample"
+names = ["left", "straight", "right"]
+for name, (split, index, s) in zip(names, picks.values()):
+    print(f"{name:8s}: {split} sample {index}, true position at 5 s ({s['traj'][-1, 0]:.1f}, {s['traj'][-1, 1]:.1f}) m")
+batch = batch_of([s for _, _, s in picks.values()])
+with torch.no_grad():
+    out = model(batch)
+    Z = model.scene(batch)["Z"]  # (B, N_z, d)
+print(f"scene latents Z: {tuple(Z.shape)}")
+
+# %% [markdown]
+# ## 2. Planning queries (eq:planning_query)
+#
+# $$\mathbf{q}^{(0)}_{k,\tau} = \mathbf{e}^{mode}_k + \mathbf{e}^{time}_\tau + \lambda_z \bar{\mathbf{z}}, \qquad
+# \bar{\mathbf{z}} = \frac{1}{N_z}\sum_n \mathbf{z}_n$$
+#
+# K x T = 60 queries per sample. They differ between modes only by the learned mode embeddings, so
+# the difference of two modes' queries is the same for every sample and every step. Self-attention
+# over all 60 queries and cross-attention to $\mathbf{Z}$ then give the planning tokens $\mathbf{q}_{k,\tau}$.
+
+# %%
+with torch.no_grad():
+    q0 = planner.initial_queries(Z.mean(dim=1))  # (B, K, T, d)
+    q = planner.plan_tokens(Z)  # (B, K, T, d)
+d01 = q0[:, 0] - q0[:, 1]  # (B, T, d)
+assert torch.allclose(d01, (planner.mode_emb[0] - planner.mode_emb[1]).expand_as(d01), atol=1e-5)
+print(f"initial queries {tuple(q0.shape)} -> planning tokens {tuple(q.shape)}")
+
+# %% [markdown]
+# ## 3. Constant-velocity prior (eq:cv_prior)
+#
+# $$\mathbf{p}^{cv}_\tau = \tau \Delta t\, \mathbf{v}_t$$
+#
+# The prior continues the current velocity for T = 10 steps of $\Delta t$ = 0.5 s: a straight line,
+# which is exactly wrong for a turn. The candidates start from it.
+
+# %%
+v = batch["ego_state"][:, :2]  # (B, 2) m/s
+prior = cv_prior(v, cfg.horizon, cfg.step_dt)  # (B, T, 2)
+tau = torch.arange(1, cfg.horizon + 1, dtype=torch.float32)
+assert torch.allclose(prior, tau[None, :, None] * cfg.step_dt * v[:, None, :])
+assert torch.allclose(prior, out["cv_prior"])
+for name, vel in zip(names, v):
+    print(f"{name:8s}: v = ({vel[0]:.2f}, {vel[1]:.2f}) m/s -> prior at 5 s: ({5 * vel[0]:.1f}, {5 * vel[1]:.1f}) m")
+
+# %% [markdown]
+# ## 4. Progress factors (eq:progress_factor)
+#
+# $$\rho_k = 1 + \lambda_\rho \tanh\big(f_\rho(\bar{\mathbf{q}}_k)\big), \qquad \bar{\mathbf{q}}_k = \frac1T \sum_\tau \mathbf{q}_{k,\tau}$$
+#
+# Each mode scales the prior: $\rho_k < 1$ brakes, $\rho_k > 1$ speeds up, always within
+# $1 \pm \lambda_\rho$ ($\lambda_\rho = 0.5$ in our configs; the paper does not give it).
+
+# %%
+with torch.no_grad():
+    rho = planner.progress_factor(q)  # (B, K)
+for name, r in zip(names, rho):
+    print(f"{name:8s}: rho =", " ".join(f"{x:.3f}" for x in r.tolist()))
+assert float((rho - 1).abs().max()) <= cfg.lambda_rho
+assert torch.allclose(rho, out["rho"], atol=1e-5)
+
+# %% [markdown]
+# ## 5. Candidates with horizon-shaped residuals (eq:trajectory_candidate)
+#
+# $$\hat{\mathbf{p}}^{(k)}_\tau = \rho_k \mathbf{p}^{cv}_\tau + \mathbf{s}_{res}\, h_\tau^{\gamma_p} \odot
+# \tanh\big(f_{res}(\mathbf{q}_{k,\tau})\big), \qquad h_\tau = \tau / T$$
+#
+# The residual is bounded by $\mathbf{s}_{res} h_\tau^{\gamma_p}$: with $\gamma_p = 1.5 > 1$ it may
+# be only a few centimetres after 0.5 s and up to $\mathbf{s}_{res}$ = (20, 20) m at 5 s, so early
+# waypoints stay near the physical prior and late ones may depart from it. Each candidate is then
+# clipped to the planning range.
+
+# %%
+with torch.no_grad():
+    modes = planner.candidates(q, rho, prior)  # (B, K, T, 2)
+residual = modes - rho[:, :, None, None] * prior[:, None]  # (B, K, T, 2)
+h = horizon_fraction(cfg.horizon)
+bound = torch.tensor(cfg.s_res)[None, :] * h[:, None] ** cfg.gamma_p  # (T, 2)
+assert bool((residual.abs() <= bound + 1e-4).all())
+assert torch.allclose(modes, out["modes"], atol=1e-5)
+print("bound at 0.5 s, 2.5 s, 5 s (m):", " ".join(f"{bound[t, 0]:.2f}" for t in (0, 4, 9)))
+
+# %%
+fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
+for a, axis, label in ((ax[0], 0, "x (forward)"), (ax[1], 1, "y (left)")):
+    viz.horizon_profile(a, residual[0, :, :, axis].abs(), dt=cfg.step_dt, ylabel=f"|residual| along {label} (m)")
+    a.plot(cfg.step_dt * tau, bound[:, axis], "k--", label="bound s_res h^gamma_p")
+    a.legend(fontsize=7)
+    a.set_title(f"left-turn sample, all {cfg.modes} modes", fontsize=9)
+fig.tight_layout()
+plt.show()
+
+# %% [markdown]
+# ## 6. Mode scores and the selected plan (eq:mode_selection)
+#
+# $$k^* = \arg\max_k \ell_k, \qquad \hat{\mathbf{P}}^{(0)} = \hat{\mathbf{P}}^{(k^*)}$$
+#
+# A scoring head turns each mode's pooled token into a logit $\ell_k$. The bars show
+# $\mathrm{softmax}(\ell)$ with each mode's $\rho_k$; the red bar is the selected mode.
+
+# %%
+with torch.no_grad():
+    logits = planner.f_score(q.mean(dim=2)).squeeze(-1)  # (B, K)
+k_star, p0, _ = planner.select(modes, logits, q)
+assert torch.equal(k_star, out["mode_index"]) and torch.allclose(p0, out["traj_prelim"], atol=1e-5)
+fig, ax = plt.subplots(1, 3, figsize=(12, 3.2))
+for b, name in enumerate(names):
+    viz.mode_scores(ax[b], logits[b], rho[b], selected=k_star[b])
+    ax[b].set_title(f"{name}: k* = {int(k_star[b])}", fontsize=9)
+fig.tight_layout()
+plt.show()
+
+# %% [markdown]
+# ## 7. The action sequence (eq:action_sequence)
+#
+# $$\hat{\mathbf{a}}_\tau = \hat{\mathbf{p}}^{(0)}_\tau - \hat{\mathbf{p}}^{(0)}_{\tau-1}, \qquad \hat{\mathbf{p}}^{(0)}_0 = \mathbf{0}$$
+#
+# The increments are what the world model is conditioned on (notebook 06). Summed they give back the
+# plan; divided by $\Delta t$ they are the planned velocities.
+
+# %%
+actions = action_sequence(p0)  # (B, T, 2)
+assert torch.allclose(actions.cumsum(dim=1), p0, atol=1e-4)
+assert torch.allclose(actions, out["actions_prelim"], atol=1e-5)
+speed = actions.norm(dim=-1) / cfg.step_dt  # (B, T) m/s
+for name, s in zip(names, speed):
+    print(f"{name:8s}: planned speed (m/s)", " ".join(f"{x:.1f}" for x in s.tolist()))
+
+# %% [markdown]
+# ## 8. All together
+#
+# Candidates (blue; the selected one thicker), the constant-velocity prior, the preliminary plan, the
+# refined plan (notebook 08) and the true future path. The table compares the selected plan with the
+# best candidate in hindsight.
+
+# %%
+fig, ax = plt.subplots(1, 3, figsize=(14, 5.2))
+for b, name in enumerate(names):
+    viz.trajectories(ax[b], gt=batch["traj"][b], prelim=p0[b], refined=out["traj"][b], modes=modes[b],
+                     cv_prior=prior[b], selected=int(k_star[b]), title=name, legend=b == 0)
+fig.tight_layout()
+plt.show()
+
+# %%
+err = (modes - batch["traj"][:, None]).norm(dim=-1)  # (B, K, T) metres
+for b, name in enumerate(names):
+    per_mode = err[b, :, :6].mean(dim=-1)  # mean over the first 3 s
+    print(f"{name:8s}: mean error over 3 s, selected mode {per_mode[k_star[b]]:.2f} m, "
+          f"best mode {per_mode.min():.2f} m (mode {int(per_mode.argmin())})")
+
+# %% [markdown]
+# ## 9. Widget: one candidate taken apart
+#
+# For the left-turn sample: pick a mode and see its scaled prior $\rho_k \mathbf{p}^{cv}$ (dotted) and
+# the candidate it becomes once the residual is added. The static figure shows the selected mode.
+
+# %%
+display(mode_figure(modes[0], prior[0], rho[0], int(k_star[0]), selected=int(k_star[0])))
+
+# %%
+# NBVAL_IGNORE_OUTPUT
+mode_explorer(modes[0], prior[0], rho[0], selected=int(k_star[0]))
+
+# %% [markdown]
+# ## What we checked
+#
+# * The initial queries of two modes differ exactly by their mode embeddings.
+# * The prior is $\tau \Delta t \mathbf{v}_t$; every $\rho_k$ lies in $1 \pm \lambda_\rho$; every
+#   residual lies within $\mathbf{s}_{res} h_\tau^{\gamma_p}$.
+# * Recomputing the candidates, the scores, the selection and the actions step by step gives the
+#   model's own outputs; the actions sum back to the plan.
+#
+# ## Exercises
+#
+# 1. Set `gamma_p` to 1.0 and to 3.0 (`cfg.replace(gamma_p=...)`, then recompute the bound): how does
+#    the allowed residual at 1 s change?
+# 2. How often is the selected mode also the best mode in hindsight over the whole validation split?
+# 3. Replace the velocity by zero (a standing ego) and recompute the candidates: what is left of them?

@@ -1,0 +1,184 @@
+"""viz: forward-up orientation, metric extents, and a Figure from every function."""
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+import torch  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+
+from v2xwam_lite import viz  # noqa: E402
+from v2xwam_lite.config import GridConfig  # noqa: E402
+from v2xwam_lite.geometry import BEVGrid  # noqa: E402
+
+GRID = BEVGrid(GridConfig(nx=32, ny=32))  # x in [-50, 100] m (4.6875 m cells), y in [-50, 50] m
+
+
+@pytest.fixture(autouse=True)
+def _close_figures():
+    yield
+    plt.close("all")
+
+
+def _display(ax, x, y):
+    """Display (pixel) coordinates of the ego-frame point (x, y) on a BEV Axes."""
+    ax.figure.canvas.draw()
+    return ax.transData.transform((y, x))
+
+
+def _brightest_pixel(fig):
+    """(column, row-from-bottom) of the brightest pixel of a rendered figure."""
+    fig.canvas.draw()
+    rgba = np.asarray(fig.canvas.buffer_rgba())[..., :3].astype(float)
+    row, col = np.unravel_index(rgba.sum(-1).argmax(), rgba.shape[:2])
+    return col, rgba.shape[0] - 1 - row
+
+
+def test_bev_axes_limits_are_metric_and_forward_up():
+    fig, ax = plt.subplots()
+    assert isinstance(viz.bev_axes(ax, GRID), Figure)
+    assert ax.get_xlim() == (50.0, -50.0)  # +y (left) on the left
+    assert ax.get_ylim() == (-50.0, 100.0)  # +x (forward) up
+
+
+def test_point_ahead_is_above_and_point_left_is_left_of_origin():
+    fig, ax = plt.subplots()
+    viz.points_bev(ax, np.array([[40.0, 0.0, 0.0], [0.0, 20.0, 0.0]]), grid=GRID)
+    origin, ahead, left = _display(ax, 0, 0), _display(ax, 40, 0), _display(ax, 0, 20)
+    assert ahead[1] > origin[1] + 10 and abs(ahead[0] - origin[0]) < 1e-6
+    assert left[0] < origin[0] - 10 and abs(left[1] - origin[1]) < 1e-6
+
+
+def test_bev_image_draws_cell_ahead_left_in_the_upper_left():
+    img = np.zeros(GRID.shape)
+    i, j, _ = GRID.cell_index(np.array([80.0]), np.array([40.0]))  # far ahead, far left
+    img[i[0], j[0]] = 1.0
+    fig, ax = plt.subplots(figsize=(4, 4), dpi=60)
+    viz.bev_image(ax, img, GRID, cmap="gray", vmin=0, vmax=1)
+    ax.set_axis_off()
+    fig.patch.set_facecolor("black")
+    col, row = _brightest_pixel(fig)
+    centre = _display(ax, 80.0, 40.0)
+    assert abs(col - centre[0]) < 6 and abs(row - centre[1]) < 6
+    origin = _display(ax, 0.0, 0.0)
+    assert row > origin[1] and col < origin[0]
+
+
+def test_bev_image_extent_matches_grid_for_coarser_maps():
+    fig, ax = plt.subplots()
+    viz.bev_image(ax, torch.rand(8, 8), GRID)
+    left, right, bottom, top = ax.images[0].get_extent()
+    assert (left, right, bottom, top) == (GRID.y_min, GRID.y_max, GRID.x_min, GRID.x_max)
+    with pytest.raises(ValueError, match="2-D"):
+        viz.bev_image(ax, np.zeros((2, 3, 4)), GRID)
+
+
+def test_flow_arrows_point_along_the_metric_flow():
+    flow = np.zeros((2,) + GRID.shape)
+    flow[1] = 5.0  # 5 m to the left everywhere
+    fig, ax = plt.subplots()
+    viz.flow_panel(ax, flow, GRID, stride=8)
+    q = next(c for c in ax.collections if hasattr(c, "U"))  # the Quiver
+    assert np.allclose(q.U, 5.0) and np.allclose(q.V, 0.0)
+    base = q.get_offsets()[0]
+    ax.figure.canvas.draw()
+    tail, tip = ax.transData.transform(base), ax.transData.transform(base + [5.0, 0.0])
+    assert tip[0] < tail[0]  # drawn towards the left of the page
+    assert len(q.U) == (GRID.nx // 8) * (GRID.ny // 8)  # subsampled
+
+
+def test_trajectories_start_at_origin_and_show_every_mode():
+    T = 5
+    tau = torch.arange(1, T + 1, dtype=torch.float32)[:, None]
+    straight = torch.cat([3 * tau, 0 * tau], 1)  # (T, 2)
+    modes = torch.stack([straight + torch.tensor([0.0, k - 1.0]) * tau for k in range(3)])  # (3, T, 2)
+    fig, ax = plt.subplots()
+    out = viz.trajectories(ax, gt=straight, prelim=modes[1], refined=modes[1], modes=modes, cv_prior=straight,
+                           selected=1, grid=GRID)
+    assert isinstance(out, Figure)
+    lines = [ln for ln in ax.lines if ln.get_label() != "_nolegend_"]
+    assert len(lines) >= 3 + 4  # three candidates, four named curves (plus the ego marker)
+    for ln in ax.lines[:7]:
+        assert tuple(ln.get_xydata()[0]) == (0.0, 0.0)
+    assert max(ln.get_linewidth() for ln in ax.lines[:3]) == ax.lines[1].get_linewidth()
+
+
+def test_trajectories_zoom_keeps_forward_up():
+    fig, ax = plt.subplots()
+    viz.trajectories(ax, gt=np.array([[5.0, 0.0], [10.0, 2.0]]))
+    (l, r), (b, t) = ax.get_xlim(), ax.get_ylim()
+    assert l > r and t > b and t >= 10.0
+
+
+def test_message_channels_one_panel_per_channel_and_symmetric_colours():
+    msg = torch.zeros(3, 8, 8)
+    msg[1, 2, 3] = -2.0
+    fig, axes = plt.subplots(1, 4)
+    viz.message_channels(axes, msg, GRID)
+    assert [len(a.images) for a in axes] == [1, 1, 1, 0] and not axes[3].axison
+    assert axes[1].images[0].get_clim() == (-2.0, 2.0)
+
+
+def test_mode_scores_are_probabilities():
+    fig, ax = plt.subplots()
+    viz.mode_scores(ax, torch.tensor([0.0, 1.0, 2.0]), rho=[1.0, 1.1, 0.9], selected=2)
+    heights = np.array([p.get_height() for p in ax.patches])
+    assert heights.sum() == pytest.approx(1.0) and heights.argmax() == 2
+
+
+def test_kappa_curve_matches_the_equation():
+    fig, ax = plt.subplots()
+    viz.kappa_curve(ax, tau_c=0.5, dt_mark=0.5)
+    dt, kappa = ax.lines[0].get_xydata().T
+    assert np.allclose(kappa, np.exp(-np.abs(dt) / 0.5))
+    assert ax.lines[1].get_xydata()[0, 1] == pytest.approx(np.exp(-1.0))
+
+
+def test_every_plot_function_returns_a_figure_on_small_inputs():
+    rng = np.random.default_rng(0)
+    bev = (rng.random((3, 3) + GRID.shape) < 0.2).astype(float)  # (H, 3, X, Y)
+    boxes = np.array([[10.0, 5.0, 4.0, 2.0, 0.3]])
+    fig, ax = plt.subplots(2, 3)
+    results = [
+        viz.bev_channels(ax[0], bev[-1], GRID), viz.bev_history(ax, bev, GRID),
+        viz.occupancy_panel(ax[0, 0], rng.random(GRID.shape), GRID, gt=rng.random(GRID.shape) > 0.9,
+                            background=np.ones(GRID.shape)),
+        viz.reliability_map(ax[0, 1], rng.random((8, 8)), GRID, infra_xy=(20.0, 10.0)),
+        viz.camera_image(ax[0, 2], torch.rand(3, 16, 16)), viz.camera_image(ax[0, 2], np.zeros((8, 8, 3), np.uint8)),
+        viz.boxes_bev(ax[1, 0], boxes), viz.ego_marker(ax[1, 0]),
+        viz.points_bev(ax[1, 1], rng.random((50, 4)) * 40, rng.random((50, 4)) * 40, GRID, max_points=10),
+        viz.horizon_profile(ax[1, 2], np.ones((2, 4)), labels=["a", "b"]),
+        viz.rate_distortion_plot(ax[1, 2], [{"bits": 8, "channels": 1, "bytes_per_s": 10.0, "rel_error": 0.1}],
+                                 dense_bytes=100.0),
+    ]
+    assert all(r is fig for r in results)
+    assert not ax[1, 0].axison  # the first difference panel of bev_history has no predecessor
+
+
+def test_points_bev_subsampling_is_seeded():
+    pts = np.random.default_rng(1).random((500, 3)) * 30
+    a = viz._subsample(pts, 50, seed=3)
+    assert len(a) == 50 and np.array_equal(a, viz._subsample(pts, 50, seed=3))
+
+
+def test_bev_overlay_colours_ego_infra_and_both():
+    ego, inf = np.zeros(GRID.shape), np.zeros(GRID.shape)
+    ego[3, 4] = inf[10, 20] = 1.0
+    ego[20, 8] = inf[20, 8] = 1.0
+    fig, ax = plt.subplots()
+    viz.bev_overlay(ax, ego, inf, GRID)
+    rgb = ax.images[0].get_array()  # (X, Y, 3), row i along x
+    assert rgb[3, 4].argmax() == 2 and rgb[3, 4, 0] < 0.5  # ego only: blue
+    assert rgb[10, 20].argmax() == 0 and rgb[10, 20, 2] < 0.5  # roadside only: red
+    assert rgb[20, 8, 0] > 0.9 and rgb[20, 8, 2] > 0.9 and rgb[20, 8, 1] < 0.5  # both: magenta
+    assert np.allclose(rgb[0, 0], 1.0)  # neither: white
+
+
+def test_pose_arrow_points_along_the_heading():
+    fig, ax = plt.subplots()
+    viz.bev_axes(ax, GRID)
+    viz.pose_arrow(ax, 10.0, 5.0, np.pi / 2, length=8.0)  # heading +y: to the left
+    arrow = ax.texts[-1]
+    assert np.allclose(arrow.xy, (13.0, 10.0)) and np.allclose(arrow.xyann, (5.0, 10.0))

@@ -1,0 +1,227 @@
+"""Notebook support: the one-call setup cell, data paths, and the regeneration command.
+
+The teaching notebooks are written as percent-format Python sources in ``notebooks/src/``
+(``# %%`` code cells, ``# %% [markdown]`` text cells), which diff and review well. ``build``
+turns each into ``notebooks/NN_name.ipynb`` and, with ``execute=True``, runs it in a fresh kernel
+so the stored outputs are exactly what nbval will compare against.
+"""
+from __future__ import annotations
+
+import os
+import random
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def data_root() -> Path:
+    """The shipped subset, or the folder named by ``V2XWAM_DATA`` (any SPD-layout folder)."""
+    return Path(os.environ.get("V2XWAM_DATA", REPO / "data_samples"))
+
+
+def checkpoint_path(name: str = "lite_default.pt") -> Path:
+    """A shipped checkpoint in ``data_samples/checkpoints/``."""
+    return data_root() / "checkpoints" / name
+
+
+def setup(seed: int = 0, threads: int = 2) -> None:
+    """Seed everything, fix threads, print options and figure defaults; prints nothing."""
+    import matplotlib
+    import torch
+
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+    torch.set_num_threads(threads)
+    np.set_printoptions(precision=3, suppress=True)
+    torch.set_printoptions(precision=3, sci_mode=False)
+    matplotlib.rcParams.update({"figure.figsize": (6.0, 4.0), "figure.dpi": 80,
+                                "savefig.dpi": 80, "figure.max_open_warning": 0})
+    os.environ.setdefault("TQDM_DISABLE", "1")
+
+
+# --------------------------------------------------------------------------- loaders
+def load_default_model(name: str = "lite_default.pt", device=None):
+    """The trained model shipped in ``checkpoints/`` (EMA weights, eval mode) and its ModelConfig.
+
+    Args:
+        name: checkpoint file name in ``checkpoint_path()``'s folder.
+        device: where to put it (default CPU).
+    Returns:
+        (V2XWAM in eval mode, ModelConfig).
+    """
+    from .evaluate import model_from_checkpoint
+
+    path = checkpoint_path(name)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {path} does not exist: the notebooks need the shipped "
+                                f"checkpoint, or set V2XWAM_DATA to a folder with checkpoints/{name}")
+    return model_from_checkpoint(path, device=device)
+
+
+def open_dataset(split: str = "val", cfg=None):
+    """The samples of one split of ``data_root()``, built with the model config's grid, H, T and tau_c.
+
+    Prints nothing (the dataset summary names a path).
+    """
+    from .config import ModelConfig
+    from .data import SPDDataset
+
+    cfg = cfg or ModelConfig.lite()
+    return SPDDataset(data_root(), split=split, grid=cfg.grid, history=cfg.history, horizon=cfg.horizon,
+                      step_dt=cfg.step_dt, img_size=cfg.img_size, tau_c=cfg.tau_c, verbose=False)
+
+
+def batch_of(samples) -> dict:
+    """Collate a list of samples (dataset items) into a batch."""
+    from .data import collate
+
+    return collate(list(samples))
+
+
+def pick(outputs: dict, k: int = 0) -> dict:
+    """Sample ``k`` of a batched output or batch dict: every tensor with a batch axis, indexed."""
+    import torch
+
+    b = next(v.shape[0] for v in outputs.values() if isinstance(v, torch.Tensor) and v.dim() > 1)
+    return {key: v[k] for key, v in outputs.items()
+            if isinstance(v, torch.Tensor) and v.dim() >= 1 and v.shape[0] == b and key not in _UNBATCHED}
+
+
+_UNBATCHED = ("mu_mix",)  # (T,) mixing weights shared by the whole batch
+
+
+def sample_commands(dataset) -> list[int]:
+    """Route command of every sample of a dataset, from the poses only (no point cloud is read)."""
+    from .data.samples import route_command
+
+    out = []
+    for spec in dataset.specs:
+        dest = dataset.to_ego(spec, spec.destination)
+        out.append(route_command(dest.t[:2], dest.yaw))
+    return out
+
+
+def samples_by_command(cfg=None, commands=(1, 0, 2), splits=("val", "train")) -> dict[int, tuple]:
+    """One telling sample per route command, searched split by split (from poses, then built).
+
+    A turn takes the sample whose true final waypoint lies farthest to the side (the manoeuvre
+    happens within the horizon); follow and stop take the one that drives farthest ahead.
+
+    Returns:
+        command -> (split, index, sample); commands found in no split are absent.
+    """
+    found = {}
+    for split in splits:
+        ds = open_dataset(split, cfg)
+        cmds = sample_commands(ds)
+        end = [ds.to_ego(spec, spec.future[-1]).t[:2] for spec in ds.specs]  # true final waypoints
+        for c in (c for c in commands if c not in found):
+            pool = [i for i, k in enumerate(cmds) if k == c]
+            if pool:
+                best = max(pool, key=lambda i: abs(end[i][1]) if c in (1, 2) else end[i][0])
+                found[c] = (split, best, ds[best])
+    return {c: found[c] for c in commands if c in found}
+
+
+
+def clouds_in_ego(dataset, spec):
+    """Raw LiDAR clouds of a sample in its current ego frame: (ego (N, 4), RSU (M, 4) or None).
+
+    The RSU cloud goes through the calibration chain and the pair's system_error_offset
+    (``SPDLayout.infra_to_vehicle``), as in the sample builder.
+    """
+    layout = dataset.layout
+    ego = layout.points("vehicle", spec.frame)
+    if spec.infra is None:
+        return ego, None
+    to_ego = layout.infra_to_vehicle(spec.infra, spec.frame, spec.offset)
+    return ego, to_ego.apply(layout.points("infrastructure", spec.infra))
+
+
+def above_ground(points, ground: float, margin: float = 0.3):
+    """Points (N, >=3) more than ``margin`` metres above the ground height ``ground`` (ego-frame z)."""
+    return points[points[:, 2] > ground + margin]
+
+
+def ground_height(ego_points) -> float:
+    """Ground height in the ego frame: the 5th percentile of the ego cloud's z (most returns hit the road)."""
+    import numpy as np
+
+    return float(np.percentile(ego_points[:, 2], 5))
+
+def synth_meta() -> dict:
+    """The simulator's ground-truth record ``synth_meta.json`` of ``data_root()``."""
+    import json
+
+    path = data_root() / "synth_meta.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} does not exist: this folder was not written by v2xwam_lite.data.synth")
+    return json.loads(path.read_text())
+
+
+def calibration_errors() -> dict[str, dict]:
+    """Vehicle frame id -> injected RSU calibration error {dx, dy (m), dyaw_deg}, from synth_meta.json."""
+    return {p["vehicle_frame"]: p["calib_error"] for scene in synth_meta()["scenes"]
+            for p in scene["pairs"] if p["calib_error"] is not None}
+
+
+# --------------------------------------------------------------------------- build
+def _cells_from_source(text: str):
+    """Split percent-format source into (kind, source) cells."""
+    cells, kind, lines = [], None, []
+    for line in text.splitlines():
+        if line.startswith("# %%"):
+            if kind is not None:
+                cells.append((kind, "\n".join(lines).strip("\n")))
+            kind = "markdown" if "[markdown]" in line else "code"
+            lines = []
+            continue
+        if kind == "markdown":
+            line = line[2:] if line.startswith("# ") else line.lstrip("#")
+        lines.append(line)
+    if kind is not None:
+        cells.append((kind, "\n".join(lines).strip("\n")))
+    return [c for c in cells if c[1]]
+
+
+def to_notebook(source: Path):
+    """Build an nbformat notebook from a percent-format source file."""
+    import nbformat
+
+    nb = nbformat.v4.new_notebook()
+    nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
+    for kind, src in _cells_from_source(Path(source).read_text()):
+        nb.cells.append(nbformat.v4.new_markdown_cell(src) if kind == "markdown"
+                        else nbformat.v4.new_code_cell(src))
+    return nb
+
+
+def build(names=None, execute: bool = True, timeout: int = 600) -> list[Path]:
+    """Regenerate ``notebooks/*.ipynb`` from ``notebooks/src/*.py`` (and execute them).
+
+    Args:
+        names: optional substrings selecting which notebooks to build.
+        execute: run each notebook top to bottom in a fresh kernel and store its outputs.
+    Returns:
+        the written notebook paths.
+    """
+    import nbformat
+    from nbclient import NotebookClient
+
+    src_dir, out_dir = REPO / "notebooks" / "src", REPO / "notebooks"
+    written = []
+    for src in sorted(src_dir.glob("*.py")):
+        if names and not any(n in src.stem for n in names):
+            continue
+        nb = to_notebook(src)
+        if execute:
+            os.environ["TQDM_DISABLE"] = "1"
+            NotebookClient(nb, timeout=timeout, kernel_name="python3",
+                           resources={"metadata": {"path": str(out_dir)}}).execute()
+        path = out_dir / f"{src.stem}.ipynb"
+        nbformat.write(nb, path)
+        written.append(path)
+    return written

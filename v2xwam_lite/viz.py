@@ -1,0 +1,426 @@
+"""Figures of BEV maps, point clouds, trajectories, occupancy, flow, messages and reliability.
+
+Every function draws into a matplotlib Axes (or an array of Axes) it is given and returns
+the Figure, so a notebook cell reads ``fig, ax = plt.subplots(); viz.bev_image(ax, ...)``.
+
+BEV panels are drawn forward-up, as a driver sees the road: the ego x axis (forward) points
+up the page and the y axis (left) points to the left. Data coordinates of a BEV Axes are
+therefore ``(y, x)`` in metres with the horizontal axis inverted (``xlim = (y_max, y_min)``);
+:func:`bev_axes` sets this up and :func:`bev_image` is the one place that draws a
+``(nx, ny)`` array (row i along x, column j along y, DESIGN.md section 3) onto it, with the
+metric extent taken from :class:`~v2xwam_lite.geometry.BEVGrid`.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+from matplotlib.patches import Polygon
+
+from .geometry import EGO_LENGTH, EGO_WIDTH, BEVGrid, box_corners_2d
+
+COLORS = {"gt": "tab:green", "prelim": "tab:orange", "refined": "tab:red", "cv": "0.35",
+          "modes": "tab:blue", "ego": "tab:blue", "infra": "tab:red"}
+BEV_CHANNEL_NAMES = ("occupancy", "max height", "density")
+
+
+# --------------------------------------------------------------------------- basics
+def as_numpy(x) -> np.ndarray:
+    """A tensor (any device, with or without grad) or array-like as a float64 numpy array."""
+    if isinstance(x, torch.Tensor):
+        return x.detach().float().cpu().numpy().astype(np.float64)
+    return np.asarray(x, dtype=np.float64)
+
+
+def _figure(ax):
+    """The Figure of an Axes or of the first Axes of an array of Axes."""
+    first = np.asarray(ax, dtype=object).flat[0]
+    return first.figure
+
+
+def _grid(grid) -> BEVGrid:
+    return grid if isinstance(grid, BEVGrid) else BEVGrid(grid)
+
+
+def bev_extent(grid) -> tuple[float, float, float, float]:
+    """imshow ``extent`` (left, right, bottom, top) of a BEV array in data coordinates (y, x), metres."""
+    g = _grid(grid)
+    return (g.y_min, g.y_max, g.x_min, g.x_max)
+
+
+def bev_axes(ax, grid, title: str | None = None, labels: bool = True):
+    """Make ``ax`` a forward-up BEV Axes: x (forward) up, y (left) to the left, equal metres.
+
+    Returns:
+        the Figure.
+    """
+    g = _grid(grid)
+    ax.set_xlim(g.y_max, g.y_min)  # +y (left) on the left
+    ax.set_ylim(g.x_min, g.x_max)  # +x (forward) up
+    ax.set_aspect("equal")
+    if labels:
+        ax.set_xlabel("y (m, left)")
+        ax.set_ylabel("x (m, forward)")
+    if title:
+        ax.set_title(title, fontsize=9)
+    return ax.figure
+
+
+def bev_image(ax, values, grid, *, cmap: str = "viridis", vmin=None, vmax=None, alpha=None,
+              title: str | None = None, colorbar: bool = False, label: str | None = None,
+              labels: bool = True):
+    """Draw any BEV map indexed ``[i, j]`` (i along x, j along y) forward-up with its metric extent.
+
+    The map may be coarser than the grid (a 64 x 64 feature map over the same area): its
+    cells are stretched over the grid's metric extent.
+
+    Args:
+        ax: matplotlib Axes.
+        values: (nx', ny') array or tensor covering the grid's area.
+        grid: BEVGrid or GridConfig giving the metric extent.
+        alpha: scalar or (nx', ny') array of opacities.
+        colorbar: add a colour bar labelled ``label``.
+    Returns:
+        the Figure.
+    """
+    a = as_numpy(values)
+    if a.ndim != 2:
+        raise ValueError(f"bev_image: values must be a 2-D (nx, ny) map, got shape {a.shape}")
+    alpha = as_numpy(alpha) if alpha is not None and not np.isscalar(alpha) else alpha
+    im = ax.imshow(a, origin="lower", extent=bev_extent(grid), cmap=cmap, vmin=vmin, vmax=vmax,
+                   alpha=alpha, interpolation="nearest")
+    bev_axes(ax, grid, title, labels)
+    if colorbar:
+        ax.figure.colorbar(im, ax=ax, fraction=0.046, pad=0.04, label=label)
+    return ax.figure
+
+
+def ego_marker(ax, color: str = "k"):
+    """Outline of the ego footprint (4.084 x 1.85 m) at the origin, heading +x."""
+    boxes_bev(ax, np.array([[0.0, 0.0, EGO_LENGTH, EGO_WIDTH, 0.0]]), color=color, lw=1.2)
+    return ax.figure
+
+
+def boxes_bev(ax, boxes, color: str = "k", lw: float = 0.8, fill: bool = False, label: str | None = None):
+    """Oriented boxes (N, 5) x, y, length, width, yaw (ego frame, metres) as outlines."""
+    b = as_numpy(boxes).reshape(-1, 5)
+    corners = box_corners_2d(b[:, 0], b[:, 1], b[:, 2], b[:, 3], b[:, 4])  # (N, 4, 2)
+    for k, c in enumerate(corners):
+        ax.add_patch(Polygon(c[:, ::-1], closed=True, fill=fill, edgecolor=color, facecolor=color,
+                             lw=lw, alpha=0.9, label=label if k == 0 else None))
+    return ax.figure
+
+
+def pose_arrow(ax, x: float, y: float, yaw: float, length: float = 8.0, color: str = "tab:red",
+               label: str | None = None):
+    """A sensor pose in the ego frame: a star at (x, y) and an arrow along its heading ``yaw`` (rad)."""
+    ax.plot([y], [x], "*", color=color, ms=12, label=label)
+    ax.annotate("", xy=(y + length * np.sin(yaw), x + length * np.cos(yaw)), xytext=(y, x),
+                arrowprops={"arrowstyle": "->", "color": color, "lw": 1.5})
+    return ax.figure
+
+
+def bev_overlay(ax, ego, infra, grid, title: str | None = None):
+    """Two binary BEV maps (X, Y) as one colour image: ego blue, roadside red, both magenta."""
+    e, i = (np.clip(as_numpy(m), 0, 1) for m in (ego, infra))
+    rgb = np.stack([1 - e * (1 - i) * 0.85, 1 - np.maximum(e, i) * 0.85, 1 - i * (1 - e) * 0.85], -1)  # (X, Y, 3)
+    ax.imshow(np.clip(rgb, 0, 1), origin="lower", extent=bev_extent(grid), interpolation="nearest")
+    bev_axes(ax, grid, title)
+    return ax.figure
+
+
+# --------------------------------------------------------------------------- inputs
+def camera_image(ax, image, title: str | None = None):
+    """An image given as (3, H, W) in [0, 1] (a sample's ``img_ego``) or (H, W, 3) uint8."""
+    a = as_numpy(image)
+    if a.ndim == 3 and a.shape[0] == 3 and a.shape[-1] != 3:
+        a = a.transpose(1, 2, 0)
+    if a.max() > 1.0:
+        a = a / 255.0
+    ax.imshow(np.clip(a, 0.0, 1.0))
+    ax.set_axis_off()
+    if title:
+        ax.set_title(title, fontsize=9)
+    return ax.figure
+
+
+def _subsample(points: np.ndarray, max_points: int, seed: int) -> np.ndarray:
+    if len(points) <= max_points:
+        return points
+    keep = np.random.default_rng(seed).choice(len(points), max_points, replace=False)
+    return points[np.sort(keep)]
+
+
+def points_bev(ax, ego_points, infra_points=None, grid=None, *, size: float = 0.4,
+               max_points: int = 20000, seed: int = 0, title: str | None = None):
+    """Scatter of ego and infrastructure LiDAR points in the ego frame, coloured by agent.
+
+    Args:
+        ego_points, infra_points: (N, >=2) x, y (metres, ego frame); extra columns ignored.
+        grid: BEV grid for the axis limits (default the paper grid).
+        max_points: each cloud is subsampled (seeded) to at most this many points.
+    Returns:
+        the Figure.
+    """
+    g = _grid(grid) if grid is not None else BEVGrid()
+    clouds = [("ego vehicle", ego_points, COLORS["ego"]), ("roadside unit", infra_points, COLORS["infra"])]
+    for k, (name, pts, color) in enumerate(clouds):
+        if pts is None:
+            continue
+        p = _subsample(as_numpy(pts), max_points, seed + k)
+        ax.scatter(p[:, 1], p[:, 0], s=size, c=color, linewidths=0, label=name, alpha=0.6)
+    bev_axes(ax, g, title)
+    ego_marker(ax)
+    ax.legend(loc="lower right", fontsize=7, markerscale=12)
+    return ax.figure
+
+
+def bev_channels(axes, bev, grid):
+    """The three LiDAR BEV channels (3, X, Y) of one frame side by side (three Axes)."""
+    b = as_numpy(bev)
+    for ax, channel, name in zip(np.asarray(axes).flat, b, BEV_CHANNEL_NAMES):
+        bev_image(ax, channel, grid, cmap="magma", vmin=0, vmax=1, title=name, labels=False)
+    return _figure(axes)
+
+
+def bev_history(axes, bev, grid, channel: int = 0):
+    """BEV history (H, 3, X, Y) in row 0 and its consecutive differences in row 1 (eq:bev_difference).
+
+    Args:
+        axes: (2, H) array of Axes; the first difference panel (no predecessor) is switched off.
+        bev: (H, 3, X, Y) history, oldest first.
+        channel: which BEV channel to show.
+    """
+    b = as_numpy(bev)[:, channel]  # (H, X, Y)
+    axes = np.asarray(axes).reshape(2, -1)
+    name = lambda k: f"B[t-{k}]" if k else "B[t]"  # noqa: E731  k frames before now
+    for j in range(b.shape[0]):
+        ago = b.shape[0] - 1 - j
+        bev_image(axes[0, j], b[j], grid, cmap="magma", vmin=0, vmax=1, title=name(ago), labels=False)
+        if j == 0:
+            axes[1, j].set_axis_off()
+            continue
+        bev_image(axes[1, j], b[j] - b[j - 1], grid, cmap="RdBu_r", vmin=-1, vmax=1,
+                  title=f"dB = {name(ago)} - {name(ago + 1)}", labels=False)
+    return _figure(axes)
+
+
+# --------------------------------------------------------------------------- plans
+def _line(ax, traj, style: str, color: str, label: str | None, **kw):
+    p = as_numpy(traj).reshape(-1, 2)
+    p = np.vstack([np.zeros((1, 2)), p])  # start at the ego origin
+    ax.plot(p[:, 1], p[:, 0], style, color=color, label=label, ms=3, **kw)
+
+
+def trajectories(ax, *, gt=None, prelim=None, refined=None, modes=None, cv_prior=None, selected=None,
+                 grid=None, title: str | None = None, legend: bool = True):
+    """Ego trajectories (T, 2) in the ego frame, forward-up: GT, candidates, CV prior, plans.
+
+    Args:
+        gt, prelim, refined, cv_prior: (T, 2) waypoints in metres (optional).
+        modes: (K, T, 2) candidates; ``selected`` (int) is drawn thicker.
+        grid: BEV grid for the limits; None zooms to the trajectories.
+    Returns:
+        the Figure.
+    """
+    if modes is not None:
+        for k, m in enumerate(as_numpy(modes)):
+            sel = selected is not None and k == int(selected)
+            _line(ax, m, "-", COLORS["modes"], "candidates" if k == 0 else None, lw=2.2 if sel else 0.9,
+                  alpha=1.0 if sel else 0.5)
+    for traj, style, key, label in ((cv_prior, "--", "cv", "constant-velocity prior"),
+                                    (gt, "o-", "gt", "ground truth"), (prelim, "s-", "prelim", "preliminary P(0)"),
+                                    (refined, "^-", "refined", "refined plan")):
+        if traj is not None:
+            _line(ax, traj, style, COLORS[key], label, lw=1.2)
+    if grid is not None:
+        bev_axes(ax, grid, title)
+    else:
+        _zoom(ax, title)
+    ego_marker(ax)
+    if legend:
+        ax.legend(loc="best", fontsize=7)
+    return ax.figure
+
+
+def _zoom(ax, title):
+    """Forward-up limits around what is drawn, with equal metres and at least 20 m of width."""
+    ax.relim()
+    ax.autoscale_view()
+    (y0, y1), (x0, x1) = ax.get_xlim(), ax.get_ylim()
+    half = max(abs(y1 - y0), 20.0) / 2
+    mid = (y0 + y1) / 2
+    ax.set_xlim(mid + half, mid - half)
+    ax.set_ylim(min(x0, -5.0), max(x1, 5.0))
+    ax.set_aspect("equal", adjustable="box")
+    ax.set_xlabel("y (m, left)")
+    ax.set_ylabel("x (m, forward)")
+    if title:
+        ax.set_title(title, fontsize=9)
+
+
+# --------------------------------------------------------------------------- world
+def occupancy_panel(ax, occ, grid, gt=None, threshold: float = 0.30, title: str | None = None,
+                    background=None):
+    """Occupancy probabilities (X, Y) forward-up, with the true occupancy as a blue outline.
+
+    Args:
+        occ: (X, Y) probabilities in [0, 1].
+        gt: (X, Y) binary target (optional), outlined at 0.5.
+        threshold: the occupancy threshold, outlined in black on ``occ``.
+        background: optional (X, Y) map drawn underneath in grey (e.g. the drivable area).
+    """
+    g = _grid(grid)
+    if background is not None:
+        bev_image(ax, background, g, cmap="Greys", vmin=0, vmax=3)
+    o = as_numpy(occ)
+    bev_image(ax, o, g, cmap="Reds", vmin=0, vmax=1, alpha=np.clip(o * 1.5, 0, 1), title=title)
+    cx, cy = g.cell_centers_np()
+    if o.max() > threshold:
+        ax.contour(cy, cx, o, levels=[threshold], colors="k", linewidths=0.6)
+    if gt is not None and as_numpy(gt).max() > 0.5:
+        ax.contour(cy, cx, as_numpy(gt), levels=[0.5], colors="tab:blue", linewidths=0.8)
+    ego_marker(ax)
+    return ax.figure
+
+
+def flow_panel(ax, flow, grid, mask=None, stride: int = 4, min_norm: float = 0.05, background=None,
+               title: str | None = None, scale: float = 1.0):
+    """Flow (2, X, Y) in metres (dx, dy) as arrows, forward-up, on every ``stride``-th cell.
+
+    Args:
+        flow: (2, X, Y) metric flow, metres per step.
+        mask: optional (X, Y) bool: cells to draw; otherwise cells with norm > ``min_norm``.
+        background: optional (X, Y) map drawn underneath (e.g. occupancy).
+        scale: arrow length in metres per metre of flow (1: arrows show the true displacement).
+    """
+    g = _grid(grid)
+    f = as_numpy(flow)
+    if background is not None:
+        bev_image(ax, background, g, cmap="Greys", vmin=0, vmax=1)
+    show = as_numpy(mask) > 0.5 if mask is not None else np.hypot(f[0], f[1]) > min_norm
+    sub = np.zeros_like(show)
+    sub[stride // 2::stride, stride // 2::stride] = True
+    cx, cy = g.cell_centers_np()
+    keep = show & sub
+    if keep.any():
+        ax.quiver(cy[keep], cx[keep], f[1][keep], f[0][keep], color="tab:purple", angles="xy",
+                  scale_units="xy", scale=1.0 / scale, width=0.004)
+    bev_axes(ax, g, title)
+    ego_marker(ax)
+    return ax.figure
+
+
+# --------------------------------------------------------------------------- communication and fusion
+def message_channels(axes, message, grid, channels=None, cmap: str = "RdBu_r", symmetric: bool = True):
+    """Channels of a message (C, H_m, W_m) as forward-up BEV panels over the grid's area.
+
+    Args:
+        axes: array of Axes; one channel per Axes (extra Axes are switched off).
+        message: (C, H_m, W_m) array or tensor (float, or int8 codes).
+        channels: which channels to show (default the first ``len(axes)``).
+        symmetric: colour limits +-max|channel| so that zero is white.
+    """
+    m = as_numpy(message)
+    flat = list(np.asarray(axes).flat)
+    chans = list(channels) if channels is not None else list(range(min(len(flat), m.shape[0])))
+    for ax in flat[len(chans):]:
+        ax.set_axis_off()
+    for ax, c in zip(flat, chans):
+        lim = max(np.abs(m[c]).max(), 1e-12) if symmetric else None
+        bev_image(ax, m[c], grid, cmap=cmap, vmin=-lim if symmetric else None, vmax=lim, title=f"channel {c}",
+                  labels=False)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    return _figure(axes)
+
+
+def reliability_map(ax, reliability, grid, infra_xy=None, title: str | None = "spatial reliability",
+                    colorbar: bool = True, vmax: float = 1.0):
+    """A reliability map (h, w) in [0, 1] forward-up, with the roadside unit's position marked.
+
+    Args:
+        reliability: (h, w) map (R_spa or R = kappa R_spa).
+        infra_xy: optional (x, y) of the roadside LiDAR in the ego frame, metres.
+    """
+    bev_image(ax, reliability, grid, cmap="viridis", vmin=0.0, vmax=vmax, title=title, colorbar=colorbar,
+              label="R")
+    if infra_xy is not None:
+        ax.plot([float(infra_xy[1])], [float(infra_xy[0])], "r*", ms=10, label="roadside unit")
+        ax.legend(loc="lower right", fontsize=7)
+    ego_marker(ax, color="w")
+    return ax.figure
+
+
+def kappa_curve(ax, tau_c: float, dt_max: float = 1.5, dt_mark: float | None = None):
+    """Temporal confidence kappa = exp(-|dt| / tau_c) against the timestamp offset (eq:temporal_confidence)."""
+    from .model.fusion import temporal_confidence
+
+    dt = np.linspace(-dt_max, dt_max, 301)
+    ax.plot(dt, temporal_confidence(dt, tau_c), color="tab:blue", label=f"tau_c = {tau_c:.2f} s")
+    if dt_mark is not None:
+        k = temporal_confidence(float(dt_mark), tau_c)
+        ax.plot([dt_mark], [k], "ro")
+        ax.annotate(f"kappa = {k:.2f}", (dt_mark, k), textcoords="offset points", xytext=(6, 6), fontsize=8)
+    ax.set_xlabel("timestamp offset dt (s)")
+    ax.set_ylabel("kappa")
+    ax.set_ylim(0, 1.05)
+    ax.legend(loc="lower center", fontsize=7)
+    return ax.figure
+
+
+def rate_distortion_plot(ax, points, current=None, dense_bytes: float | None = None):
+    """Reconstruction error against bytes per second, one line per bit width.
+
+    Args:
+        points: iterable of dicts with keys bits, channels, bytes_per_s, rel_error (as made by
+            :func:`v2xwam_lite.widgets.rate_distortion_table`).
+        current: optional dict of the same form, highlighted.
+        dense_bytes: bytes per second of the dense float32 message, drawn as a vertical line.
+    """
+    rows = list(points)
+    for bits in sorted({r["bits"] for r in rows}):
+        sel = sorted((r for r in rows if r["bits"] == bits), key=lambda r: r["bytes_per_s"])
+        ax.plot([r["bytes_per_s"] for r in sel], [r["rel_error"] for r in sel], "o-", ms=3, label=f"{bits} bit")
+    if current is not None:
+        ax.plot([current["bytes_per_s"]], [current["rel_error"]], "k*", ms=12, label="selected")
+    if dense_bytes is not None:
+        ax.axvline(dense_bytes, color="0.4", ls="--", lw=1)
+        ax.annotate("dense float32", (dense_bytes, 0.5), fontsize=7, rotation=90, ha="right",
+                    xycoords=("data", "axes fraction"))
+    ax.set_xscale("log")
+    ax.set_xlabel("bytes per second")
+    ax.set_ylabel("relative reconstruction error")
+    ax.legend(fontsize=7, ncol=2)
+    return ax.figure
+
+
+def mode_scores(ax, logits, rho=None, selected=None):
+    """Mode probabilities softmax(l_k) as bars (eq:mode_selection), with rho_k written on each bar."""
+    l = as_numpy(logits).reshape(-1)
+    p = np.exp(l - l.max())
+    p /= p.sum()
+    colors = [COLORS["refined"] if selected is not None and k == int(selected) else COLORS["modes"]
+              for k in range(len(p))]
+    ax.bar(np.arange(len(p)), p, color=colors)
+    if rho is not None:
+        for k, r in enumerate(as_numpy(rho).reshape(-1)):
+            ax.text(k, p[k], f"rho={r:.2f}", ha="center", va="bottom", fontsize=7)
+    ax.set_xticks(np.arange(len(p)))
+    ax.set_xlabel("mode k")
+    ax.set_ylabel("softmax(l_k)")
+    ax.set_ylim(0, min(1.0, p.max() * 1.25 + 0.05))
+    return ax.figure
+
+
+def horizon_profile(ax, values, dt: float = 0.5, labels=None, ylabel: str = "metres"):
+    """Per-horizon curves (T,) or (N, T) against time tau dt (s), e.g. residual bounds s h^gamma."""
+    v = as_numpy(values)
+    v = v[None] if v.ndim == 1 else v
+    t = dt * np.arange(1, v.shape[-1] + 1)
+    for k, row in enumerate(v):
+        ax.plot(t, row, "o-", ms=3, label=None if labels is None else labels[k])
+    ax.set_xlabel("horizon (s)")
+    ax.set_ylabel(ylabel)
+    if labels is not None:
+        ax.legend(fontsize=7)
+    return ax.figure
