@@ -111,6 +111,7 @@ class ModelConfig(_Replace):
     d0: float = 0.05            # metres; not given in the paper; a twentieth of a cell, removes numerical jitter
     d_max: float = 0.5          # metres; not given in the paper; under half a cell, so confident motion is not eaten
     flow_eps: float = 1e-6      # epsilon of eq:flow_shrinkage
+    occ_prior: float = 0.01     # initial occupancy / motion probability; not given in the paper; about the occupied share of our grids
 
     # refinement (Sec. 3.5.1)
     s_ref: tuple = (2.0, 2.0)   # metres; not given in the paper; a refinement, not a new manoeuvre

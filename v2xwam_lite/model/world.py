@@ -27,6 +27,8 @@ backward warping O_tr(p) = O_{tau-1}(p - V_tau(p)) therefore moves occupancy for
 """
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -237,8 +239,13 @@ class WorldModel(nn.Module):
         self.present_fuse = HighResFusion(C, Chr, Cd)
         # 1 x 1 heads on the pixel-major full-grid features (see HighResFusion)
         self.f_dir, self.f_pres = nn.Linear(Cd, 1), nn.Linear(Cd, 1)
+        # occupancy and motion heads start at the prior of a sparse grid (as RetinaNet's
+        # classification bias), not at sigma(0) = 0.5 where every cell exceeds the 0.30 threshold
+        prior = math.log(cfg.occ_prior / (1.0 - cfg.occ_prior))
         self.eta_ov = _gate()
         self.f_v, self.f_m = nn.Linear(Cd, 2), nn.Linear(Cd, 1)
+        for head in (self.f_dir, self.f_pres, self.f_m):
+            nn.init.constant_(head.bias, prior)
         self.eta_mix = _gate((T,))
         self.f_w = nn.Sequential(nn.Linear(Cd, d), nn.GELU(), nn.Linear(d, d))
         self.register_buffer("s_act", torch.tensor(cfg.s_act, dtype=torch.float32), persistent=False)
