@@ -1,0 +1,125 @@
+"""Training throughput of the lite and paper presets, and how close it comes to the machine's peak.
+
+For each preset: samples/s of full training steps (forward, loss, backward, clipping, AdamW,
+on a random batch of the contract's shapes), the step's FLOPs (torch.utils.flop_counter),
+the achieved FLOP/s, and that as a fraction of the FLOP/s of a large float32 matmul measured
+in the same run. Then a torch.profiler table of one lite step (top operators by self time).
+
+    python benchmarks/train_throughput.py                 # lite batch 8, paper batch 2, 3 steps each
+    python benchmarks/train_throughput.py --steps 5 --json out.json
+
+Timings on a shared machine are noisy; the matmul reference is taken in the same run so the
+fraction is comparable across machines.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import torch
+from torch import nn
+from torch.profiler import ProfilerActivity, profile
+
+from v2xwam_lite import ModelConfig, TrainConfig
+from v2xwam_lite.cli import step_flops
+from v2xwam_lite.geometry import BEVGrid
+from v2xwam_lite.losses import total_loss
+from v2xwam_lite.model.wam import V2XWAM
+from v2xwam_lite.train import build_optimizer, example_batch, move_batch
+
+
+def matmul_flops_per_s(n: int = 2048, repeats: int = 5, device="cpu") -> float:
+    """FLOP/s of an n x n float32 matmul (2 n^3 FLOPs), best of ``repeats``."""
+    a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
+    a @ b  # warm-up
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        a @ b
+        if a.is_cuda:
+            torch.cuda.synchronize()
+        best = min(best, time.perf_counter() - t)
+    return 2 * n ** 3 / best
+
+
+def make_step(cfg: ModelConfig, batch: dict):
+    """A closure running one full training step of a fresh model on ``batch``."""
+    model = V2XWAM(cfg).to(batch["bev_ego"].device)
+    opt = build_optimizer(model, TrainConfig())
+    grid = BEVGrid(cfg.grid)
+
+    def step():
+        loss, _ = total_loss(model(batch), batch, grid=grid)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(model.parameters(), 2.0)
+        opt.step()
+        return loss
+
+    return model, step
+
+
+def measure(name: str, batch_size: int, steps: int, device, peak: float) -> dict:
+    cfg = ModelConfig.preset(name)
+    batch = move_batch(example_batch(cfg, batch_size), device)
+    model, step = make_step(cfg, batch)
+    step()  # warm-up (allocations, first-call overheads)
+    times = []
+    for _ in range(steps):
+        t = time.perf_counter()
+        step()
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - t)
+    sec = sorted(times)[len(times) // 2]  # median step
+    flops = step_flops(model, cfg, batch_size)  # forward + loss + backward (AdamW's elementwise work not counted)
+    return {"preset": name, "batch": batch_size, "step_s": sec, "samples_per_s": batch_size / sec,
+            "gflop_per_step": flops / 1e9, "achieved_gflop_s": flops / sec / 1e9,
+            "fraction_of_matmul": flops / sec / peak, "params": sum(p.numel() for p in model.parameters())}
+
+
+def profile_step(batch_size: int, device, rows: int = 15) -> str:
+    """torch.profiler table of one lite training step, sorted by self CPU time."""
+    cfg = ModelConfig.lite()
+    batch = move_batch(example_batch(cfg, batch_size), device)
+    _, step = make_step(cfg, batch)
+    step()
+    acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
+    with profile(activities=acts) as prof:
+        step()
+    return prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=rows)
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--steps", type=int, default=3, help="timed steps per preset (after one warm-up)")
+    p.add_argument("--lite-batch", type=int, default=8, help="lite batch size (default 8, the paper's)")
+    p.add_argument("--paper-batch", type=int, default=2, help="paper batch size (default 2: batch 8 is minutes on CPU)")
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--no-paper", action="store_true", help="skip the paper preset")
+    p.add_argument("--json", default=None, help="write the numbers to this file")
+    args = p.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    peak = matmul_flops_per_s(device=device)
+    print(f"device {device}, {torch.get_num_threads()} threads; 2048^2 float32 matmul: {peak / 1e9:.1f} GFLOP/s")
+    runs = [("lite", args.lite_batch)] + ([] if args.no_paper else [("paper", args.paper_batch)])
+    rows = [measure(n, b, args.steps, device, peak) for n, b in runs]
+    for r in rows:
+        print(f"{r['preset']:6} batch {r['batch']:2d}: {r['step_s']:.2f} s/step, {r['samples_per_s']:.2f} samples/s, "
+              f"{r['gflop_per_step']:.1f} GFLOP/step, {r['achieved_gflop_s']:.1f} GFLOP/s "
+              f"= {100 * r['fraction_of_matmul']:.0f}% of the matmul")
+    table = profile_step(args.lite_batch, device)
+    print(f"\ntorch.profiler, one lite training step (batch {args.lite_batch}):\n{table}")
+    result = {"matmul_gflop_s": peak / 1e9, "threads": torch.get_num_threads(), "runs": rows, "profile": table}
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(result, f, indent=2)
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,117 @@
+"""Command line: --help of every subcommand, and one-line user errors with exit code 2."""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from v2xwam_lite import AugmentConfig, LossWeights, ModelConfig, TrainConfig
+from v2xwam_lite.cli import build_parser, main
+from v2xwam_lite.model.wam import V2XWAM
+
+SUBCOMMANDS = ("demo", "train", "evaluate", "synth", "info")
+
+
+@pytest.mark.parametrize("name", SUBCOMMANDS)
+def test_help_of_each_subcommand_explains_every_option(name, capsys):
+    with pytest.raises(SystemExit) as done:
+        main([name, "--help"])
+    assert done.value.code == 0
+    text = capsys.readouterr().out
+    sub = build_parser()._subparsers._group_actions[0].choices[name]
+    for action in sub._actions:
+        if action.option_strings and action.dest != "help":
+            assert action.option_strings[-1] in text and action.help, (name, action.dest)
+
+
+def _one_error_line(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: "), err
+    return err[0]
+
+
+def test_unknown_preset_is_one_line_exit_2(capsys):
+    assert main(["info", "--preset", "huge", "--no-flops"]) == 2
+    line = _one_error_line(capsys)
+    assert "huge" in line and "lite" in line and "paper" in line
+
+
+def test_data_folder_that_is_not_spd_layout(tmp_path, capsys):
+    (tmp_path / "notes.txt").write_text("not a dataset")
+    assert main(["train", "--data", str(tmp_path), "--out", str(tmp_path / "run")]) == 2
+    line = _one_error_line(capsys)
+    assert str(tmp_path) in line and "data_info.json" in line
+
+
+def test_missing_data_folder(tmp_path, capsys):
+    assert main(["evaluate", "--ckpt", str(tmp_path / "none.pt")]) == 2
+    assert "none.pt" in _one_error_line(capsys)
+
+
+def _tiny_checkpoint(path):
+    cfg = ModelConfig.tiny()
+    state = V2XWAM(cfg).state_dict()
+    torch.save({"model": state, "ema": {"shadow": state},
+                "configs": {"model": cfg.to_dict(), "train": TrainConfig().to_dict(),
+                            "augment": AugmentConfig().to_dict(), "loss": LossWeights().to_dict()}}, path)
+    return path
+
+
+def test_checkpoint_from_another_config_lists_the_mismatches(tmp_path, capsys):
+    ckpt = _tiny_checkpoint(tmp_path / "tiny.pt")
+    assert main(["evaluate", "--ckpt", str(ckpt), "--preset", "tiny", "--set", "d_model=16"]) == 2
+    line = _one_error_line(capsys)
+    assert "tiny.pt" in line and "tensors differ" in line
+    assert "checkpoint (32," in line and "vs model (16," in line  # names and shapes, compactly
+    assert len(line) < 1200
+
+
+def test_bad_override_and_unwritable_output(tmp_path, capsys):
+    assert main(["info", "--preset", "tiny", "--no-flops"]) == 0
+    assert "tiny" in capsys.readouterr().out
+    (tmp_path / "file").write_text("")
+    ckpt = _tiny_checkpoint(tmp_path / "tiny.pt")
+    assert main(["evaluate", "--ckpt", str(ckpt), "--set", "nonsense=1"]) == 2
+    assert "nonsense" in _one_error_line(capsys)
+    assert main(["synth", "--out", str(tmp_path / "file" / "sub")]) == 2
+    assert "output folder" in _one_error_line(capsys)
+
+
+def test_module_entry_point_exits_2_without_traceback():
+    run = subprocess.run([sys.executable, "-m", "v2xwam_lite", "train", "--preset", "nope", "--data", "/nonexistent"],
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 2
+    assert run.stderr.strip().count("\n") == 0 and run.stderr.startswith("error: ")
+    assert "Traceback" not in run.stderr
+
+
+@pytest.fixture(scope="module")
+def spd_folder(tmp_path_factory):
+    """Two short synthetic scenes (one train, one val sequence) with coarse sensors."""
+    from v2xwam_lite.data.synth import synthesize
+
+    root = tmp_path_factory.mktemp("spd") / "data"
+    synthesize(root, scenes=2, seed=0, duration_s=7.5, progress=False, ego_beams=8, rsu_beams=8,
+               image_width=96, image_height=54)
+    return root
+
+
+def test_train_then_evaluate_on_a_synthetic_spd_folder(spd_folder, tmp_path, capsys):
+    run = tmp_path / "run"
+    assert main(["train", "--data", str(spd_folder), "--preset", "tiny", "--out", str(run), "--epochs", "2",
+                 "--batch-size", "2", "--log-every", "1", "--no-progress"]) == 0
+    assert {"best.pt", "last.pt", "train_log.csv", "val_log.jsonl"} <= {p.name for p in run.iterdir()}
+    assert main(["evaluate", "--ckpt", str(run / "best.pt"), "--data", str(spd_folder), "--no-figures"]) == 0
+    md = (run / "eval_tables.md").read_text()
+    assert "tiny preset (ours, EMA)" in md and "not measured here" in md
+    capsys.readouterr()
+    # resuming a tiny run with the lite preset is a config mismatch: one line, exit 2
+    assert main(["train", "--data", str(spd_folder), "--out", str(run), "--resume", "--preset", "lite"]) == 2
+    assert "tensors differ" in _one_error_line(capsys)
+
+
+def test_split_without_samples(spd_folder, tmp_path, capsys):
+    assert main(["train", "--data", str(spd_folder), "--train-split", "test", "--out", str(tmp_path)]) == 2
+    assert "test" in _one_error_line(capsys)

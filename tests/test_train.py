@@ -1,0 +1,221 @@
+"""Trainer: AdamW groups, warm-up + cosine, EMA, atomic checkpoints, bit-exact resume, DDP."""
+from __future__ import annotations
+
+import math
+import os
+import socket
+
+import pytest
+import torch
+import torch.multiprocessing as mp
+from torch import nn
+from torch.utils.data import Dataset
+from utils import random_batch
+
+from v2xwam_lite import AugmentConfig, ModelConfig, TrainConfig
+from v2xwam_lite.data import collate
+from v2xwam_lite.model.wam import V2XWAM
+from v2xwam_lite.train import (EMA, ResumableSampler, Trainer, WarmupCosine, atomic_torch_save,
+                               build_optimizer, build_scheduler, joint_criterion, load_checkpoint)
+
+CFG = ModelConfig.tiny()
+
+
+class BatchDataset(Dataset):
+    """The samples of one random contract batch (tests/utils.random_batch), one per index."""
+
+    def __init__(self, n: int, seed: int = 0):
+        self.batch = random_batch(CFG, n, torch.Generator().manual_seed(seed))
+        self.n = n
+
+    def __len__(self):
+        return self.n
+
+    def __getitem__(self, i):
+        s = {k: v[i] for k, v in self.batch.items() if k != "meta"}
+        s["meta"] = {k: v[i] for k, v in self.batch["meta"].items()}
+        return s
+
+
+def _same_state(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+# --------------------------------------------------------------------------- optimizer and schedule
+def test_two_parameter_groups_with_the_paper_rates():
+    torch.manual_seed(0)
+    model = V2XWAM(CFG)
+    opt = build_optimizer(model, TrainConfig())
+    base, world = opt.param_groups
+    assert (base["lr"], base["weight_decay"]) == (2e-4, 1e-2)
+    assert world["lr"] == pytest.approx(2e-4 * 1.25) and world["weight_decay"] == 5e-4
+    world_ids = {id(p) for p in model.world_parameters()}
+    assert {id(p) for p in world["params"]} == world_ids
+    assert {id(p) for p in base["params"]}.isdisjoint(world_ids)
+    assert len(base["params"]) + len(world["params"]) == len(list(model.parameters()))
+
+
+def test_warmup_then_cosine_at_known_steps():
+    f = WarmupCosine(total_steps=100, warmup_frac=0.06)  # W = 6 warm-up steps
+    assert f.warmup_steps == 6
+    assert f(0) == pytest.approx(1 / 6) and f(2) == pytest.approx(3 / 6) and f(5) == pytest.approx(1.0)
+    assert f(6) == pytest.approx(1.0)  # cosine starts at its peak
+    assert f(6 + 47) == pytest.approx(0.5)  # half-way through the 94 cosine steps
+    assert f(99) == pytest.approx(0.5 * (1 + math.cos(math.pi * 93 / 94)))
+    opt = torch.optim.AdamW([{"params": [nn.Parameter(torch.zeros(1))], "lr": 2e-4},
+                             {"params": [nn.Parameter(torch.zeros(1))], "lr": 2.5e-4}])
+    sched = build_scheduler(opt, 100, TrainConfig())
+    for _ in range(53):
+        opt.step()
+        sched.step()
+    assert sched.get_last_lr() == pytest.approx([1e-4, 1.25e-4])  # both groups at half their base
+
+
+# --------------------------------------------------------------------------- EMA
+def test_ema_update_formula():
+    lin = nn.Linear(1, 1, bias=False)
+    with torch.no_grad():
+        lin.weight.fill_(1.0)
+    ema = EMA(lin, decay=0.9, warmup=False)
+    for w in (3.0, 5.0):
+        with torch.no_grad():
+            lin.weight.fill_(w)
+        ema.update(lin)
+    # 0.9 * (0.9 * 1 + 0.1 * 3) + 0.1 * 5 = 1.58
+    assert ema.shadow["weight"].item() == pytest.approx(1.58)
+    warm = EMA(lin, decay=0.999, warmup=True)
+    assert warm.decay_at(1) == pytest.approx(2 / 11) and warm.decay_at(10 ** 6) == 0.999
+    with torch.no_grad():
+        lin.weight.fill_(16.0)
+    warm.update(lin)  # shadow was 5: 2/11 * 5 + 9/11 * 16 = 14
+    assert warm.shadow["weight"].item() == pytest.approx(14.0)
+    with warm.applied(lin):
+        assert lin.weight.item() == pytest.approx(14.0)
+    assert lin.weight.item() == 16.0
+
+
+# --------------------------------------------------------------------------- checkpoints
+def test_crash_before_rename_leaves_the_old_checkpoint(tmp_path, monkeypatch):
+    path = tmp_path / "last.pt"
+    atomic_torch_save({"step": 1, "w": torch.ones(3)}, path)
+
+    def crash(src, dst):
+        raise OSError("killed between the temporary write and the rename")
+
+    monkeypatch.setattr(os, "replace", crash)
+    with pytest.raises(OSError):
+        atomic_torch_save({"step": 2, "w": torch.zeros(3)}, path)
+    old = torch.load(path, weights_only=True)
+    assert old["step"] == 1 and torch.equal(old["w"], torch.ones(3))
+    assert [p.name for p in tmp_path.iterdir()] == ["last.pt"]
+
+
+def test_checkpoint_that_is_not_ours_is_rejected_with_its_name(tmp_path):
+    bad = tmp_path / "x.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="x.pt"):
+        load_checkpoint(bad)
+
+
+def test_resumable_sampler_skips_into_the_same_epoch_order():
+    ds = list(range(10))
+    full = ResumableSampler(ds, seed=3)
+    full.set_epoch(2)
+    part = ResumableSampler(ds, seed=3)
+    part.set_epoch(2, skip=4)
+    assert list(part) == list(full)[4:] and len(part) == 6
+    other = ResumableSampler(ds, seed=3)
+    other.set_epoch(3)
+    assert list(other) != list(full) and sorted(other) == ds
+
+
+# --------------------------------------------------------------------------- resume
+def _trainer(out, **kw):
+    tc = TrainConfig(batch_size=2, epochs=2, log_every=1, seed=1)
+    return Trainer(CFG, tc, BatchDataset(6), BatchDataset(2, seed=9), out, collate_fn=collate,
+                   progress=False, **kw)
+
+
+def test_interrupted_and_resumed_run_ends_bit_identical(tmp_path):
+    """3 steps per epoch; the run is killed at step 5 and resumed from step 4 (mid-epoch 2)."""
+    torch.set_num_threads(1)
+    straight = _trainer(tmp_path / "a")
+    straight.fit()
+    assert straight.step == 6 and (tmp_path / "a" / "best.pt").is_file()
+    broken = _trainer(tmp_path / "b", checkpoint_every=2)
+    assert broken.fit(stop_after=5)["interrupted"]
+    ck = load_checkpoint(tmp_path / "b" / "last.pt")
+    assert (ck["step"], ck["epoch"], ck["pos"]) == (4, 1, 1)  # saved mid-epoch
+    resumed = _trainer(tmp_path / "b", checkpoint_every=2)
+    resumed.fit(resume=tmp_path / "b" / "last.pt")
+    assert resumed.step == 6
+    assert _same_state(straight.module.state_dict(), resumed.module.state_dict())
+    assert _same_state(straight.ema.shadow, resumed.ema.shadow)
+    steps = [r["step"] for r in resumed.train_log.rows()]
+    assert steps == [1, 2, 3, 4, 5, 6]  # the interrupted run's step 5 row was dropped on resume
+    a_loss = [r["loss"] for r in straight.train_log.rows()]
+    assert a_loss == [r["loss"] for r in resumed.train_log.rows()]
+    vals = resumed.val_log.rows()
+    assert [r["epoch"] for r in vals] == [0, 1] and all(math.isfinite(r["criterion"]) for r in vals)
+
+
+def test_joint_criterion_is_the_sum_of_baseline_normalized_errors():
+    model = {"l2_avg": 0.5, "iou_avg": 50.0}
+    # 0.5 / 1.0 + (1 - 0.5) / (1 - 0.2) = 1.125
+    assert joint_criterion(model, {"l2_avg": 1.0}, {"iou_avg": 20.0}) == pytest.approx(1.125)
+    assert joint_criterion({"l2_avg": 1.0, "iou_avg": 20.0}, {"l2_avg": 1.0}, {"iou_avg": 20.0}) == 2.0
+    assert joint_criterion({"l2_avg": 0.5, "iou_avg": math.nan}, {"l2_avg": 1.0}, {"iou_avg": 20.0}) == 0.5
+
+
+# --------------------------------------------------------------------------- DDP
+def per_sample_loss(outputs, batch, weights):
+    """A loss that is a plain mean over samples, so b per rank x 2 ranks equals one batch of 2b."""
+    parts = {"plan": ((outputs["traj"] - batch["traj"]) ** 2).mean(),
+             "occ": nn.functional.binary_cross_entropy(outputs["occ"].clamp(1e-6, 1 - 1e-6), batch["occ"]),
+             "flow": ((outputs["flow"] - batch["flow"]) ** 2).mean()}
+    loss = parts["plan"] + parts["occ"] + parts["flow"]
+    return loss, {k: v.detach() for k, v in parts.items()}
+
+
+def _fit(out, batch_size, loss_fn=per_sample_loss, aug_cfg=None):
+    tc = TrainConfig(batch_size=batch_size, epochs=1, log_every=1, seed=2)
+    t = Trainer(CFG, tc, BatchDataset(8), None, out, aug_cfg=aug_cfg, collate_fn=collate, progress=False,
+                loss_fn=loss_fn)
+    t.fit()
+    return t
+
+
+def _ddp_worker(rank, port, out):
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE="2",
+                      LOCAL_RANK=str(rank))
+    torch.set_num_threads(1)
+    t = _fit(os.path.join(out, "ddp"), batch_size=2)
+    # The paper's loss (batch-coupled terms) with augmentation: replicas must still agree.
+    full = _fit(os.path.join(out, "ddp_full"), batch_size=2, loss_fn=None, aug_cfg=AugmentConfig())
+    torch.save({"state": t.module.state_dict(), "rows": t.train_log.rows() if rank == 0 else None,
+                "steps": t.step, "full": full.module.state_dict()}, os.path.join(out, f"rank{rank}.pt"))
+    torch.distributed.destroy_process_group()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_process_ddp_matches_one_process_over_the_same_global_batch(tmp_path):
+    mp.spawn(_ddp_worker, args=(_free_port(), str(tmp_path)), nprocs=2, join=True)
+    r0, r1 = (torch.load(tmp_path / f"rank{r}.pt", weights_only=True) for r in (0, 1))
+    assert r0["steps"] == r1["steps"] == 2
+    assert _same_state(r0["state"], r1["state"])  # replicas hold identical weights
+    assert _same_state(r0["full"], r1["full"])
+    torch.set_num_threads(1)
+    single = _fit(tmp_path / "single", batch_size=4)
+    # AdamW divides by sqrt(v): a gradient that is zero up to rounding (a conv bias in front of a
+    # GroupNorm) turns summation-order noise into updates of a fraction of lr = 2e-4, so the
+    # weights agree to a tenth of one learning-rate step rather than to float precision.
+    for k, v in single.module.state_dict().items():
+        assert torch.allclose(r0["state"][k], v, atol=2e-5, rtol=1e-5), k
+    ddp_loss = [r["loss"] for r in r0["rows"]]
+    assert ddp_loss == pytest.approx([r["loss"] for r in single.train_log.rows()], rel=1e-5)
+    assert os.listdir(tmp_path / "ddp") and (tmp_path / "ddp" / "last.pt").is_file()

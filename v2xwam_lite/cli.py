@@ -1,0 +1,492 @@
+"""Command line: ``python -m v2xwam_lite demo | train | evaluate | synth | info`` (also ``v2xwam-lite``).
+
+Every subcommand explains its options with ``--help``. ``--data`` accepts any folder in the
+V2X-Seq-SPD layout (the shipped ``data_samples/``, one made by ``synth``, or the real
+dataset). Mistakes in the input (a folder that is not SPD layout, a checkpoint of another
+config, an unknown preset, an output folder that cannot be written, a split without
+samples) end with one line ``error: ...`` on stderr and exit code 2; set
+``V2XWAM_DEBUG=1`` to see the traceback instead.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+EXIT_USER_ERROR = 2
+PRESETS = ("paper", "lite", "tiny")
+
+# The demo's fixed budget. Measured on data_samples (36 train, 36 val samples): 30 lite steps at
+# batch 4 took 175 s of CPU time in all (sample building, training, 4 validations, evaluation,
+# figure; 295 s wall on 2 cores shared with other work). 24 steps leave a margin under 5 minutes.
+DEMO_STEPS = 24
+DEMO_BATCH = 4
+
+
+class UserError(Exception):
+    """A mistake in the command's input: reported as one ``error:`` line, exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """ArgumentParser whose usage errors are one line on stderr, like every other user error."""
+
+    def error(self, message):
+        sys.stderr.write(f"error: {message} (see: {self.prog} --help)\n")
+        sys.exit(EXIT_USER_ERROR)
+
+
+# --------------------------------------------------------------------------- input checks
+def _preset(name: str | None, overrides: list[str] | None = None, base=None):
+    """ModelConfig of a preset name (else ``base``) with ``--set`` overrides; None if neither is given."""
+    from .config import ModelConfig
+
+    if name is not None:
+        try:
+            base = ModelConfig.preset(name)
+        except ValueError as e:
+            raise UserError(f"{e}") from None
+    if base is None:
+        if overrides:
+            raise UserError("--set needs a base config: pass --preset")
+        return None
+    return _apply_overrides(base, overrides or [])
+
+
+def _apply_overrides(cfg, pairs: list[str]):
+    """``KEY=VALUE`` overrides of ModelConfig fields, typed like each field's current value."""
+    known = {f.name for f in dataclasses.fields(cfg)}
+    kw = {}
+    for pair in pairs:
+        key, sep, raw = pair.partition("=")
+        if not sep or key not in known or key == "grid":
+            raise UserError(f"--set {pair!r}: expected KEY=VALUE with KEY one of the ModelConfig fields "
+                            f"({', '.join(sorted(known - {'grid'}))})")
+        kw[key] = _typed(getattr(cfg, key), raw, key)
+    return cfg.replace(**kw)
+
+
+def _typed(current, raw: str, key: str):
+    try:
+        if isinstance(current, bool):
+            if raw.lower() not in ("true", "false", "1", "0"):
+                raise ValueError(raw)
+            return raw.lower() in ("true", "1")
+        if isinstance(current, tuple):
+            return tuple(float(v) for v in raw.split(","))
+        return type(current)(raw)
+    except ValueError:
+        raise UserError(f"--set {key}={raw}: cannot read {raw!r} as {type(current).__name__}") from None
+
+
+def _writable_dir(path) -> Path:
+    """Create ``path`` if needed and check that files can be written in it."""
+    p = Path(path)
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+        probe = p / f".write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise UserError(f"cannot write to output folder {p} ({e.strerror or e}); choose another with --out") from None
+    return p
+
+
+def _check_data(root, split: str | None = None) -> Path:
+    """Fail early, in one line, when ``root`` is not an SPD-layout folder (or a split is empty)."""
+    from .data.spd import SPDLayout
+
+    p = Path(root)
+    if not p.is_dir():
+        raise UserError(f"data folder {p} does not exist; pass --data DIR with a V2X-Seq-SPD layout "
+                        "folder (make one with: v2xwam-lite synth --out DIR)")
+    try:
+        layout = SPDLayout(p)
+    except (FileNotFoundError, ValueError, KeyError) as e:
+        raise UserError(f"{_first_line(e)} (pass --data with a V2X-Seq-SPD layout folder; make one with: "
+                        "v2xwam-lite synth --out DIR)") from None
+    try:
+        seqs = layout.split_sequences(split) if split else list(layout.sequences())
+    except (FileNotFoundError, ValueError, KeyError) as e:
+        raise UserError(f"{_first_line(e)}; choose an existing split (or 'all')") from None
+    if not seqs or not layout.vehicle:
+        raise UserError(f"{p} has no samples{f' in split {split!r}' if split else ''}; "
+                        "point --data at a folder with cooperative frames")
+    return p
+
+
+def _first_line(e: BaseException) -> str:
+    text = (e.args[0] if isinstance(e, KeyError) and e.args else str(e))  # KeyError's str() adds quotes
+    lines = str(text).strip().splitlines()
+    return lines[0] if lines else type(e).__name__
+
+
+def _load_ckpt(path):
+    from .train import load_checkpoint
+
+    try:
+        return load_checkpoint(path)
+    except (FileNotFoundError, ValueError) as e:
+        raise UserError(f"{_first_line(e)}; pass --ckpt with a best.pt or last.pt written by train") from None
+
+
+def _stored_model_config(ckpt: Path):
+    from .train import configs_from_checkpoint
+
+    return configs_from_checkpoint(_load_ckpt(ckpt))[0]
+
+
+def _check_fits(ckpt: Path, cfg) -> None:
+    """The checkpoint exists, is ours, and its weights fit ``cfg`` (default: its stored config)."""
+    from .model.wam import V2XWAM
+    from .train import configs_from_checkpoint, mismatch_message, state_mismatches
+
+    ck = _load_ckpt(ckpt)
+    cfg = cfg or configs_from_checkpoint(ck)[0]
+    bad = state_mismatches(V2XWAM(cfg), ck["model"])
+    if bad:
+        raise UserError(mismatch_message(bad, f"checkpoint {ckpt}")
+                        + "; drop --preset/--set to use the checkpoint's own config")
+
+
+def _device(name):
+    from .train import resolve_device
+
+    try:
+        return resolve_device(name)
+    except (ValueError, RuntimeError) as e:
+        raise UserError(f"--device {name}: {_first_line(e)}") from None
+
+
+# --------------------------------------------------------------------------- subcommands
+def cmd_train(args) -> int:
+    from .config import AugmentConfig, TrainConfig
+    from .train import configs_from_checkpoint, train
+
+    data = _check_data(args.data, args.train_split)
+    out = _writable_dir(args.out)
+    resume = _resume_path(args.resume, out)
+    stored = configs_from_checkpoint(_load_ckpt(resume)) if resume else None
+    model_cfg = _preset(args.preset if (args.preset or stored) else "lite", args.set,
+                        base=stored[0] if stored else None)
+    base = stored[1] if stored else TrainConfig()
+    train_cfg = base.replace(**{k: v for k, v in _train_overrides(args).items() if v is not None})
+    aug = None if args.no_augment else (stored[2] if stored else AugmentConfig())
+    _device(args.device)
+    if args.val_split:
+        _check_data(data, args.val_split)
+    summary = _guarded(train, data, out, model_cfg, train_cfg, aug, device=args.device, bf16=args.bf16,
+                       resume=resume, checkpoint_every=args.checkpoint_every, progress=_progress(args),
+                       train_split=args.train_split, val_split=args.val_split or None, cache_dir=args.cache_dir)
+    trainer = summary.pop("trainer")
+    if trainer.dist.is_main:
+        print(f"trained {summary['step']} steps ({summary['epoch']} epochs); best criterion "
+              f"{summary['best_criterion']:.4f}\ncheckpoints: {summary['best']}, {summary['last']}\n"
+              f"logs: {out / 'train_log.csv'}, {out / 'val_log.csv'}")
+    return 0
+
+
+def _guarded(fn, *args, **kw):
+    """Run ``fn``; a config mismatch or an empty split found on the way becomes a UserError."""
+    from .train import CheckpointMismatchError, EmptySplitError
+
+    try:
+        return fn(*args, **kw)
+    except CheckpointMismatchError as e:
+        raise UserError(f"{e}; drop --preset/--set to use the checkpoint's own config") from None
+    except EmptySplitError as e:
+        raise UserError(f"{e}; choose another split or a folder with longer sequences") from None
+
+
+def _progress(args):
+    """False when --no-progress or TQDM_DISABLE is set; otherwise None (the trainer decides)."""
+    if args.no_progress or os.environ.get("TQDM_DISABLE", "0") not in ("", "0"):
+        return False
+    return None
+
+
+def _resume_path(resume, out: Path):
+    if resume is None:
+        return None
+    path = out / "last.pt" if resume == "auto" else Path(resume)
+    if not path.is_file():
+        raise UserError(f"--resume: checkpoint {path} does not exist")
+    return path
+
+
+def _train_overrides(args) -> dict:
+    return {"epochs": args.epochs, "batch_size": args.batch_size, "lr": args.lr, "max_steps": args.max_steps,
+            "patience": args.patience, "seed": args.seed, "num_workers": args.num_workers,
+            "log_every": args.log_every}
+
+
+def cmd_evaluate(args) -> int:
+    from .evaluate import evaluate_checkpoint
+    from .notebooks import data_root
+
+    ckpt = Path(args.ckpt)
+    stored = _stored_model_config(ckpt) if args.set and args.preset is None else None
+    cfg = _preset(args.preset, args.set, base=stored)
+    _check_fits(ckpt, cfg)
+    if args.dense_ckpt:
+        _check_fits(Path(args.dense_ckpt), None)
+    data = _check_data(args.data or data_root(), args.split)
+    out = _writable_dir(args.out or ckpt.parent)
+    res = _guarded(evaluate_checkpoint, ckpt, data, args.split, cfg=cfg, dense_ckpt=args.dense_ckpt,
+                   device=_device(args.device), batch_size=args.batch_size, max_batches=args.max_batches,
+                   out_dir=out, cache_dir=args.cache_dir, data_label=args.data_label)
+    print(f"tables: {res['files']['markdown']}, {res['files']['json']}")
+    if not args.no_figures:
+        _figure(ckpt, cfg, data, args.split, out, args.cache_dir, args.figure_fallback)
+    return 0
+
+
+def _figure(ckpt, cfg, data, split, out: Path, cache_dir, fallback_split=None) -> None:
+    from .evaluate import model_from_checkpoint, save_qualitative_figure, split_loader
+    from .train import EmptySplitError
+
+    model, cfg = model_from_checkpoint(ckpt, cfg)
+    dataset = split_loader(data, cfg, split, cache_dir=cache_dir).dataset
+    try:
+        fallback = split_loader(data, cfg, fallback_split, cache_dir=cache_dir).dataset if fallback_split else None
+    except (EmptySplitError, FileNotFoundError, KeyError, ValueError):
+        fallback = None
+    path = save_qualitative_figure(model, dataset, cfg, out / "qualitative.png", fallback=fallback)
+    print(f"figure: {path}" if path else "figure: no left/straight/right sample in this split")
+
+
+def cmd_demo(args) -> int:
+    from .config import TrainConfig
+    from .notebooks import data_root
+
+    data = _check_data(_check_data(args.data or data_root(), "train"), "val")
+    out = _writable_dir(args.out or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S"))
+    cfg = _preset(args.preset, args.set)
+    train_cfg = TrainConfig(batch_size=args.batch_size, max_steps=args.steps, log_every=5, seed=args.seed)
+    t0 = time.perf_counter()
+    from .train import train
+
+    _device(args.device)
+    with tempfile.TemporaryDirectory(prefix="v2xwam-demo-cache-") as cache:  # ~5 MB per sample, removed after
+        summary = _guarded(train, data, out, cfg, train_cfg, device=args.device, progress=_progress(args),
+                           cache_dir=cache)
+        summary.pop("trainer")
+        print(f"trained {summary['step']} steps in {time.perf_counter() - t0:.0f} s")
+        ev = argparse.Namespace(ckpt=str(out / "best.pt"), data=str(data), split="val", out=str(out),
+                                preset=None, set=[], dense_ckpt=None, device=args.device,
+                                batch_size=args.batch_size, max_batches=None, cache_dir=cache,
+                                no_figures=False, data_label=None, figure_fallback="train")
+        cmd_evaluate(ev)
+    print(f"run folder: {out}\n  checkpoints: best.pt, last.pt\n  logs: train_log.csv/.jsonl, val_log.csv/.jsonl\n"
+          f"  tables: eval_tables.md, eval_tables.json\n  figure: qualitative.png\n"
+          f"  total time {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+def cmd_synth(args) -> int:
+    out = Path(args.out)
+    if out.is_dir() and any(out.iterdir()) and not args.overwrite:
+        raise UserError(f"output folder {out} is not empty; pass --overwrite to replace it")
+    _writable_dir(out)
+    if args.scenes < 1:
+        raise UserError(f"--scenes must be at least 1, got {args.scenes}")
+    from .data.synth import synthesize
+
+    try:
+        summary = synthesize(out, scenes=args.scenes, seed=args.seed, duration_s=args.duration,
+                             keyframes_only=not args.all_frames, overwrite=args.overwrite,
+                             progress=_progress(args) is not False)
+    except (FileExistsError, PermissionError, ValueError) as e:
+        raise UserError(f"{_first_line(e)}") from None
+    print(f"wrote {summary.get('scenes', args.scenes)} synthetic scenes (seed {args.seed}) in the V2X-Seq-SPD "
+          f"layout to {out}")
+    return 0
+
+
+def cmd_info(args) -> int:
+    names = args.preset or list(PRESETS)
+    rows = []
+    for name in names:
+        cfg = _preset(name)
+        rows.append(preset_info(name, cfg, args.batch_size, flops=not args.no_flops, exact=args.exact))
+    print(format_info(rows, args.batch_size))
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=2))
+    return 0
+
+
+def preset_info(name: str, cfg, batch_size: int = 8, flops: bool = True, exact: bool = False) -> dict:
+    """Parameter counts and forward+backward FLOPs of one training step of a preset."""
+    from .model.comm import config_message_nbytes
+    from .model.wam import V2XWAM
+
+    model = V2XWAM(cfg)
+    world = sum(p.numel() for p in model.world_parameters())
+    row = {"preset": name, "params": sum(p.numel() for p in model.parameters()), "world_params": world,
+           "message_bytes": config_message_nbytes(cfg), "bytes_per_s": config_message_nbytes(cfg) * cfg.comm_hz}
+    if flops:
+        measured_b = batch_size if (exact or name != "paper") else 1
+        row["flops_per_step"] = step_flops(model, cfg, measured_b) * batch_size / measured_b
+        row["flops_batch_measured"] = measured_b
+    return row
+
+
+def step_flops(model, cfg, batch_size: int) -> float:
+    """FLOPs of forward + loss + backward at ``batch_size`` (torch.utils.flop_counter, real tensors)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from .geometry import BEVGrid
+    from .losses import total_loss
+    from .train import example_batch, move_batch
+
+    batch = move_batch(example_batch(cfg, batch_size), next(model.parameters()).device)
+    with FlopCounterMode(display=False) as counter:
+        loss, _ = total_loss(model(batch), batch, grid=BEVGrid(cfg.grid))
+        loss.backward()
+    model.zero_grad(set_to_none=True)
+    return float(counter.get_total_flops())
+
+
+def format_info(rows: list[dict], batch_size: int) -> str:
+    lines = [f"{'preset':8} {'params':>12} {'world params':>13} {'message B':>10} {'B/s':>9} "
+             f"{'GFLOP/step (fwd+bwd, batch ' + str(batch_size) + ')':>36}"]
+    for r in rows:
+        fl = "--" if "flops_per_step" not in r else f"{r['flops_per_step'] / 1e9:,.1f}" + (
+            "" if r["flops_batch_measured"] == batch_size else f" (batch {r['flops_batch_measured']} x {batch_size})")
+        lines.append(f"{r['preset']:8} {r['params']:>12,} {r['world_params']:>13,} {r['message_bytes']:>10,} "
+                     f"{r['bytes_per_s']:>9,.0f} {fl:>36}")
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- parser
+def _common(p, data_required=False, data_help="V2X-Seq-SPD layout folder (real or synthetic)"):
+    p.add_argument("--data", required=data_required, default=None, help=data_help)
+    p.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: CUDA when present, else CPU)")
+    p.add_argument("--cache-dir", default=None, help="folder for cached preprocessed samples (default: none)")
+
+
+def _model_opts(p, default_help="lite"):
+    p.add_argument("--preset", default=None,
+                   help=f"model preset: paper, lite or tiny (default: {default_help})")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a ModelConfig field, e.g. --set use_infra=false or --set dense_fusion=true "
+                        "(repeatable)")
+
+
+def _add_train(sub):
+    p = sub.add_parser("train", help="train V2X-WAM on an SPD-layout folder",
+                       description="Train with the Sec. 4.1.2 recipe (AdamW groups, warm-up + cosine, clipping, "
+                                   "EMA, early stopping). Runs under torchrun for DistributedDataParallel.")
+    _common(p, data_required=True)
+    _model_opts(p, "lite, or the checkpoint's when resuming")
+    p.add_argument("--out", default="runs/train", help="run folder for checkpoints and logs (default: runs/train)")
+    p.add_argument("--resume", nargs="?", const="auto", default=None, metavar="CKPT",
+                   help="continue from CKPT (default when given without a path: OUT/last.pt)")
+    p.add_argument("--epochs", type=int, default=None, help="at most this many epochs (default 40)")
+    p.add_argument("--batch-size", type=int, default=None, help="samples per step and process (default 8)")
+    p.add_argument("--lr", type=float, default=None, help="base learning rate (default 2e-4)")
+    p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps (default 0: no cap)")
+    p.add_argument("--patience", type=int, default=None, help="early-stop patience in epochs (default 8)")
+    p.add_argument("--seed", type=int, default=None, help="seed of initialization, data order, augmentation (0)")
+    p.add_argument("--num-workers", type=int, default=None, help="DataLoader worker processes (default 0)")
+    p.add_argument("--log-every", type=int, default=None, help="log every N steps (default 10)")
+    p.add_argument("--checkpoint-every", type=int, default=0, help="also write last.pt every N steps (0: epoch ends)")
+    p.add_argument("--train-split", default="train", help="split used for training (default: train)")
+    p.add_argument("--val-split", default="val", help="split used for validation; '' for none (default: val)")
+    p.add_argument("--no-augment", action="store_true", help="train without the Sec. 4.1.2 augmentations")
+    p.add_argument("--bf16", action="store_true", help="bfloat16 autocast (CUDA only)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (also: TQDM_DISABLE=1)")
+    p.set_defaults(func=cmd_train)
+
+
+def _add_evaluate(sub):
+    p = sub.add_parser("evaluate", help="evaluate a checkpoint: Tables 2 and 3 with baselines",
+                       description="Score a checkpoint's EMA weights and the baselines with the Sec. 4.1.3 metrics; "
+                                   "print and write the tables (JSON and Markdown) and a qualitative figure.")
+    _common(p, data_help="V2X-Seq-SPD layout folder (default: data_samples or $V2XWAM_DATA)")
+    _model_opts(p, "the checkpoint's")
+    p.add_argument("--ckpt", required=True, help="checkpoint written by train (best.pt or last.pt)")
+    p.add_argument("--split", default="val", help="split to evaluate (default: val)")
+    p.add_argument("--out", default=None, help="folder for the tables and figure (default: the checkpoint's)")
+    p.add_argument("--dense-ckpt", default=None, help="checkpoint of a dense_fusion=true model for the dense row")
+    p.add_argument("--batch-size", type=int, default=8, help="evaluation batch size (default 8)")
+    p.add_argument("--max-batches", type=int, default=None, help="evaluate only the first N batches")
+    p.add_argument("--no-figures", action="store_true", help="skip the qualitative figure")
+    p.add_argument("--figure-fallback", default=None, metavar="SPLIT",
+                   help="take turn directions missing from --split from this split for the figure (e.g. train)")
+    p.add_argument("--data-label", default=None,
+                   help="what --data is, for the table titles (default: 'synthetic benchmark (<folder>, <split>)')")
+    p.set_defaults(func=cmd_evaluate)
+
+
+def _add_demo(sub):
+    p = sub.add_parser("demo", help="train, evaluate and plot the lite model on data_samples in a few minutes",
+                       description="Train the lite model for a short fixed budget on the shipped data_samples "
+                                   "(or --data), evaluate it, and write a run folder with the log, checkpoints, "
+                                   "tables and a figure.")
+    _common(p, data_help="V2X-Seq-SPD layout folder (default: data_samples or $V2XWAM_DATA)")
+    _model_opts(p)
+    p.set_defaults(preset="lite")
+    p.add_argument("--out", default=None, help="run folder (default: runs/demo-<timestamp>)")
+    p.add_argument("--steps", type=int, default=DEMO_STEPS, help=f"training steps (default {DEMO_STEPS})")
+    p.add_argument("--batch-size", type=int, default=DEMO_BATCH, help=f"batch size (default {DEMO_BATCH})")
+    p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (also: TQDM_DISABLE=1)")
+    p.set_defaults(func=cmd_demo)
+
+
+def _add_synth(sub):
+    p = sub.add_parser("synth", help="simulate cooperative scenes and write them in the V2X-Seq-SPD layout",
+                       description="Simulate unsignalized-intersection scenes (ego vehicle, roadside unit, traffic) "
+                                   "and write them in the V2X-Seq-SPD on-disk layout.")
+    p.add_argument("--out", required=True, help="output folder (must be empty unless --overwrite)")
+    p.add_argument("--scenes", type=int, default=4, help="number of scenes (sequences) (default 4)")
+    p.add_argument("--seed", type=int, default=0, help="simulation seed (default 0)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing non-empty folder")
+    p.add_argument("--all-frames", action="store_true",
+                   help="write every 10 Hz frame, not only the 2 Hz keyframes the model uses")
+    p.add_argument("--duration", type=float, default=20.0, help="seconds simulated per scene (default 20)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (also: TQDM_DISABLE=1)")
+    p.set_defaults(func=cmd_synth)
+
+
+def _add_info(sub):
+    p = sub.add_parser("info", help="parameter counts and per-step FLOPs of each preset",
+                       description="Parameters, message size and forward+backward FLOPs per training step "
+                                   "(torch.utils.flop_counter) of each preset.")
+    p.add_argument("--preset", action="append", default=None, help="preset to report (repeatable; default all)")
+    p.add_argument("--batch-size", type=int, default=8, help="batch size of the FLOP count (default 8)")
+    p.add_argument("--exact", action="store_true",
+                   help="count the paper preset at the full batch (slow on CPU; default: batch 1 scaled)")
+    p.add_argument("--no-flops", action="store_true", help="parameter counts only")
+    p.add_argument("--json", default=None, help="also write the numbers to this JSON file")
+    p.set_defaults(func=cmd_info)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="v2xwam-lite", description="V2X-WAM lite: train, evaluate and inspect the model.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="{demo,train,evaluate,synth,info}",
+                                parser_class=_Parser)
+    for add in (_add_demo, _add_train, _add_evaluate, _add_synth, _add_info):
+        add(sub)
+    return parser
+
+
+def main(argv=None) -> int:
+    """Entry point of ``python -m v2xwam_lite`` and ``v2xwam-lite``; returns the exit code."""
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except UserError as e:
+        if os.environ.get("V2XWAM_DEBUG"):
+            raise
+        sys.stderr.write(f"error: {e}\n")
+        return EXIT_USER_ERROR
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,414 @@
+"""Evaluation loop and report tables shaped like the paper's Tables 2 and 3 (Sec. 4.1.3).
+
+``evaluate_model`` scores a model, and the training-free baselines of
+:mod:`v2xwam_lite.baselines`, with one metric implementation (:mod:`v2xwam_lite.metrics`):
+
+* Table 2 (planning): L2 error (m) and collision rate (%) at 1, 2, 3 s and their average,
+  transmission cost (B/s);
+* Table 3 (world): occupied IoU (%) and dynamic-flow EPE (m) at 1, 2, 3 s and their average.
+
+Every table carries two row groups: our rows, measured on the data the caller passes
+(the synthetic benchmark unless pointed at real V2X-Seq-SPD), and the numbers the paper's
+authors report on real V2X-Seq-SPD, which are never measured here.
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import torch
+from torch import nn
+from torch.utils.data import DataLoader
+
+from . import baselines as B
+from .config import ModelConfig
+
+HORIZONS = ("1s", "2s", "3s", "Avg")
+OCC_THRESHOLD = 0.30  # occupancy decision threshold, Sec. 4.1.2
+PAPER_GROUP = "Reported by the paper's authors on real V2X-Seq-SPD; not measured here"
+PAPER_PLANNING = {"method": "V2X-WAM (paper, Table 2)", "l2": [0.53, 0.92, 1.45, 0.97],
+                  "collision": [0.00, 0.00, 0.04, 0.01], "bytes_per_s": 98400.0}
+PAPER_WORLD = {"method": "V2X-WAM (paper, Table 3)", "iou": [27.90, 21.69, 19.63, 23.07],
+               "epe": [1.01, 1.09, 1.16, 1.08]}
+
+
+# --------------------------------------------------------------------------- metrics
+def _new_accumulator(cfg: ModelConfig):
+    from .metrics import MetricAccumulator
+    return MetricAccumulator(cfg.report_steps, cfg.step_dt, threshold=OCC_THRESHOLD, hz=cfg.comm_hz)
+
+
+@torch.no_grad()
+def evaluate_model(model: nn.Module | None, loader: DataLoader, cfg: ModelConfig, *, device=None,
+                   baselines: bool = True, dense_model: nn.Module | None = None,
+                   max_batches: int | None = None, label: str = "V2X-WAM-lite (ours, EMA)",
+                   data_label: str = "synthetic benchmark") -> dict:
+    """Score ``model`` (and the baselines) over ``loader`` and build the report tables.
+
+    Args:
+        model: a V2XWAM in its evaluation weights, or None (baselines only).
+        loader: DataLoader of collated batches.
+        cfg: the model config (grid, horizons, message size).
+        baselines: also score the constant-velocity planner and both occupancy baselines.
+        dense_model: optional trained ``ModelConfig(dense_fusion=True)`` model.
+        max_batches: stop after this many batches.
+        label: row name of ``model``; data_label: what the data is, written in the titles.
+    Returns:
+        {"metrics": {name: metric dict}, "planning": table, "world": table, "samples": int}
+        where a metric dict is :meth:`MetricAccumulator.compute`'s flat table (l2_1s .. l2_avg
+        in m, collision_* in %, iou_* in %, epe_* in m, bytes_per_s) and a table is a dict
+        (see :func:`planning_table`). Method names: model, dense, cv, hold, extrapolate.
+    """
+    device = _device_of(model, device)
+    scored = _score_loader(model, dense_model, loader, cfg, device, baselines, max_batches)
+    metrics = {name: acc.compute() for name, acc in scored["acc"].items()}
+    if "dense" not in metrics:
+        metrics["dense_bytes_only"] = {"bytes_per_s": B.dense_fusion_bytes_per_s(cfg)}
+    names = {"model": label}
+    titles = _titles(data_label, scored["samples"])
+    return {"metrics": metrics, "samples": scored["samples"],
+            "planning": planning_table(metrics, names, titles["planning"]),
+            "world": world_table(metrics, names, titles["world"])}
+
+
+def validation_metrics(model: nn.Module, loader: DataLoader, cfg: ModelConfig, device=None,
+                       baselines: bool = True) -> dict:
+    """{"model": m, "cv": m, "extrapolate": m} metric dicts, for the trainer's joint criterion."""
+    out = evaluate_model(model, loader, cfg, device=device, baselines=baselines)["metrics"]
+    return {"model": out["model"], "cv": out.get("cv"), "extrapolate": out.get("extrapolate")}
+
+
+def _device_of(model, device):
+    if device is not None:
+        return torch.device(device)
+    if model is not None:
+        p = next(model.parameters(), None)
+        if p is not None:
+            return p.device
+    return torch.device("cpu")
+
+
+def _score_loader(model, dense_model, loader, cfg, device, baselines, max_batches) -> dict:
+    """Run every scored method over the loader, feeding one accumulator per method."""
+    from .train import move_batch
+
+    names = ([] if model is None else ["model"]) + (["dense"] if dense_model is not None else [])
+    names += ["cv", "hold", "extrapolate"] if baselines else []
+    acc = {n: _new_accumulator(cfg) for n in names}
+    for m in (model, dense_model):
+        if m is not None:
+            m.eval()
+    samples = 0
+    for i, batch in enumerate(loader):
+        if max_batches is not None and i >= max_batches:
+            break
+        batch = move_batch(batch, device)
+        for name, out in _method_outputs(model, dense_model, batch, cfg, baselines):
+            acc[name].update(out, batch)
+        samples += batch["traj"].shape[0]
+    return {"acc": acc, "samples": samples}
+
+
+def _method_outputs(model, dense_model, batch, cfg, baselines):
+    """(name, outputs) of every scored method on one batch."""
+    if model is not None:
+        yield "model", model(batch)
+    if dense_model is not None:
+        yield "dense", dense_model(batch)
+    if baselines:
+        cv = B.constant_velocity_plan(batch, cfg)
+        hold = B.hold_present_occupancy(batch, cfg)
+        # Each baseline row reads only its own columns; the other keys are filled so that one
+        # MetricAccumulator scores every method.
+        yield "cv", {**cv, **hold, "message_bytes": 0}
+        yield "hold", {**cv, **hold, "message_bytes": 0}
+        yield "extrapolate", {**cv, **B.extrapolate_present_occupancy(batch, cfg), "message_bytes": 0}
+
+
+def _titles(data_label: str, samples: int) -> dict:
+    where = f"our rows measured on the {data_label} ({samples} samples)"
+    return {"planning": f"Table 2 -- End-to-end planning and transmission cost; {where}",
+            "world": f"Table 3 -- Future-world prediction; {where}"}
+
+
+# --------------------------------------------------------------------------- tables
+def _four(m: dict, prefix: str) -> list:
+    """[1s, 2s, 3s, avg] values of one metric from a flat metric table."""
+    return [float(m[f"{prefix}_{h.lower()}"]) for h in HORIZONS]
+
+
+def planning_table(metrics: dict, names: dict, title: str) -> dict:
+    """Table 2: L2 (m) and collision (%) at 1/2/3 s + Avg, transmission cost (B/s).
+
+    Returns:
+        {"title", "columns", "groups": [{"name", "rows": [{"method", "values"}]}]}; a value
+        is a float or None (not applicable).
+    """
+    cols = ["Method"] + [f"L2 {h} (m)" for h in HORIZONS] + [f"Col. {h} (%)" for h in HORIZONS] + [
+        "Trans. cost (B/s)"]
+    rows = []
+    for key, label in _measured_rows(metrics, names, world=False):
+        m = metrics[key]
+        if "l2_avg" not in m:  # byte cost only
+            rows.append({"method": label, "values": [None] * 8 + [m["bytes_per_s"]]})
+            continue
+        cost = m["bytes_per_s"] if key in ("model", "dense") else None
+        rows.append({"method": label, "values": _four(m, "l2") + _four(m, "collision") + [cost]})
+    p = PAPER_PLANNING
+    paper = [{"method": p["method"], "values": p["l2"] + p["collision"] + [p["bytes_per_s"]]}]
+    return {"title": title, "columns": cols,
+            "groups": [{"name": _measured_group(title), "rows": rows}, {"name": PAPER_GROUP, "rows": paper}]}
+
+
+def world_table(metrics: dict, names: dict, title: str) -> dict:
+    """Table 3: occupied IoU (%) and dynamic-flow EPE (m) at 1/2/3 s + Avg."""
+    cols = ["Method"] + [f"IoU {h} (%)" for h in HORIZONS] + [f"EPE {h} (m)" for h in HORIZONS]
+    rows = [{"method": label, "values": _four(metrics[k], "iou") + _four(metrics[k], "epe")}
+            for k, label in _measured_rows(metrics, names, world=True)]
+    p = PAPER_WORLD
+    paper = [{"method": p["method"], "values": p["iou"] + p["epe"]}]
+    return {"title": title, "columns": cols,
+            "groups": [{"name": _measured_group(title), "rows": rows}, {"name": PAPER_GROUP, "rows": paper}]}
+
+
+ROW_LABELS = {"dense": "Dense float32 fusion (trained, no INT8)",
+              "dense_bytes_only": "Dense float32 fusion (byte cost only; not trained here)",
+              "cv": "Constant velocity (eq:cv_prior, rho = 1)",
+              "hold": "Present occupancy held",
+              "extrapolate": "Present actors extrapolated by velocity"}
+
+
+def _measured_rows(metrics: dict, names: dict, world: bool):
+    """(metric key, row label) of the measured rows, in table order."""
+    order = ["model", "dense", "dense_bytes_only"] + (["hold", "extrapolate"] if world else ["cv"])
+    for key in order:
+        if key not in metrics or (world and key == "dense_bytes_only"):
+            continue
+        yield key, names.get(key, ROW_LABELS.get(key, key))
+
+
+def _measured_group(title: str) -> str:
+    return "Measured here, on the synthetic benchmark" if "synthetic" in title else "Measured here"
+
+
+def _fmt(v, column: str) -> str:
+    if v is None:
+        return "--"
+    if "B/s" in column:
+        return f"{v:,.0f}"
+    return f"{v:.2f}"
+
+
+def table_markdown(table: dict) -> str:
+    """A Markdown rendering: title, header, one bold separator row per group."""
+    cols = table["columns"]
+    lines = [f"**{table['title']}**", "", "| " + " | ".join(cols) + " |",
+             "|" + "|".join(["---"] + ["---:"] * (len(cols) - 1)) + "|"]
+    for g in table["groups"]:
+        lines.append(f"| *{g['name']}* |" + " |" * (len(cols) - 1))
+        for r in g["rows"]:
+            cells = [_fmt(v, c) for v, c in zip(r["values"], cols[1:])]
+            lines.append("| " + " | ".join([r["method"]] + cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def write_report(result: dict, out_dir, stem: str = "eval") -> dict:
+    """Write ``{stem}_tables.json`` and ``{stem}_tables.md`` in ``out_dir``; returns their paths."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    js, md = out / f"{stem}_tables.json", out / f"{stem}_tables.md"
+    payload = {k: result[k] for k in ("planning", "world", "metrics", "samples")}
+    js.write_text(json.dumps(_json_safe(payload), indent=2))
+    md.write_text(table_markdown(result["planning"]) + "\n" + table_markdown(result["world"]))
+    return {"json": js, "markdown": md}
+
+
+def _json_safe(x):
+    """NaN/inf (a metric without any valid sample) become null, so the file is strict JSON."""
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def print_report(result: dict) -> None:
+    print(table_markdown(result["planning"]))
+    print(table_markdown(result["world"]))
+
+
+# --------------------------------------------------------------------------- checkpoints
+def model_from_checkpoint(ckpt, cfg: ModelConfig | None = None, device=None, weights: str = "ema"):
+    """Build the model a checkpoint was trained with and load its weights (EMA by default).
+
+    Args:
+        ckpt: path of a Trainer checkpoint (``best.pt``/``last.pt``) or its loaded dict.
+        cfg: the config to build instead of the stored one; any tensor that does not fit
+            raises :class:`~v2xwam_lite.train.CheckpointMismatchError` listing them.
+        weights: "ema" (what evaluation uses) or "model" (the raw training weights).
+    Returns:
+        (model in eval mode, its ModelConfig).
+    """
+    from .model.wam import V2XWAM
+    from .train import configs_from_checkpoint, load_checkpoint, load_model_state
+
+    name = str(ckpt) if not isinstance(ckpt, dict) else "checkpoint"
+    ck = ckpt if isinstance(ckpt, dict) else load_checkpoint(ckpt)
+    cfg = cfg or configs_from_checkpoint(ck)[0]
+    model = V2XWAM(cfg)
+    state = ck["ema"]["shadow"] if weights == "ema" else ck["model"]
+    load_model_state(model, state, source=name)
+    dev = torch.device(device) if device is not None else torch.device("cpu")
+    return model.to(dev).eval(), cfg
+
+
+def evaluate_checkpoint(ckpt, data_root, split: str = "val", *, cfg: ModelConfig | None = None,
+                        dense_ckpt=None, device=None, batch_size: int = 8, num_workers: int = 0,
+                        max_batches: int | None = None, out_dir=None, cache_dir=None,
+                        data_label: str | None = None, verbose: bool = True) -> dict:
+    """Evaluate a checkpoint's EMA weights on an SPD-layout folder and report Tables 2 and 3.
+
+    Args:
+        ckpt: checkpoint path. data_root: any SPD-layout folder. split: its split name.
+        cfg: build this config instead of the stored one (mismatches raise, listing tensors).
+        dense_ckpt: optional checkpoint of a ``dense_fusion=True`` model for the dense row.
+        out_dir: where to write ``eval_tables.json`` / ``.md`` (None: nothing written).
+        data_label: what the data is, for the titles (default "synthetic benchmark (<folder>, <split>)").
+    Returns:
+        the :func:`evaluate_model` result, plus "files" when written.
+    """
+    from .train import resolve_device
+
+    dev = resolve_device(device)
+    model, cfg = model_from_checkpoint(ckpt, cfg, dev)
+    dense = model_from_checkpoint(dense_ckpt, None, dev)[0] if dense_ckpt is not None else None
+    loader = split_loader(data_root, cfg, split, batch_size, num_workers, cache_dir)
+    label = data_label or f"synthetic benchmark ({Path(data_root).name}, split {split!r})"
+    result = evaluate_model(model, loader, cfg, device=dev, dense_model=dense, max_batches=max_batches,
+                            data_label=label, label=f"V2X-WAM, {preset_name(cfg)} preset (ours, EMA)")
+    if verbose:
+        print_report(result)
+    if out_dir is not None:
+        result["files"] = write_report(result, out_dir)
+    return result
+
+
+def preset_name(cfg: ModelConfig) -> str:
+    """The nearest preset and the fields that differ from it, e.g. ``"lite"`` or ``"lite, use_infra=False"``."""
+    import dataclasses
+
+    def diff(name):
+        ref = ModelConfig.preset(name)
+        return [f"{f.name}={getattr(cfg, f.name)}" for f in dataclasses.fields(cfg)
+                if getattr(cfg, f.name) != getattr(ref, f.name)]
+
+    best = min(("paper", "lite", "tiny"), key=lambda n: len(diff(n)))
+    return ", ".join([best] + diff(best))
+
+
+def split_loader(data_root, cfg: ModelConfig, split: str, batch_size: int = 8, num_workers: int = 0,
+                 cache_dir=None) -> DataLoader:
+    """An ordered DataLoader over one split of an SPD-layout folder (errors name the folder)."""
+    from .data import SPDDataset, collate
+    from .train import EmptySplitError
+
+    ds = SPDDataset(data_root, split=split, grid=cfg.grid, history=cfg.history, horizon=cfg.horizon,
+                    img_size=cfg.img_size, tau_c=cfg.tau_c, cache_dir=cache_dir)
+    if len(ds) == 0:
+        raise EmptySplitError(f"split {split!r} of {data_root} has no samples (each needs {cfg.history} "
+                              f"history and {cfg.horizon} future keyframes)")
+    return DataLoader(ds, batch_size=batch_size, shuffle=False, num_workers=num_workers, collate_fn=collate)
+
+
+# --------------------------------------------------------------------------- figures
+COMMAND_NAMES = {0: "straight", 1: "left turn", 2: "right turn", 3: "stop"}
+
+
+def plot_plan_and_occupancy(ax, sample: dict, outputs: dict, grid, step: int = 6, dt: float = 0.5) -> None:
+    """BEV of one sample: drivable area, predicted and true occupancy at ``step``, planned vs true path.
+
+    Forward (+x) points up and +y (left) to the left, as a driver sees it.
+
+    Args:
+        ax: a matplotlib Axes.
+        sample: one sample of the batch contract (no batch dim): drivable (1, X, Y), occ (T, X, Y),
+            traj (T, 2), traj_valid (T,), command ().
+        outputs: the model outputs of that sample (no batch dim): occ (T, X, Y), traj (T, 2).
+        grid: the BEVGrid.
+        step: 1-based horizon step to show (default 6: 3 s at dt = 0.5 s). dt: seconds per step.
+    """
+    ext = (grid.y_min, grid.y_max, grid.x_min, grid.x_max)
+    show = dict(origin="lower", extent=ext, aspect="equal", interpolation="nearest")
+    ax.imshow(sample["drivable"][0].cpu().numpy(), cmap="Greys", vmin=0, vmax=3, **show)
+    occ = outputs["occ"][step - 1].detach().float().cpu().numpy()  # (X, Y) probabilities
+    ax.imshow(occ, cmap="Reds", alpha=0.8 * occ.clip(0, 1), vmin=0, vmax=1, **show)  # faint where unlikely
+    gt_occ = sample["occ"][step - 1].cpu().numpy()
+    if gt_occ.max() > 0.5:  # true occupancy as an outline
+        cx, cy = grid.cell_centers_np()
+        ax.contour(cy, cx, gt_occ, levels=[0.5], colors="tab:blue", linewidths=0.8)
+    valid = sample["traj_valid"].bool().cpu().numpy()
+    gt, plan = sample["traj"].cpu().numpy()[valid], outputs["traj"].detach().float().cpu().numpy()
+    ax.plot(gt[:, 1], gt[:, 0], "o-", color="tab:green", ms=3, label="ground truth")
+    ax.plot(plan[:, 1], plan[:, 0], "o-", color="tab:red", ms=3, label="planned")
+    ax.plot([0], [0], "ks", ms=5)
+    ax.set_xlim(grid.y_max, grid.y_min)  # +y (left) on the left
+    ax.set_ylim(grid.x_min, grid.x_max)
+    ax.set_xlabel("y (m, left)")
+    ax.set_ylabel("x (m, forward)")
+    ax.set_title(f"{COMMAND_NAMES.get(int(sample['command']), '?')}: occupancy at {step * dt:g} s", fontsize=9)
+    ax.legend(loc="lower right", fontsize=7)
+
+
+def pick_by_command(dataset, commands=(1, 0, 2), limit: int = 400) -> dict:
+    """Index of the first sample of each route command (left, straight, right) found in ``dataset``."""
+    found = {}
+    for i in range(min(len(dataset), limit)):
+        c = int(dataset[i]["command"])
+        if c in commands and c not in found:
+            found[c] = i
+        if len(found) == len(commands):
+            break
+    return {c: found[c] for c in commands if c in found}
+
+
+@torch.no_grad()
+def save_qualitative_figure(model: nn.Module, dataset, cfg: ModelConfig, path, fallback=None) -> Path | None:
+    """Left-turn, straight and right-turn samples (those present) side by side, saved as a PNG.
+
+    Args:
+        dataset: the evaluated split. fallback: another dataset (the training split) searched
+            for the commands ``dataset`` lacks; such panels say so in their title.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    from .data import collate
+    from .geometry import BEVGrid
+    from .train import move_batch
+
+    picks = [(dataset, i, "") for i in pick_by_command(dataset).values()]
+    if fallback is not None and len(picks) < 3:
+        have = {int(dataset[i]["command"]) for _, i, _ in picks}
+        more = pick_by_command(fallback, tuple(c for c in (1, 0, 2) if c not in have))
+        picks += [(fallback, i, " (training sample)") for i in more.values()]
+    if not picks:
+        return None
+    order = (1, 0, 2)  # left, straight, right
+    picks.sort(key=lambda p: order.index(int(p[0][p[1]]["command"])))
+    samples = [ds[i] for ds, i, _ in picks]
+    outputs = model.eval()(move_batch(collate(samples), _device_of(model, None)))
+    fig, axes = plt.subplots(1, len(samples), figsize=(4.2 * len(samples), 5.0), squeeze=False)
+    for k, (ax, s) in enumerate(zip(axes[0], samples)):
+        one = {key: v[k] for key, v in outputs.items() if isinstance(v, torch.Tensor) and v.dim() > 1}
+        plot_plan_and_occupancy(ax, s, one, BEVGrid(cfg.grid), step=cfg.report_steps[-1], dt=cfg.step_dt)
+        ax.set_title(ax.get_title() + picks[k][2], fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
