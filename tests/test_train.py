@@ -212,10 +212,11 @@ def test_two_process_ddp_matches_one_process_over_the_same_global_batch(tmp_path
     torch.set_num_threads(1)
     single = _fit(tmp_path / "single", batch_size=4)
     # AdamW divides by sqrt(v): a gradient that is zero up to rounding (a conv bias in front of a
-    # GroupNorm) turns summation-order noise into updates of a fraction of lr = 2e-4, so the
-    # weights agree to a tenth of one learning-rate step rather than to float precision.
+    # GroupNorm) turns summation-order noise into an update of up to one learning rate (2e-4) per
+    # step in either direction, so over two steps the weights agree to 2 x lr, not to float
+    # precision. The losses below, which depend on every weight, agree to 1e-5.
     for k, v in single.module.state_dict().items():
-        assert torch.allclose(r0["state"][k], v, atol=2e-5, rtol=1e-5), k
+        assert torch.allclose(r0["state"][k], v, atol=2 * 2e-4, rtol=0), k
     ddp_loss = [r["loss"] for r in r0["rows"]]
     assert ddp_loss == pytest.approx([r["loss"] for r in single.train_log.rows()], rel=1e-5)
     assert os.listdir(tmp_path / "ddp") and (tmp_path / "ddp" / "last.pt").is_file()

@@ -299,7 +299,8 @@ def cmd_synth(args) -> int:
     try:
         summary = synthesize(out, scenes=args.scenes, seed=args.seed, duration_s=args.duration,
                              keyframes_only=not args.all_frames, overwrite=args.overwrite,
-                             progress=_progress(args) is not False)
+                             progress=_progress(args) is not False, val_fraction=args.val_fraction,
+                             pcd_precision=args.pcd_precision)
     except (FileExistsError, PermissionError, ValueError) as e:
         raise UserError(f"{_first_line(e)}") from None
     print(f"wrote {summary.get('scenes', args.scenes)} synthetic scenes (seed {args.seed}) in the V2X-Seq-SPD "
@@ -450,6 +451,11 @@ def _add_synth(sub):
     p.add_argument("--all-frames", action="store_true",
                    help="write every 10 Hz frame, not only the 2 Hz keyframes the model uses")
     p.add_argument("--duration", type=float, default=20.0, help="seconds simulated per scene (default 20)")
+    p.add_argument("--val-fraction", type=float, default=0.25,
+                   help="share of scenes in the 'val' split; the rest are 'train' (default 0.25)")
+    p.add_argument("--pcd-precision", choices=("float32", "half"), default="float32",
+                   help="point storage: float32 fields, or float16 coordinates + uint8 intensity "
+                        "(7 instead of 16 bytes a point, for small shipped subsets) (default float32)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (also: TQDM_DISABLE=1)")
     p.set_defaults(func=cmd_synth)
 
