@@ -205,11 +205,12 @@ def test_hbce_and_tversky_near_zero_for_a_perfect_prediction():
 def test_hbce_and_tversky_by_hand():
     target = torch.tensor([1.0] * 4 + [0.0] * 12)
     mask = torch.ones(16, dtype=torch.bool)
-    assert L.hbce(torch.full((16,), 0.5), target, mask, 0.25).item() == pytest.approx(math.log(2), rel=1e-5)
+    # at p = 0.5 the four positives cost 2 log 2 (weight 2) and are the hardest ceil(0.25 * 16) = 4
+    assert L.hbce(torch.full((16,), 0.5), target, mask, 0.25, 2.0).item() == pytest.approx(2 * math.log(2), rel=1e-5)
     pred = target.clone()
     pred[4] = 0.9                     # one confident false positive among 12 negatives
-    # negatives: the hardest ceil(0.25 * 12) = 3 are -log(0.1) and two ~0; positives ~0
-    assert L.hbce(pred, target, mask, 0.25).item() == pytest.approx(math.log(10) / 3 / 2, rel=1e-4)
+    # the hardest 4 cells: -log(0.1) and three ~0
+    assert L.hbce(pred, target, mask, 0.25, 2.0).item() == pytest.approx(math.log(10) / 4, rel=1e-4)
     p = torch.tensor([1.0, 1.0, 0.0, 0.0])
     t = torch.tensor([1.0, 0.0, 1.0, 0.0])
     assert L.tversky(p, t, torch.ones(4, dtype=torch.bool), 0.3, 0.7).item() == pytest.approx(0.5, rel=1e-5)

@@ -139,7 +139,9 @@ class ModelConfig(_Replace):
     @staticmethod
     def lite() -> "ModelConfig":
         """Paper grid, horizons and message; widths shrunk for CPU training."""
-        return ModelConfig(d_model=64, heads=4, n_latents=32, world_channels=32, bev_channels=32,
+        # bev_channels 24 (< world_channels): the scene encoders, run for both agents at 64 x 64,
+        # fit ~0.2 s forward + backward at batch 8 on 2 CPU cores; F^c reaches F^w by a 1 x 1 conv
+        return ModelConfig(d_model=64, heads=4, n_latents=32, world_channels=32, bev_channels=24,
                            img_channels=16, hr_channels=8, resampler_layers=1, planner_layers=1,
                            token_patch=8, core_channels=8, decoder_channels=4)
 
@@ -217,7 +219,8 @@ class LossWeights(_Replace):
     road_delta: float = 0.05                 # delta_r: not given in the paper; as col_delta
     col_sharpness: float = 4.0               # 1/m: not given in the paper; softness of the differentiable box overlap
     footprint_lateral: tuple = (-0.925, 0.0, 0.925)  # the three lateral points: ego half-width 1.85 / 2
-    hbce_hard_fraction: float = 0.25         # not given in the paper; hardest quarter of each class's pixels
+    hbce_hard_fraction: float = 0.25         # not given in the paper; hardest quarter of the valid cells (FIERY's top-k ratio)
+    hbce_pos_weight: float = 2.0             # not given in the paper; occupied-cell weight of FIERY's segmentation loss
     tv_alpha: float = 0.3                    # not given in the paper; Tversky FP weight
     tv_beta: float = 0.7                     # not given in the paper; FN weighted more: occupancy is sparse
     flow_time_weights: tuple = (1.0,) * 10   # omega_tau: not given in the paper; uniform

@@ -373,14 +373,17 @@ def _hard_mean(values: torch.Tensor, mask: torch.Tensor, fraction: float) -> tor
 
 
 def hbce(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
-         hard_fraction: float = LossWeights.hbce_hard_fraction, eps: float = LossWeights.eps) -> torch.Tensor:
+         hard_fraction: float = LossWeights.hbce_hard_fraction, pos_weight: float = LossWeights.hbce_pos_weight,
+         eps: float = LossWeights.eps) -> torch.Tensor:
     """Hard-pixel balanced binary cross-entropy HBCE (the first term of eq:occupancy_criterion).
 
-    The paper names HBCE without defining it. Here: the per-cell BCE of the clamped probabilities
-    is split into positive (target > 0.5) and negative valid cells; each class keeps its hardest
-    ``hard_fraction`` (largest BCE, at least one cell) and is averaged separately; HBCE is the
-    mean of the two class averages (of the one present class if the other is empty). Pooled over
-    every valid cell of the batch, so sparse positives weigh as much as the background.
+    The paper names HBCE without defining it. Here, as the top-k segmentation loss of the BEV
+    forecasting work the paper compares with (FIERY, PowerBEV): the per-cell BCE of the clamped
+    probabilities, with occupied cells weighted by ``pos_weight`` (the class balancing), averaged
+    over the hardest ``hard_fraction`` of the valid cells (largest weighted BCE, at least one),
+    pooled over the batch. A per-class balance by frequency was rejected: with ~0.5% occupied
+    cells it makes the optimal probability of any cell with a 0.3% chance of occupancy exceed the
+    0.30 decision threshold.
 
     Args:
         pred: (...) probabilities. target: (...) in [0, 1]. mask: (...) bool valid cells.
@@ -388,13 +391,9 @@ def hbce(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
         scalar.
     """
     p = pred.clamp(eps, 1.0 - eps)
-    bce = -(target * torch.log(p) + (1.0 - target) * torch.log1p(-p))         # (...)
-    pos = target > 0.5
-    means = [h for h in (_hard_mean(bce, mask & pos, hard_fraction), _hard_mean(bce, mask & ~pos, hard_fraction))
-             if h is not None]
-    if not means:
-        return pred.sum() * 0.0
-    return torch.stack(means).mean()
+    bce = -(pos_weight * target * torch.log(p) + (1.0 - target) * torch.log1p(-p))  # (...)
+    hard = _hard_mean(bce, mask, hard_fraction)
+    return pred.sum() * 0.0 if hard is None else hard
 
 
 def tversky(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
@@ -414,7 +413,7 @@ def tversky(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
 def occupancy_criterion(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
                         weights: LossWeights = LossWeights()) -> torch.Tensor:
     """Occupancy criterion Phi_occ = HBCE + lambda_Tv Tv (eq:occupancy_criterion)."""
-    return (hbce(pred, target, mask, weights.hbce_hard_fraction, weights.eps)
+    return (hbce(pred, target, mask, weights.hbce_hard_fraction, weights.hbce_pos_weight, weights.eps)
             + weights.tv * tversky(pred, target, mask, weights.tv_alpha, weights.tv_beta, weights.eps))
 
 
