@@ -473,11 +473,32 @@ def _add_info(sub):
     p.set_defaults(func=cmd_info)
 
 
+def cmd_notebooks(args) -> int:
+    from .notebooks import build
+
+    written = build(args.names or None, execute=args.execute)
+    if not written:
+        raise UserError(f"no notebook source in notebooks/src matches {args.names}")
+    for path in written:
+        print(f"{'executed' if args.execute else 'built'} {path}")
+    return 0
+
+
+def _add_notebooks(sub):
+    p = sub.add_parser("notebooks", help="rebuild the teaching notebooks from notebooks/src",
+                       description="Build notebooks/NN_*.ipynb from the percent-format sources in "
+                                   "notebooks/src and, with --execute, run each in a fresh kernel so "
+                                   "the stored outputs are what nbval compares against.")
+    p.add_argument("names", nargs="*", help="substrings selecting notebooks (default: all)")
+    p.add_argument("--execute", action="store_true", help="execute and store outputs (the regression baseline)")
+    p.set_defaults(func=cmd_notebooks)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="v2xwam-lite", description="V2X-WAM lite: train, evaluate and inspect the model.")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="{demo,train,evaluate,synth,info}",
+    sub = parser.add_subparsers(dest="command", required=True, metavar="{demo,train,evaluate,synth,info,notebooks}",
                                 parser_class=_Parser)
-    for add in (_add_demo, _add_train, _add_evaluate, _add_synth, _add_info):
+    for add in (_add_demo, _add_train, _add_evaluate, _add_synth, _add_info, _add_notebooks):
         add(sub)
     return parser
 

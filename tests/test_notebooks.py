@@ -1,0 +1,44 @@
+"""Notebook support: source parsing, data lookup and the shipped-data helpers."""
+import numpy as np
+import pytest
+
+from v2xwam_lite import notebooks as nb
+
+
+def test_percent_source_splits_into_markdown_and_code_cells():
+    src = "# %% [markdown]\n# # Title\n# text $x$\n\n# %%\nx = 1\nprint(x)\n# %%\n\n# %% [markdown]\n# end\n"
+    cells = nb._cells_from_source(src)
+    assert cells == [("markdown", "# Title\ntext $x$"), ("code", "x = 1\nprint(x)"), ("markdown", "end")]
+
+
+def test_to_notebook_keeps_cell_kinds(tmp_path):
+    path = tmp_path / "00_demo.py"
+    path.write_text("# %% [markdown]\n# hello\n# %%\nprint(2)\n")
+    book = nb.to_notebook(path)
+    assert [c.cell_type for c in book.cells] == ["markdown", "code"] and book.cells[1].source == "print(2)"
+
+
+def test_data_and_checkpoint_paths_follow_the_environment(tmp_path, monkeypatch):
+    monkeypatch.setenv("V2XWAM_DATA", str(tmp_path))
+    monkeypatch.delenv("V2XWAM_CHECKPOINT", raising=False)
+    assert nb.data_root() == tmp_path
+    assert nb.checkpoint_path() == tmp_path / "checkpoints" / "lite_default.pt"
+    with pytest.raises(FileNotFoundError, match="lite_default.pt"):
+        nb.load_default_model()
+    monkeypatch.setenv("V2XWAM_CHECKPOINT", str(tmp_path / "x.pt"))
+    assert nb.checkpoint_path() == tmp_path / "x.pt"
+
+
+def test_ground_height_and_points_above_it():
+    pts = np.zeros((100, 4))
+    pts[:, 2] = -1.8
+    pts[:10, 2] = 0.5                       # ten returns on an object
+    g = nb.ground_height(pts)
+    assert g == pytest.approx(-1.8)
+    assert len(nb.above_ground(pts, g)) == 10
+
+
+def test_shipped_subset_has_the_simulator_record_and_calibration_errors():
+    errors = nb.calibration_errors()
+    assert errors, "the shipped subset should contain frames with an injected calibration error"
+    assert all({"dx", "dy"} <= set(e) for e in errors.values())
