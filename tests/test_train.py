@@ -220,3 +220,16 @@ def test_two_process_ddp_matches_one_process_over_the_same_global_batch(tmp_path
     ddp_loss = [r["loss"] for r in r0["rows"]]
     assert ddp_loss == pytest.approx([r["loss"] for r in single.train_log.rows()], rel=1e-5)
     assert os.listdir(tmp_path / "ddp") and (tmp_path / "ddp" / "last.pt").is_file()
+
+
+def test_exported_half_precision_weights_load_like_the_full_checkpoint(tmp_path):
+    from v2xwam_lite.evaluate import model_from_checkpoint
+    from v2xwam_lite.train import export_weights
+
+    t = _fit(tmp_path / "run", batch_size=4)
+    full, _ = model_from_checkpoint(tmp_path / "run" / "last.pt")
+    slim_path = export_weights(tmp_path / "run" / "last.pt", tmp_path / "slim.pt")
+    slim, cfg = model_from_checkpoint(slim_path)
+    assert cfg == CFG and slim_path.stat().st_size < (tmp_path / "run" / "last.pt").stat().st_size / 2
+    for (k, a), b in zip(full.state_dict().items(), slim.state_dict().values()):
+        assert b.dtype == a.dtype and torch.allclose(a, b, atol=1e-3 * (1 + a.abs().max()), rtol=0), k

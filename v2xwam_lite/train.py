@@ -188,6 +188,25 @@ def load_checkpoint(path, map_location="cpu") -> dict:
     return ckpt
 
 
+def export_weights(src, dst, half: bool = True) -> Path:
+    """Write a small inference checkpoint: the EMA weights (float16 if ``half``) and the configs.
+
+    The result loads with :func:`v2xwam_lite.evaluate.model_from_checkpoint` like a full one
+    (weights are cast back to float32 on load) but has no optimizer, scheduler or RNG state, so
+    it cannot be resumed. Written atomically.
+    """
+    ck = load_checkpoint(src)
+    weights = {k: (v.half() if half and v.is_floating_point() else v) for k, v in ck["ema"]["shadow"].items()}
+    slim = {"model": weights, "ema": {"shadow": weights}, "configs": ck["configs"],
+            "step": ck.get("step"), "epoch": ck.get("epoch"), "exported_from": Path(src).name}
+    dst = Path(dst)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_name(dst.name + ".tmp")
+    torch.save(slim, tmp)
+    os.replace(tmp, dst)
+    return dst
+
+
 def configs_from_checkpoint(ckpt: dict):
     """(ModelConfig, TrainConfig, AugmentConfig or None, LossWeights) stored in a checkpoint."""
     c = ckpt["configs"]
