@@ -22,7 +22,9 @@ def data_root() -> Path:
 
 
 def checkpoint_path(name: str = "lite_default.pt") -> Path:
-    """A shipped checkpoint in ``data_samples/checkpoints/``."""
+    """A shipped checkpoint in ``data_samples/checkpoints/``; ``V2XWAM_CHECKPOINT`` overrides the default one."""
+    if name == "lite_default.pt" and os.environ.get("V2XWAM_CHECKPOINT"):
+        return Path(os.environ["V2XWAM_CHECKPOINT"])
     return data_root() / "checkpoints" / name
 
 
@@ -57,7 +59,8 @@ def load_default_model(name: str = "lite_default.pt", device=None):
     path = checkpoint_path(name)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {path} does not exist: the notebooks need the shipped "
-                                f"checkpoint, or set V2XWAM_DATA to a folder with checkpoints/{name}")
+                                f"checkpoint, set V2XWAM_CHECKPOINT to a checkpoint file, or set V2XWAM_DATA "
+                                f"to a folder with checkpoints/{name}")
     return model_from_checkpoint(path, device=device)
 
 
@@ -225,3 +228,28 @@ def build(names=None, execute: bool = True, timeout: int = 600) -> list[Path]:
         nbformat.write(nb, path)
         written.append(path)
     return written
+
+
+def moving_actor(sample: dict, step: int, grid) -> dict | None:
+    """The future vehicle of one sample that moves farthest into ``step`` (1-based), from its targets.
+
+    Among the valid boxes ``agents[step - 1]``, the one whose cells carry the longest mean target
+    flow ``flow[step - 1]``; only its cells inside the flow mask ``flow_valid[step - 1]`` count.
+
+    Returns:
+        dict index (actor slot n), box ((5,) x, y, length, width, yaw), cells ((X, Y) bool: the
+        box's cells with a valid target flow), speed (mean flow length on them, metres per step);
+        None when no box of that step has a valid flow.
+    """
+    import torch
+
+    from .data.raster import box_id_raster
+
+    k, best = step - 1, None
+    norm = sample["flow"][k].norm(dim=0)  # (X, Y) metres per step
+    for n in torch.nonzero(sample["agents_valid"][k]).flatten().tolist():
+        box = sample["agents"][k, n]  # (5,)
+        cells = torch.from_numpy(box_id_raster(box[None].numpy(), grid) >= 0) & sample["flow_valid"][k].bool()
+        if cells.any() and (best is None or float(norm[cells].mean()) > best["speed"]):
+            best = {"index": n, "box": box, "cells": cells, "speed": float(norm[cells].mean())}
+    return best

@@ -424,3 +424,258 @@ def horizon_profile(ax, values, dt: float = 0.5, labels=None, ylabel: str = "met
     if labels is not None:
         ax.legend(fontsize=7)
     return ax.figure
+
+
+# --------------------------------------------------------------------------- space-time corridor (Sec. 4.5.2)
+def corridor_outline(ax, corridor, color: str = "tab:orange", label: str | None = "corridor"):
+    """A :class:`~v2xwam_lite.corridor.Corridor` on a forward-up BEV Axes: outline and lane direction."""
+    p = np.vstack([corridor.polygon(), corridor.polygon()[:1]])            # (5, 2) x, y
+    ax.plot(p[:, 1], p[:, 0], "-", color=color, lw=1.2, label=label)
+    tip = corridor.origin + 8.0 * corridor.tangent
+    ax.annotate("", xy=(tip[1], tip[0]), xytext=(corridor.origin[1], corridor.origin[0]),
+                arrowprops={"arrowstyle": "->", "color": color, "lw": 1.5})
+    return ax.figure
+
+
+def outline_segments(mask, x_edges, y_edges) -> list:
+    """Boundary segments of the True cells of a (rows, cols) mask drawn on edges (cols + 1,), (rows + 1,)."""
+    g = np.pad(np.asarray(mask, dtype=bool), 1)                            # False border
+    core, segs = g[1:-1, 1:-1], []
+    for di, dj in ((1, 0), (-1, 0), (0, -1), (0, 1)):                      # above, below, left, right
+        free = ~g[1 + di:g.shape[0] - 1 + di, 1 + dj:g.shape[1] - 1 + dj]
+        for i, j in zip(*np.nonzero(core & free)):
+            if di:
+                y = y_edges[i + (di > 0)]
+                segs.append([(x_edges[j], y), (x_edges[j + 1], y)])
+            else:
+                x = x_edges[j + (dj > 0)]
+                segs.append([(x, y_edges[i]), (x, y_edges[i + 1])])
+    return segs
+
+
+def spacetime_panel(ax, view, values=None, title: str | None = None, vmax: float = 1.0, cmap: str = "Blues",
+                    colorbar: bool = True):
+    """A space-time image (steps, bins): signed distance along the corridor vs horizon (Fig. 5).
+
+    Colour is the maximum predicted occupancy per bin; true occupied bins are outlined in red;
+    bins outside the grid are grey.
+
+    Args:
+        view: a :class:`~v2xwam_lite.corridor.SpaceTimeSlice` (edges, times, ground truth).
+        values: (S, n_bins) image to colour (default ``view.pred``).
+    """
+    from matplotlib import colormaps
+    from matplotlib.collections import LineCollection
+
+    v = as_numpy(view.pred if values is None else values)
+    edges, dt = view.corridor.bin_edges(view.bin_m), view.step_dt
+    t_edges = np.append(view.times - dt / 2, view.times[-1] + dt / 2)
+    shown = np.ma.masked_where(np.broadcast_to(view.cells[None] == 0, v.shape), v)
+    im = ax.pcolormesh(edges, t_edges, shown, cmap=colormaps[cmap].with_extremes(bad="0.8"), vmin=0.0,
+                       vmax=vmax, shading="flat")
+    if view.gt is not None and view.gt.any():
+        ax.add_collection(LineCollection(outline_segments(view.gt, edges, t_edges), colors="tab:red",
+                                         linewidths=1.2))
+    ax.set_xlabel("signed distance along the lane s (m)")
+    ax.set_ylabel("horizon (s)")
+    ax.set_yticks(view.times)
+    if title:
+        ax.set_title(title, fontsize=9)
+    if colorbar:
+        ax.figure.colorbar(im, ax=ax, fraction=0.046, pad=0.04, label="max occupancy in bin")
+    return ax.figure
+
+
+# --------------------------------------------------------------------- world model, transport, refinement, training
+def zoom_bev(ax, x: float, y: float, radius: float):
+    """Forward-up limits of a BEV Axes on the square of half-size ``radius`` metres around (x, y) (ego frame)."""
+    ax.set_xlim(y + radius, y - radius)  # +y (left) on the left
+    ax.set_ylim(x - radius, x + radius)
+    return ax.figure
+
+
+def film_parameters(axes, scale, shift, dt: float = 0.5, lambda_gamma: float | None = None):
+    """FiLM scale and shift of every horizon and channel as two heatmaps (eq:action_time_modulation).
+
+    Args:
+        axes: two Axes.
+        scale: (T, C) scale 1 + lambda_gamma alpha_a tanh(gamma_tau) of one sample.
+        shift: (T, C) shift alpha_a beta_tau.
+        lambda_gamma: when given, the scale colours span the bound 1 +- lambda_gamma.
+    Returns:
+        the Figure.
+    """
+    s, b = as_numpy(scale), as_numpy(shift)
+    ax0, ax1 = list(np.asarray(axes, dtype=object).flat)[:2]
+    T, C = s.shape
+    extent = (-0.5, C - 0.5, 0.5 * dt, (T + 0.5) * dt)  # rows at tau dt, seconds
+    half = lambda_gamma if lambda_gamma is not None else max(float(np.abs(s - 1).max()), 1e-6)
+    lim = max(float(np.abs(b).max()), 1e-6)
+    panels = ((ax0, s, 1 - half, 1 + half, "scale 1 + lambda_gamma alpha_a tanh(gamma)"),
+              (ax1, b, -lim, lim, "shift alpha_a beta"))
+    for ax, values, lo, hi, title in panels:
+        im = ax.imshow(values, origin="lower", aspect="auto", cmap="RdBu_r", vmin=lo, vmax=hi, extent=extent,
+                       interpolation="nearest")
+        ax.set_xlabel("channel")
+        ax.set_ylabel("horizon (s)")
+        ax.set_title(title, fontsize=9)
+        ax.figure.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
+    return ax0.figure
+
+
+def flow_operators(axes, v_max: float, d0: float, d_max: float, confidences=(0.0, 0.5, 1.0)):
+    """The flow head's length maps: saturation (eq:raw_flow) and dead-zone shrinkage (eq:flow_shrinkage).
+
+    Left: a component of V^r = v_max tanh(x / v_max) against the head output x. Right: the shrunk length
+    ||V^s|| against ||V^r|| for each motion confidence m, with d = d0 + d_max (1 - m)
+    (eq:adaptive_deadzone); both curves come from the library's own functions.
+
+    Args:
+        axes: two Axes. v_max, d0, d_max: metres per step. confidences: values of m to draw.
+    """
+    from .model.world import adaptive_deadzone, flow_shrinkage
+
+    ax0, ax1 = list(np.asarray(axes, dtype=object).flat)[:2]
+    x = torch.linspace(0.0, 3.0 * v_max, 301, dtype=torch.float64)
+    ax0.plot(x, v_max * torch.tanh(x / v_max), color="tab:purple", label="v_max tanh(x / v_max)")
+    ax0.plot(x, x, "k:", lw=1, label="identity")
+    ax0.axhline(v_max, color="0.5", ls="--", lw=1, label=f"v_max = {v_max:g} m")
+    ax0.set_ylim(0, 1.3 * v_max)
+    ax0.set_xlabel("head output f_v, one component (m)")
+    ax0.set_ylabel("V^r component (m per step)")
+    ax0.legend(fontsize=7)
+    r = torch.linspace(0.0, 2.0 * (d0 + d_max), 201, dtype=torch.float64)  # raw lengths, metres
+    raw = torch.stack([r, torch.zeros_like(r)])[:, None, :]  # (2, 1, N): vectors along x
+    for m in confidences:
+        dead = adaptive_deadzone(torch.full((1, len(r)), float(m), dtype=torch.float64), d0, d_max)  # (1, N)
+        ax1.plot(r, flow_shrinkage(raw, dead)[0, 0], label=f"m = {m:.1f}: d = {float(dead[0, 0]):.2f} m")
+    ax1.plot(r, r, "k:", lw=1, label="no shrinkage")
+    ax1.set_xlabel("||V^r|| (m per step)")
+    ax1.set_ylabel("||V^s|| (m per step)")
+    ax1.legend(fontsize=7)
+    return ax0.figure
+
+
+def occupancy_paths(axes, direct, transport, mixed, grid, steps, gt=None, dt: float = 0.5, background=None):
+    """Direct, transported and mixed occupancy (rows) at 1-based horizon ``steps`` (columns).
+
+    Args:
+        axes: (3, len(steps)) Axes.
+        direct, transport, mixed: (T, X, Y) probabilities (eq:direct_occupancy, eq:flow_transport,
+            eq:occupancy_fusion). gt: optional (T, X, Y) target, outlined in blue.
+        background: optional (X, Y) map drawn underneath (e.g. the drivable area).
+    """
+    axes = np.asarray(axes, dtype=object).reshape(3, -1)
+    rows = (("direct", direct), ("transported", transport), ("mixed", mixed))
+    g = None if gt is None else as_numpy(gt)
+    for r, (name, occ) in enumerate(rows):
+        o = as_numpy(occ)
+        for c, s in enumerate(steps):
+            occupancy_panel(axes[r, c], o[s - 1], grid, gt=None if g is None else g[s - 1],
+                            background=background, title=f"{name}, {s * dt:g} s")
+    return _figure(axes)
+
+
+def mixing_weights(ax, mu, dt: float = 0.5):
+    """Per-horizon shares mu_tau (direct) and 1 - mu_tau (transported) as stacked bars (eq:occupancy_fusion)."""
+    m = as_numpy(mu).reshape(-1)
+    t = dt * np.arange(1, len(m) + 1)
+    ax.bar(t, m, width=0.8 * dt, color="tab:orange", label="mu (direct)")
+    ax.bar(t, 1.0 - m, bottom=m, width=0.8 * dt, color="tab:purple", label="1 - mu (transported)")
+    ax.set_ylim(0, 1)
+    ax.set_xlabel("horizon (s)")
+    ax.set_ylabel("share of O")
+    ax.legend(fontsize=7, loc="lower right")
+    return ax.figure
+
+
+def refinement_panel(ax, prelim, refined, grid, *, occ=None, gt=None, alt=None, alt_label: str = "alternative",
+                     margin: float = 6.0, title: str | None = None):
+    """Preliminary and refined plans over a predicted occupancy, zoomed to the plans.
+
+    Args:
+        prelim, refined: (T, 2) metres. gt, alt: optional (T, 2) (truth; another refined plan, dashed).
+        occ: optional (X, Y) probabilities drawn underneath.
+        margin: metres of room around the drawn waypoints.
+    """
+    if occ is not None:
+        occupancy_panel(ax, occ, grid)
+    trajectories(ax, gt=gt, prelim=prelim, refined=refined, grid=grid, title=title, legend=False)
+    if alt is not None:
+        _line(ax, alt, "v--", "tab:purple", alt_label, lw=1.2)
+    pts = np.vstack([np.zeros((1, 2))] + [as_numpy(p).reshape(-1, 2) for p in (prelim, refined, gt, alt)
+                                          if p is not None])
+    lo, hi = pts.min(0) - margin, pts.max(0) + margin
+    zoom_bev(ax, (lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, max(hi - lo) / 2)
+    ax.legend(loc="best", fontsize=7)
+    return ax.figure
+
+
+def correction_profile(ax, delta, bound=None, dt: float = 0.5):
+    """Refinement correction Delta p_tau (T, 2) per axis against the horizon, with +-bound (T, 2) dashed."""
+    d = as_numpy(delta).reshape(-1, 2)
+    t = dt * np.arange(1, len(d) + 1)
+    for k, (name, color) in enumerate((("dx (forward)", "tab:red"), ("dy (left)", "tab:blue"))):
+        ax.plot(t, d[:, k], "o-", ms=3, color=color, label=name)
+        if bound is not None:
+            b = as_numpy(bound).reshape(-1, 2)[:, k]
+            ax.plot(t, b, "--", color=color, lw=0.8, label=f"+-s_ref h^gamma_r ({name[:2]})")
+            ax.plot(t, -b, "--", color=color, lw=0.8)
+    ax.axhline(0.0, color="k", lw=0.5)
+    ax.set_xlabel("horizon (s)")
+    ax.set_ylabel("correction (m)")
+    ax.legend(fontsize=7)
+    return ax.figure
+
+
+LOSS_GROUPS = {"plan": ("plan_best", "plan_top", "plan_mode", "plan_act", "reg_tail", "reg_prog", "reg_smooth",
+                        "reg_div"),
+               "safe": ("safe_col", "safe_road"), "occ": ("occ_final", "occ_direct", "occ_present"),
+               "flow": ("flow_reg", "flow_motion", "flow_bg")}
+LOSS_COLORS = {"plan": "tab:red", "safe": "tab:orange", "occ": "tab:blue", "flow": "tab:purple"}
+
+
+def loss_contributions(parts: dict, world: float = 1.0, flow: float = 2.0) -> dict:
+    """Each ``total_loss`` leaf part's contribution to the total: occupancy parts times lambda_world,
+    flow parts times lambda_world lambda_flow (eq:world_loss, eq:total_loss); the values sum to the total."""
+    factor = {"plan": 1.0, "safe": 1.0, "occ": world, "flow": world * flow}
+    return {k: factor[g] * float(parts[k]) for g, keys in LOSS_GROUPS.items() for k in keys}
+
+
+def loss_parts(ax, parts: dict, world: float = 1.0, flow: float = 2.0, log: bool = True):
+    """Horizontal bars of every leaf loss part's contribution to the total, coloured by group.
+
+    Args:
+        parts: the parts dict of :func:`v2xwam_lite.losses.total_loss` (tensors or floats).
+        world, flow: lambda_world and lambda_flow (LossWeights.world, LossWeights.flow).
+        log: logarithmic axis (the parts span several orders of magnitude).
+    """
+    contrib = loss_contributions(parts, world, flow)
+    names = list(contrib)[::-1]  # first part on top
+    group = {k: g for g, keys in LOSS_GROUPS.items() for k in keys}
+    values = [max(contrib[k], 1e-6) for k in names] if log else [contrib[k] for k in names]
+    ax.barh(np.arange(len(names)), values, color=[LOSS_COLORS[group[k]] for k in names])
+    ax.set_yticks(np.arange(len(names)))
+    ax.set_yticklabels(names, fontsize=7)
+    if log:
+        ax.set_xscale("log")
+    ax.set_xlabel("contribution to the total loss")
+    return ax.figure
+
+
+def training_curves(ax, rows, keys=("loss",), log: bool = False):
+    """Logged training values against the optimizer step, one line per key.
+
+    Args:
+        rows: dicts with a ``step`` key (``Trainer.train_log.rows()``, the run's ``train_log.jsonl``).
+        keys: logged names to draw (e.g. "loss", "plan", "world").
+    """
+    steps = [r["step"] for r in rows]
+    for k in keys:
+        ax.plot(steps, [r[k] for r in rows], "o-", ms=2.5, lw=1, label=k)
+    ax.set_xlabel("optimizer step")
+    ax.set_ylabel("loss")
+    if log:
+        ax.set_yscale("log")
+    ax.legend(fontsize=7)
+    return ax.figure

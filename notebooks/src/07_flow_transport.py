@@ -1,0 +1,248 @@
+# %% [markdown]
+# # 07 · Flow-guided occupancy transport
+#
+# **What this notebook teaches.** How V2X-WAM moves occupancy with its own predicted flow and mixes it
+# with a direct prediction (paper Sec. 3.4, eq:direct_occupancy to eq:world_token):
+#
+# 1. differentiable BEV warping in metric units, on a box whose answer we know (with a widget);
+# 2. a check on real targets: transporting the true occupancy with the true flow reproduces the true
+#    occupancy on the actor's cells, and leaves a trail where it used to be;
+# 3. direct, transported and mixed occupancy over the horizon, and the learned mixing weights
+#    $\mu_\tau$;
+# 4. the world tokens that summarize each horizon for the refiner (notebook 08).
+#
+# **Prerequisites.** Notebook 06 (the world model up to the flow $\hat{\mathbf{V}}_\tau$).
+#
+# **Flow convention.** $\mathbf{V}_\tau(\mathbf{p})$, in metres $(dx, dy)$ of the current ego frame, lives
+# at the cell $\mathbf{p}$ where a point is at step $\tau$ and points from where it was at $\tau - 1$.
+# Backward warping $O^{tr}_\tau(\mathbf{p}) = O_{\tau-1}(\mathbf{p} - \mathbf{V}_\tau(\mathbf{p}))$ therefore
+# moves occupancy forward by $+\mathbf{V}$.
+#
+# > All numbers in this notebook come from our synthetic benchmark (`data_samples/`, written by our
+# > simulator in the V2X-Seq-SPD layout) and our CPU-trained lite model, not from the paper's real
+# > V2X-Seq-SPD data.
+
+# %%
+from v2xwam_lite.notebooks import setup
+
+setup()
+
+# %%
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+from IPython.display import display
+
+from v2xwam_lite import viz
+from v2xwam_lite.data.raster import rasterize_boxes
+from v2xwam_lite.evaluate import OCC_THRESHOLD
+from v2xwam_lite.geometry import BEVGrid
+from v2xwam_lite.metrics import occupied_iou
+from v2xwam_lite.model.world import warp_bev
+from v2xwam_lite.notebooks import batch_of, load_default_model, moving_actor, pick, samples_by_command
+from v2xwam_lite.widgets import constant_flow, field_centroid, warp_explorer, warp_figure, world_features
+
+# %% [markdown]
+# ## 1. Bilinear warping in metric units (eq:flow_transport)
+#
+# $$\hat{\mathbf{O}}^{tr}_\tau = \mathcal{W}\big(\mathrm{sg}(\hat{\mathbf{O}}_{\tau-1}), \hat{\mathbf{V}}_\tau\big)$$
+#
+# $\mathcal{W}$ is `warp_bev`: it reads the previous map at $\mathbf{p} - \mathbf{V}(\mathbf{p})$ with
+# bilinear interpolation. The flow is in metres; `BEVGrid.sampling_grid` turns metres into `grid_sample`
+# coordinates, and the cells are not square (1.171875 m along x, 0.78125 m along y). A 4.5 m x 1.9 m car
+# 20 m ahead, moved by exactly 3 cells forward and 2 cells to the right, lands exactly 3 and 2 cells
+# away; moved by a fraction of a cell it is spread over neighbouring cells, keeping its mass and moving
+# its centroid by exactly the flow.
+
+# %%
+model, cfg = load_default_model()
+grid = BEVGrid(cfg.grid)
+car = torch.from_numpy(rasterize_boxes(np.array([[20.0, 5.0, 4.5, 1.9, 0.0]]), grid))  # (X, Y)
+whole = warp_bev(car[None], constant_flow(grid, 3 * grid.dx, -2 * grid.dy), grid)[0]
+assert torch.allclose(whole, torch.roll(car, shifts=(3, -2), dims=(0, 1)), atol=1e-5)
+part = warp_bev(car[None], constant_flow(grid, 0.5, 0.3), grid)[0]
+(x0, y0), (x1, y1) = field_centroid(car, grid), field_centroid(part, grid)
+assert abs(float(part.sum()) - float(car.sum())) < 1e-3 and abs(x1 - x0 - 0.5) < 1e-4 and abs(y1 - y0 - 0.3) < 1e-4
+print(f"cells {grid.dx:g} m x {grid.dy:g} m; the car covers {int(car.sum())} cells")
+print(f"flow (0.50, 0.30) m: mass {float(car.sum()):.2f} -> {float(part.sum()):.2f} cells, "
+      f"centroid moved by ({x1 - x0:.3f}, {y1 - y0:.3f}) m, {int((part > 0).sum())} cells touched")
+
+# %% [markdown]
+# Whole cells: the car and its copy moved by (3 dx, -2 dy) = (3.52, -1.56) m.
+
+# %%
+fig, ax = plt.subplots(1, 2, figsize=(8.4, 4.2))
+viz.occupancy_panel(ax[0], car, grid, title="O_prev")
+viz.occupancy_panel(ax[1], whole, grid, gt=car, title="moved by 3 cells along x, -2 along y")
+for a in ax:
+    viz.zoom_bev(a, 20.0, 5.0, 8.0)
+fig.tight_layout()
+plt.show()
+
+# %% [markdown]
+# A fraction of a cell, (0.5, 0.3) m: bilinear interpolation spreads the car over its neighbours.
+
+# %%
+fig, stats = warp_figure(car, grid, 0.5, 0.3, center=(20.0, 5.0), radius=8.0)
+display(fig)
+
+# %% [markdown]
+# **Widget.** Move the car by any metric flow and read the centroid shift and the mass.
+
+# %%
+# NBVAL_IGNORE_OUTPUT
+warp_explorer(car, grid, center=(20.0, 5.0), radius=8.0)
+
+# %% [markdown]
+# ## 2. A check on real targets: the true flow transports the true occupancy
+#
+# We take three validation samples (left turn, straight, right turn, as in notebook 05) and, at 2 s,
+# the future vehicle whose target flow is longest. Warping the true occupancy at 1.5 s with the true
+# flow at 2 s must reproduce the true occupancy at 2 s on that actor's cells. Warping with the opposite
+# sign must not: it reads the previous map ahead of the actor instead of behind it.
+
+# %%
+picks = samples_by_command(cfg, commands=(1, 0, 2))
+samples = [s for _, _, s in picks.values()]
+step = 4  # 2 s
+actors = [moving_actor(s, step, grid) for s in samples]
+b = max((k for k in range(len(samples)) if actors[k] is not None), key=lambda k: actors[k]["speed"])
+s, actor = samples[b], actors[b]
+prev, target, flow = s["occ"][step - 2], s["occ"][step - 1], s["flow"][step - 1]  # O*_{tau-1}, O*_tau, V*_tau
+moved = warp_bev(prev[None], flow[None], grid)[0]  # (X, Y)
+wrong = warp_bev(prev[None], -flow[None], grid)[0]
+cells = actor["cells"]
+
+
+def iou_on(pred, gt, mask):
+    """IoU of (pred >= 0.5) and (gt > 0.5) counted only on the cells of mask."""
+    p, g = (pred >= 0.5) & mask, (gt > 0.5) & mask
+    return float((p & g).sum()) / max(float((p | g).sum()), 1.0)
+
+
+x, y = float(actor["box"][0]), float(actor["box"][1])
+split, index, _ = list(picks.values())[b]
+print(f"{split} sample {index}: actor at ({x:.1f}, {y:.1f}) m at 2 s, target flow {actor['speed']:.2f} m per step, "
+      f"{int(cells.sum())} actor cells")
+print(f"IoU on the actor cells: transported {iou_on(moved, target, cells):.3f}, "
+      f"wrong sign {iou_on(wrong, target, cells):.3f}")
+print(f"IoU over the whole grid: transported {iou_on(moved, target, torch.ones_like(cells)):.3f}")
+
+# %%
+assert iou_on(moved, target, cells) >= 0.8, "the true flow moves the actor onto its true cells"
+assert float(moved[cells].mean()) >= 0.8
+assert iou_on(wrong, target, cells) < iou_on(moved, target, cells)
+
+# %% [markdown]
+# On the actor's cells the transport is right. Over the whole grid it is not: the flow target lives
+# only where an actor *is* at step $\tau$, so the cells it has just left keep $V = 0$ and copy their old
+# occupancy, a trail behind every moving actor. Transport alone cannot empty a cell; the direct branch
+# and the mixing weight $\mu_\tau$ of section 3 are what clear it.
+
+# %%
+fig, ax = plt.subplots(1, 3, figsize=(12, 4.4))
+viz.flow_panel(ax[0], flow, grid, mask=s["flow_valid"][step - 1], stride=1, background=prev,
+               title="O* at 1.5 s and V* at 2 s")
+viz.occupancy_panel(ax[1], moved, grid, gt=target, title="W(O* 1.5 s, V* 2 s)")
+viz.occupancy_panel(ax[2], target, grid, title="O* at 2 s")
+for a in ax:
+    viz.zoom_bev(a, x, y, 12.0)
+fig.tight_layout()
+plt.show()
+
+# %% [markdown]
+# ## 3. Direct, transported and mixed occupancy (eq:direct_occupancy, eq:occupancy_fusion)
+#
+# $$\hat{\mathbf{O}}^{dir}_\tau = \sigma(\mathbf{L}^{dir}_\tau), \qquad
+# \hat{\mathbf{O}}_\tau = \mu_\tau \hat{\mathbf{O}}^{dir}_\tau + (1 - \mu_\tau)\hat{\mathbf{O}}^{tr}_\tau, \qquad
+# \mu_\tau = \sigma(\eta^{mix}_\tau)$$
+#
+# The recursion starts from a present-occupancy head, $\hat{\mathbf{O}}_0 = \hat{\mathbf{O}}^{pres}$, so
+# $\hat{\mathbf{O}}^{tr}_1 = \mathcal{W}(\hat{\mathbf{O}}^{pres}, \hat{\mathbf{V}}_1)$. We recompute the
+# whole chain from the model's outputs for the three samples.
+
+# %%
+batch = batch_of(samples)
+with torch.no_grad():
+    out = model(batch)
+mu = out["mu_mix"]  # (T,)
+assert torch.allclose(out["occ_direct"], torch.sigmoid(out["occ_direct_logits"]), atol=1e-6)
+previous = torch.cat([out["occ_present"][:, None], out["occ"][:, :-1]], dim=1)  # O_{tau-1}, (B, T, X, Y)
+for t in range(cfg.horizon):
+    assert torch.allclose(out["occ_transport"][:, t], warp_bev(previous[:, t], out["flow"][:, t], grid), atol=1e-5)
+mixed = mu[:, None, None] * out["occ_direct"] + (1 - mu[:, None, None]) * out["occ_transport"]
+assert torch.allclose(mixed, out["occ"], atol=1e-6)
+print("mu_tau (share of the direct branch):", " ".join(f"{v:.3f}" for v in mu.tolist()))
+
+# %%
+fig, ax = plt.subplots(figsize=(5.5, 3.2))
+viz.mixing_weights(ax, mu, cfg.step_dt)
+plt.show()
+
+# %% [markdown]
+# The three maps of the straight-driving sample at 1, 2 and 3 s, with the true occupancy in blue.
+
+# %%
+one, straight = pick(out, 1), samples[1]
+fig, axes = plt.subplots(3, 3, figsize=(10, 12.5))
+viz.occupancy_paths(axes, one["occ_direct"], one["occ_transport"], one["occ"], grid, cfg.report_steps,
+                    gt=straight["occ"], dt=cfg.step_dt, background=straight["drivable"][0])
+fig.tight_layout()
+plt.show()
+
+# %% [markdown]
+# How well does each branch match the true occupancy, horizon by horizon? Occupied IoU (threshold
+# 0.30, summed over the three samples before dividing) of the direct, transported and mixed maps.
+
+# %%
+steps = tuple(range(1, cfg.horizon + 1))
+iou = {name: occupied_iou(out[key], batch["occ"], batch["world_valid"], OCC_THRESHOLD, steps, cfg.step_dt)
+       for name, key in (("direct", "occ_direct"), ("transported", "occ_transport"), ("mixed", "occ"))}
+for name, table in iou.items():
+    print(f"{name:12s} IoU (%):", " ".join(f"{table[f'{s * cfg.step_dt:g}s']:5.1f}" for s in steps))
+fig, ax = plt.subplots(figsize=(6, 3.4))
+viz.horizon_profile(ax, [[table[f"{s * cfg.step_dt:g}s"] for s in steps] for table in iou.values()],
+                    dt=cfg.step_dt, labels=list(iou), ylabel="occupied IoU (%)")
+plt.show()
+
+# %% [markdown]
+# ## 4. World tokens (eq:world_token)
+#
+# $$\mathbf{w}_\tau = f_w\Big(\tfrac12 \mathrm{GAP}\big(\mathbf{H}^o_\tau + \mathbf{H}^v_\tau\big)\Big), \qquad
+# \mathbf{W} = [\mathbf{w}_1, \dots, \mathbf{w}_T]$$
+#
+# One d-dimensional token per horizon, pooled from the decoded occupancy and flow features of that
+# horizon: a compact summary of the predicted consequence of the preliminary action, which the refiner
+# reads in notebook 08.
+
+# %%
+with torch.no_grad():
+    scene = model.scene(batch)
+    feats = world_features(model.world, scene, out["traj_prelim"])
+    pooled = 0.5 * (feats["H_o"] + feats["H_v"]).mean(dim=(1, 2))  # (B*T, Cd) GAP
+    tokens = model.world.f_w(pooled).unflatten(0, (len(samples), cfg.horizon))  # (B, T, d)
+assert torch.allclose(tokens, out["world_tokens"], atol=1e-5)
+norms = out["world_tokens"].norm(dim=-1)  # (B, T)
+print(f"world tokens W {tuple(out['world_tokens'].shape)}")
+for name, row in zip(("left", "straight", "right"), norms):
+    print(f"{name:8s}: |w_tau| at 1, 2, 3 s = " + ", ".join(f"{row[s - 1]:.2f}" for s in cfg.report_steps))
+
+# %% [markdown]
+# ## What we checked
+#
+# * `warp_bev` moves a map by exactly the metric flow: whole cells exactly, fractions of a cell with the
+#   mass kept and the centroid moved by the flow.
+# * On real targets, the true flow transports the true occupancy onto the actor's true cells (IoU at
+#   least 0.8 there); the opposite sign does worse; over the whole grid a trail stays behind.
+# * The model's transported occupancy is the recursive warp of its own previous occupancy, starting from
+#   the present-occupancy head, and its final occupancy is the $\mu_\tau$ mixture of the two branches.
+# * The world tokens are $f_w$ of the pooled decoded features.
+#
+# ## Exercises
+#
+# 1. Warp the true occupancy recursively from the present (`s["occ_present"]`) with the true flow for
+#    all ten steps: how does the whole-grid IoU with `s["occ"]` fall with the horizon, and why?
+# 2. Set all $\mu_\tau$ to 1 (direct only) and to 0 (transport only) and recompute the mixed IoU table
+#    from `out["occ_direct"]` and a recursive transport.
+# 3. With the widget, move the car by half a cell along x and along y: which direction spreads it more,
+#    and what does that have to do with the cell sizes?

@@ -1,0 +1,264 @@
+# %% [markdown]
+# # 08 · World-aware refinement and gradient routing
+#
+# **What this notebook teaches.** How the predicted future flows back into the plan, and how the
+# gradients between the tasks are kept in check (paper Sec. 3.5.1-2, eq:trajectory_correction,
+# eq:trajectory_refinement, eq:gradient_routing):
+#
+# 1. the bounded, horizon-shaped correction that turns the preliminary plan into the refined plan;
+# 2. the world consequence that moved it: the same refiner, fed the world tokens of another predicted
+#    world, corrects differently (with a widget that edits the preliminary plan);
+# 3. the gradient-routing operator $\mathcal{G}_\alpha$: the forward value is unchanged and the gradient
+#    is scaled by exactly $\alpha$, on a toy tensor and on the model's three routed connections.
+#
+# **Prerequisites.** Notebooks 05 (the preliminary plan and planning tokens), 06 and 07 (the world
+# model and its world tokens $\mathbf{W}$).
+#
+# > All numbers in this notebook come from our synthetic benchmark (`data_samples/`, written by our
+# > simulator in the V2X-Seq-SPD layout) and our CPU-trained lite model, not from the paper's real
+# > V2X-Seq-SPD data.
+
+# %%
+from v2xwam_lite.notebooks import setup
+
+setup()
+
+# %%
+import matplotlib.pyplot as plt
+import torch
+from IPython.display import display
+
+from v2xwam_lite import V2XWAM, ModelConfig, viz
+from v2xwam_lite.geometry import BEVGrid
+from v2xwam_lite.losses import planning_loss, safety_loss, world_loss
+from v2xwam_lite.metrics import l2_error
+from v2xwam_lite.model.planner import action_sequence
+from v2xwam_lite.model.refine import route_gradient
+from v2xwam_lite.notebooks import batch_of, load_default_model, samples_by_command
+from v2xwam_lite.widgets import refinement_bound, refinement_explorer, refinement_figure, world_under_plan
+
+# %% [markdown]
+# ## 1. Three samples, their preliminary and refined plans
+#
+# One left-turn, one straight and one right-turn sample (as in notebook 05). We keep the planner's
+# output (`model.planner`), which holds the selected planning tokens $\mathbf{q}_{k^*,\tau}$ the forward
+# pass does not return, and the scene features, to run the world model and the refiner ourselves.
+
+# %%
+model, cfg = load_default_model()
+grid = BEVGrid(cfg.grid)
+picks = samples_by_command(cfg, commands=(1, 0, 2))
+names = ["left", "straight", "right"]
+batch = batch_of([s for _, _, s in picks.values()])
+with torch.no_grad():
+    out = model(batch)
+    scene = model.scene(batch)
+    plan = model.planner(scene["Z"], batch["ego_state"][:, :2])
+assert torch.allclose(plan["traj_prelim"], out["traj_prelim"], atol=1e-5)
+for name, (split, index, _) in zip(names, picks.values()):
+    print(f"{name:8s}: {split} sample {index}")
+
+# %% [markdown]
+# ## 2. The bounded correction (eq:trajectory_correction, eq:trajectory_refinement)
+#
+# $$\Delta\hat{\mathbf{p}}_\tau = \mathbf{s}_{ref}\, h_\tau^{\gamma_r} \odot
+# \tanh\big(f_{ref}([\mathbf{q}_{k^*,\tau}; \mathbf{w}_\tau])\big), \qquad
+# \hat{\mathbf{p}}_\tau = \mathrm{clip}\big(\hat{\mathbf{p}}^{(0)}_\tau + \Delta\hat{\mathbf{p}}_\tau,
+# -\mathbf{s}_p, \mathbf{s}_p\big), \qquad h_\tau = \tau / T$$
+#
+# Each step pairs the selected planning token with the world token of the same step. The correction is
+# at most $\mathbf{s}_{ref} h_\tau^{\gamma_r}$ per axis ($\mathbf{s}_{ref}$ = (2, 2) m and $\gamma_r$ = 1.5
+# in our configs; the paper does not give them): a few centimetres after 0.5 s, up to 2 m at 5 s. A
+# refinement, not a new manoeuvre. The actions are then recomputed from the refined waypoints.
+
+# %%
+with torch.no_grad():
+    delta = model.refiner.correction(plan["q_selected"], out["world_tokens"])  # (B, T, 2)
+bound = refinement_bound(model.refiner, cfg.horizon)  # (T, 2)
+s_p = torch.tensor(cfg.s_plan)
+assert torch.allclose(delta, out["traj_delta"], atol=1e-5)
+assert bool((delta.abs() <= bound + 1e-6).all())
+assert torch.allclose(out["traj"], torch.maximum(torch.minimum(out["traj_prelim"] + delta, s_p), -s_p), atol=1e-5)
+assert torch.allclose(out["actions"], action_sequence(out["traj"]), atol=1e-5)
+print("bound at 0.5 s, 1 s, 3 s, 5 s (m):", " ".join(f"{bound[t, 0]:.3f}" for t in (0, 1, 5, 9)))
+for b, name in enumerate(names):
+    pre, ref = (l2_error(out[k][b:b + 1], batch["traj"][b:b + 1]) for k in ("traj_prelim", "traj"))
+    print(f"{name:8s}: largest |delta| {delta[b].abs().max():.3f} m, at 5 s ({delta[b, -1, 0]:+.3f}, "
+          f"{delta[b, -1, 1]:+.3f}) m; L2 at 3 s: preliminary {pre['3s']:.2f} m, refined {ref['3s']:.2f} m")
+
+# %% [markdown]
+# Top: the preliminary (orange) and refined (red) plans over the occupancy predicted at 3 s under the
+# preliminary plan, with the true path in green. Bottom: the correction per axis against its bound.
+
+# %%
+fig, ax = plt.subplots(2, 3, figsize=(14, 8))
+step = cfg.report_steps[-1]
+for b, name in enumerate(names):
+    viz.refinement_panel(ax[0, b], out["traj_prelim"][b], out["traj"][b], grid, occ=out["occ"][b, step - 1],
+                         gt=batch["traj"][b], title=name)
+    viz.correction_profile(ax[1, b], delta[b], bound, cfg.step_dt)
+fig.tight_layout()
+plt.show()
+
+# %% [markdown]
+# ## 3. The world consequence that moved it
+#
+# The correction is a function of the world tokens. Feed the refiner the tokens of another predicted
+# world, keeping the preliminary plan and the planning tokens, and the correction changes:
+#
+# * **RSU message muted in the world branch** (`mute_world_message=True`, the paper's Sec. 4.5.2
+#   analysis): the planner still sees the message, so $\hat{\mathbf{P}}^{(0)}$ is unchanged, but the world
+#   model predicts without it;
+# * **a world in which the ego stands still**: the world model run under a zero plan.
+#
+# With world-action coupling switched off (`coupling=False`, same weights), there is no refinement at
+# all: $\hat{\mathbf{P}} = \hat{\mathbf{P}}^{(0)}$.
+
+# %%
+with torch.no_grad():
+    muted = model(batch, mute_world_message=True)
+    still_tokens = world_under_plan(model, scene, torch.zeros_like(plan["traj_prelim"]))["world_tokens"]
+    delta_still = model.refiner.correction(plan["q_selected"], still_tokens)  # (B, T, 2)
+assert torch.allclose(muted["traj_prelim"], out["traj_prelim"], atol=1e-5)
+for b, name in enumerate(names):
+    dm = (muted["traj_delta"][b] - delta[b]).abs().max()
+    ds = (delta_still[b] - delta[b]).abs().max()
+    print(f"{name:8s}: correction changes by up to {dm:.3f} m with the message muted, {ds:.3f} m in the "
+          f"standing-still world")
+uncoupled = V2XWAM(cfg.replace(coupling=False)).eval()
+uncoupled.load_state_dict(model.state_dict())
+with torch.no_grad():
+    plain = uncoupled(batch)
+assert torch.equal(plain["traj"], plain["traj_prelim"])
+
+# %% [markdown]
+# The refined plans with the full world (red) and with the world predicted without the RSU message
+# (purple, dashed), over the full world's occupancy at 3 s.
+
+# %%
+fig, ax = plt.subplots(1, 3, figsize=(14, 4.8))
+for b, name in enumerate(names):
+    viz.refinement_panel(ax[b], out["traj_prelim"][b], out["traj"][b], grid, occ=out["occ"][b, step - 1],
+                         alt=muted["traj"][b], alt_label="refined, message muted", title=name)
+fig.tight_layout()
+plt.show()
+
+# %% [markdown]
+# **Widget.** Edit the preliminary plan of the left-turn sample (speed scale, lateral offset): the world
+# model predicts the world under the edited plan and the refiner answers with its correction. The
+# static figure shows the plan driven at half speed.
+
+# %%
+one_scene = {k: scene[k][:1] for k in ("Z", "F_w", "F_h")}
+one_plan = {k: plan[k][:1] for k in ("traj_prelim", "q_selected")}
+fig, stats = refinement_figure(model, one_scene, one_plan, grid, speed_scale=0.5, step=step, dt=cfg.step_dt)
+display(fig)
+print(f"half speed: largest correction {stats['max_correction']:.3f} m")
+
+# %%
+# NBVAL_IGNORE_OUTPUT
+refinement_explorer(model, one_scene, one_plan, grid, step=step, dt=cfg.step_dt)
+
+# %% [markdown]
+# ## 4. Gradient routing (eq:gradient_routing)
+#
+# $$\mathcal{G}_\alpha(\mathbf{x}) = \mathrm{sg}(\mathbf{x}) + \alpha\,[\mathbf{x} - \mathrm{sg}(\mathbf{x})]$$
+#
+# Forward, $\mathbf{x} - \mathrm{sg}(\mathbf{x})$ is exactly zero, so $\mathcal{G}_\alpha(\mathbf{x}) = \mathbf{x}$
+# bit for bit; backward, only the second term has a gradient, $\alpha$ times the incoming one. The model
+# uses three coefficients (Sec. 4.1.2): scene to planner 0.03 (on $\mathbf{Z}$ entering the planner),
+# action to world 0.05 (on $\hat{\mathbf{P}}^{(0)}, \hat{\mathbf{A}}$ entering the world model), world to
+# action 0.05 (on $\mathbf{W}$ entering the refiner). Inference is untouched; only how strongly each task's
+# loss pushes on the other's inputs changes.
+
+# %%
+alphas = {"scene -> planner": cfg.alpha_scene_plan, "action -> world": cfg.alpha_action_world,
+          "world -> action": cfg.alpha_world_action}
+paper = ModelConfig.paper()
+assert tuple(alphas.values()) == (0.03, 0.05, 0.05)
+assert (paper.alpha_scene_plan, paper.alpha_action_world, paper.alpha_world_action) == (0.03, 0.05, 0.05)
+x = torch.linspace(-2.0, 2.0, 9, requires_grad=True)
+upstream = torch.arange(1.0, 10.0)  # an arbitrary incoming gradient
+for name, alpha in alphas.items():
+    y = route_gradient(x, alpha)
+    (g,) = torch.autograd.grad(y, x, grad_outputs=upstream)
+    assert torch.equal(y, x)  # the forward value is exactly x
+    assert torch.equal(g, alpha * upstream)  # the gradient is exactly alpha times the incoming one
+    print(f"{name:16s}: alpha = {alpha:.2f}; forward unchanged, gradient = {alpha:.2f} x incoming")
+
+# %% [markdown]
+# The same inside the model. For each routed connection we make the tensor that crosses it a leaf,
+# pass it through $\mathcal{G}_\alpha$ into the downstream module, backpropagate that module's loss, and
+# compare with $\alpha = 1$: the gradient reaching the leaf is $\alpha$ times smaller, the loss itself is
+# the same.
+
+# %%
+def routed_gradient(alpha, leaf, downstream):
+    """Gradient at ``leaf`` of ``downstream(G_alpha(leaf))``, and that loss value."""
+    leaf = leaf.detach().requires_grad_()
+    loss = downstream(route_gradient(leaf, alpha))
+    (g,) = torch.autograd.grad(loss, leaf)
+    return g, float(loss.detach())
+
+
+def planner_loss(Z):
+    """scene -> planner: the planning loss of the plan made from the latents Z."""
+    p = model.planner(Z, batch["ego_state"][:, :2])
+    return planning_loss({**p, "traj": p["traj_prelim"]}, batch)["plan"]
+
+
+def world_model_loss(P):
+    """action -> world: the world loss of the future predicted under the plan P and its actions."""
+    w = model.world(scene["F_w"], scene["F_h"], scene["Z"].mean(dim=1), P, action_sequence(P))
+    return world_loss(w, batch)["world"]
+
+
+def refined_plan_loss(W):
+    """world -> action: planning and safety losses of the plan refined with the world tokens W."""
+    r = model.refiner(out["traj_prelim"], plan["q_selected"], W)
+    return planning_loss({**out, "traj": r["traj"]}, batch)["plan"] + safety_loss(r, batch, grid=grid)["safe"]
+
+
+downstream = {"scene -> planner": (scene["Z"], planner_loss),
+              "action -> world": (out["traj_prelim"], world_model_loss),
+              "world -> action": (out["world_tokens"], refined_plan_loss)}
+norms = {}
+for name, (leaf, f) in downstream.items():
+    g_routed, loss_routed = routed_gradient(alphas[name], leaf, f)
+    g_full, loss_full = routed_gradient(1.0, leaf, f)
+    assert loss_routed == loss_full
+    assert torch.allclose(g_routed, alphas[name] * g_full, rtol=1e-5, atol=1e-12)
+    norms[name] = (float(g_full.norm()), float(g_routed.norm()))
+    print(f"{name:16s}: loss {loss_full:.3f}; |grad| without routing {norms[name][0]:.2e}, "
+          f"with G_alpha {norms[name][1]:.2e} (ratio {norms[name][1] / max(norms[name][0], 1e-30):.3f})")
+model.zero_grad(set_to_none=True)
+
+# %%
+fig, ax = plt.subplots(figsize=(6, 3.2))
+pos = torch.arange(len(norms), dtype=torch.float32)
+ax.bar(pos - 0.2, [n[0] for n in norms.values()], width=0.4, label="alpha = 1")
+ax.bar(pos + 0.2, [n[1] for n in norms.values()], width=0.4, label="alpha of the paper")
+ax.set_xticks(pos, list(norms), fontsize=8)
+ax.set_yscale("log")
+ax.set_ylabel("|gradient at the connection|")
+ax.legend(fontsize=7)
+plt.show()
+
+# %% [markdown]
+# ## What we checked
+#
+# * The correction is $\mathbf{s}_{ref} h_\tau^{\gamma_r} \tanh(f_{ref}(\cdot))$, within its bound; the refined
+#   plan is the clipped sum and its actions are recomputed from it; the forward pass returns exactly these.
+# * The correction depends on the predicted world: other world tokens (message muted, ego standing still)
+#   give another correction; without world-action coupling the refined plan is the preliminary one.
+# * $\mathcal{G}_\alpha$ leaves values bit-identical and multiplies gradients by exactly $\alpha$; in the
+#   model, the gradient crossing each of the three connections is $\alpha$ = 0.03, 0.05, 0.05 times the
+#   unrouted one while the loss is unchanged.
+#
+# ## Exercises
+#
+# 1. With the widget, find an edit of the preliminary plan that the refiner corrects most. Does the
+#    correction point back toward the planner's plan?
+# 2. Replace the world tokens by zeros in `model.refiner.correction`: how much of the correction is left?
+# 3. Why does the scene-to-planner connection get the smallest coefficient? Compare the three unrouted
+#    gradient norms above.

@@ -1,0 +1,225 @@
+# %% [markdown]
+# # 09 · Training and evaluation
+#
+# **What this notebook teaches.** How V2X-WAM is trained and scored (paper Sec. 3.5.3, 4.1.2 and 4.1.3):
+#
+# 1. the loss terms and their weights (Table 1), and every part of the total loss on one batch;
+# 2. how the two joint weights balance planning against the future world (with a widget);
+# 3. a short, deterministic training run through the library's `Trainer`, and its loss curve;
+# 4. the metric tables of the shipped checkpoint against training-free baselines on the validation
+#    split, next to the numbers the paper reports.
+#
+# **Prerequisites.** Notebooks 01 and 05 to 08 (what each output means).
+#
+# > All numbers measured in this notebook come from our synthetic benchmark (`data_samples/`, written by
+# > our simulator in the V2X-Seq-SPD layout) and our CPU-trained lite model, not from the paper's real
+# > V2X-Seq-SPD data. The paper's own numbers appear only in the tables' last group, labelled as such;
+# > they were not measured here and are not comparable with ours.
+
+# %%
+from v2xwam_lite.notebooks import setup
+
+setup()
+
+# %%
+import tempfile
+
+import matplotlib.pyplot as plt
+import torch
+from IPython.display import display
+from torch.utils.data import DataLoader
+
+from v2xwam_lite import LossWeights, ModelConfig, TrainConfig, viz
+from v2xwam_lite.data import collate
+from v2xwam_lite.evaluate import evaluate_model, table_markdown
+from v2xwam_lite.geometry import BEVGrid
+from v2xwam_lite.losses import total_loss
+from v2xwam_lite.notebooks import batch_of, load_default_model, open_dataset, samples_by_command
+from v2xwam_lite.train import Trainer
+from v2xwam_lite.widgets import loss_balance_explorer, loss_balance_figure
+
+# %% [markdown]
+# ## 1. The loss terms and their weights (Table 1, eq:total_loss)
+#
+# $$\mathcal{L} = \mathcal{L}_{plan} + \mathcal{L}_{safe} + \lambda_{world}\,\mathcal{L}_{world}, \qquad
+# \mathcal{L}_{world} = \mathcal{L}_{occ} + \lambda_{flow}\,\mathcal{L}_{flow}$$
+#
+# `LossWeights()` holds Table 1 of the paper; the constants the paper leaves open (anchor horizons,
+# Tversky weights, margins, ...) are further fields, each documented in `config.py`.
+
+# %%
+weights = LossWeights()
+table1 = {"Planning": {"best": 1.00, "top": 1.25, "mode": 0.35, "act": 0.15, "tail": 0.70, "prog": 0.30,
+                       "smooth": 0.04, "div": 0.015},
+          "Safety": {"col": 4.00, "road": 1.25},
+          "Occupancy": {"tv": 0.75, "dir": 0.20, "pres": 0.50},
+          "Flow": {"epe": 0.25, "mot": 0.20, "bg": 0.005},
+          "Joint": {"world": 1.00, "flow": 2.00}}
+for group, values in table1.items():
+    print(f"{group:10s}", "  ".join(f"lambda_{k} = {getattr(weights, k):g}" for k in values))
+assert all(getattr(weights, k) == v for values in table1.values() for k, v in values.items())
+
+# %% [markdown]
+# ## 2. Every part of the total loss on one batch (eq:planning_loss .. eq:total_loss)
+#
+# `total_loss(outputs, batch, weights, grid)` returns the loss and a dict of named parts. Each part is
+# already a weighted contribution, so each group is the sum of its members (documented in `losses.py`):
+#
+# * plan = plan_best + plan_top + plan_mode + plan_act + reg_tail + reg_prog + reg_smooth + reg_div
+# * safe = safe_col + safe_road
+# * occ = occ_final + occ_direct + occ_present; flow = flow_reg + flow_motion + flow_bg
+# * world = occ + $\lambda_{flow}$ flow; total = plan + safe + $\lambda_{world}$ world
+#
+# We use the shipped checkpoint on the three validation samples of notebooks 05 and 08 (left turn,
+# straight, right turn).
+
+# %%
+model, cfg = load_default_model()
+grid = BEVGrid(cfg.grid)
+batch = batch_of([s for _, _, s in samples_by_command(cfg, commands=(1, 0, 2)).values()])
+with torch.no_grad():
+    out = model(batch)
+    loss, parts = total_loss(out, batch, weights, grid)
+for group, keys in viz.LOSS_GROUPS.items():
+    print(f"{group:5s} = {float(parts[group]):8.4f} = " + " + ".join(f"{k} {float(parts[k]):.4f}" for k in keys))
+print(f"world = {float(parts['world']):.4f}; total = {float(loss):.4f}")
+
+# %%
+fig, ax = plt.subplots(figsize=(6, 4.2))
+viz.loss_parts(ax, parts, weights.world, weights.flow)
+ax.set_title("each part's contribution to the total (log scale)", fontsize=9)
+plt.show()
+
+# %%
+for group, keys in viz.LOSS_GROUPS.items():
+    assert torch.allclose(parts[group], sum(parts[k] for k in keys), rtol=1e-5)
+assert torch.allclose(parts["world"], parts["occ"] + weights.flow * parts["flow"], rtol=1e-5)
+assert torch.allclose(loss, parts["plan"] + parts["safe"] + weights.world * parts["world"], rtol=1e-5)
+assert abs(sum(viz.loss_contributions(parts, weights.world, weights.flow).values()) - float(loss)) < 1e-3 * float(loss)
+
+# %% [markdown]
+# ## 3. Balancing planning and the world
+#
+# The share of each group in the total, and its contribution. The widget changes $\lambda_{world}$ and
+# $\lambda_{flow}$; the group losses do not depend on them, so the new total is exact without rerunning
+# the model.
+
+# %%
+fig, shares = loss_balance_figure(parts, weights.world, weights.flow)
+display(fig)
+print("shares of the total:", ", ".join(f"{g} {100 * shares[g]:.1f} %" for g in viz.LOSS_GROUPS))
+
+# %%
+# NBVAL_IGNORE_OUTPUT
+loss_balance_explorer(parts, weights.world, weights.flow)
+
+# %% [markdown]
+# ## 4. A short training run (Sec. 4.1.2)
+#
+# `Trainer` is the recipe of the paper: AdamW with a separate world-model group (learning rate x1.25,
+# weight decay 5e-4), linear warm-up over the first 6 % of the steps then cosine decay, gradient clipping
+# at 2.0, an EMA of the weights, the Sec. 4.1.2 augmentations, and checkpoints with every piece of state
+# needed for a bit-exact resume. The real recipe is `python -m v2xwam_lite train --data ...`.
+#
+# Here we train the `tiny` preset (a 32 x 32 grid) for 30 steps on four training samples, with a higher
+# learning rate (1e-3) than the paper's 2e-4. This is the classic first check of a training loop: it must
+# be able to fit a handful of samples. It is not a useful model. Everything is seeded, so on the same
+# machine the run repeats exactly; the progress bar is off (`TQDM_DISABLE`, set by `setup()`).
+
+# %%
+tiny = ModelConfig.tiny()
+train_set = open_dataset("train", tiny)
+few = [train_set[i] for i in range(0, len(train_set), len(train_set) // 4)][:4]
+recipe = TrainConfig(batch_size=4, lr=1e-3, max_steps=30, log_every=1, seed=0)
+with tempfile.TemporaryDirectory() as run_dir:
+    trainer = Trainer(tiny, recipe, few, None, run_dir, progress=False)
+    summary = trainer.fit()
+    rows = trainer.train_log.rows()  # the run's train_log.jsonl, one row per step
+    again = Trainer(tiny, recipe, few, None, run_dir + "/again", progress=False)
+    again.fit(stop_after=3)
+    rows_again = again.train_log.rows()
+print(f"{summary['step']} optimizer steps, {summary['epoch']} epochs of {len(few)} samples")
+for r in rows[::6] + rows[-1:]:
+    print(f"step {r['step']:2d}: loss {r['loss']:.3f} (plan {r['plan']:.3f}, safe {r['safe']:.3f}, "
+          f"world {r['world']:.3f}), lr {r['lr']:.2e}")
+
+# %% [markdown]
+# Checks: a second trainer with the same seed repeats the first steps bit for bit, and the loss falls.
+
+# %%
+assert [r["loss"] for r in rows_again] == [r["loss"] for r in rows[:3]]
+first, last = (sum(r["loss"] for r in part) / len(part) for part in (rows[:5], rows[-5:]))
+assert last < 0.9 * first, "30 steps on four samples lower the loss"
+print(f"mean loss of the first five steps {first:.3f}, of the last five {last:.3f}")
+
+# %%
+fig, ax = plt.subplots(1, 2, figsize=(11, 3.6))
+viz.training_curves(ax[0], rows, keys=("loss",))
+viz.training_curves(ax[1], rows, keys=("plan", "safe", "world"), log=True)
+ax[0].set_title("total loss", fontsize=9)
+ax[1].set_title("groups", fontsize=9)
+fig.tight_layout()
+plt.show()
+
+# %% [markdown]
+# ## 5. Evaluation: the shipped checkpoint against the baselines (Sec. 4.1.3, Tables 2 and 3)
+#
+# `evaluate_model` runs the model and three training-free baselines over the validation split with one
+# metric implementation (`metrics.py`): L2 error averaged from now up to each horizon, collision rate
+# against the future vehicles (collisions the true path also has are excluded), occupied IoU at the
+# 0.30 threshold, dynamic-flow end-point error, and the transmission cost in bytes per second. The
+# baselines: the constant-velocity plan (the planner's own prior with $\rho = 1$), the present occupancy
+# held still, and the present vehicles moved by their current velocity.
+#
+# Each table has two groups. The first is measured here, on the synthetic benchmark. The second holds the
+# numbers the paper's authors report on real V2X-Seq-SPD: copied from the paper, never measured here,
+# and not comparable with the first group (other data, another scale of model and training).
+
+# %%
+loader = DataLoader(open_dataset("val", cfg), batch_size=8, shuffle=False, collate_fn=collate)
+result = evaluate_model(model, loader, cfg, label="V2X-WAM, lite preset (ours, EMA)",
+                        data_label="synthetic benchmark (validation split)")
+print(table_markdown(result["planning"]))
+print(table_markdown(result["world"]))
+
+# %%
+m = result["metrics"]
+assert result["samples"] == len(loader.dataset)
+assert m["model"]["bytes_per_s"] == 2 * 49_200 == 98_400  # 12 x 64 x 64 INT8 + 12 float32 scales at 2 Hz
+groups = [g["name"] for g in result["planning"]["groups"]]
+assert groups[0].startswith("Measured here") and "not measured here" in groups[1]
+assert all(0.0 <= m[k]["iou_avg"] <= 100.0 for k in ("model", "hold", "extrapolate"))
+
+# %%
+fig, ax = plt.subplots(1, 2, figsize=(11, 3.4))
+hz = ("1s", "2s", "3s")
+for key, label in (("model", "V2X-WAM lite"), ("cv", "constant velocity")):
+    ax[0].plot([1, 2, 3], [m[key][f"l2_{h}"] for h in hz], "o-", label=label)
+for key, label in (("model", "V2X-WAM lite"), ("hold", "present held"), ("extrapolate", "extrapolated")):
+    ax[1].plot([1, 2, 3], [m[key][f"iou_{h}"] for h in hz], "o-", label=label)
+for a, name in zip(ax, ("L2 error (m)", "occupied IoU (%)")):
+    a.set_xlabel("horizon (s)")
+    a.set_ylabel(name)
+    a.set_xticks([1, 2, 3])
+    a.legend(fontsize=7)
+fig.suptitle("measured on the synthetic benchmark (validation split)", fontsize=9)
+fig.tight_layout()
+plt.show()
+
+# %% [markdown]
+# ## What we checked
+#
+# * `LossWeights()` is Table 1; every group of `total_loss` is the sum of its parts and the total is
+#   $\mathcal{L}_{plan} + \mathcal{L}_{safe} + \lambda_{world}(\mathcal{L}_{occ} + \lambda_{flow}\mathcal{L}_{flow})$.
+# * The `Trainer` run is deterministic (a second run repeats the first steps exactly) and fits four samples.
+# * The evaluation scores the model and the baselines on every validation sample with one metric code,
+#   the transmission cost is 98,400 B/s, and the paper's numbers sit in their own, labelled group.
+#
+# ## Exercises
+#
+# 1. Train the tiny model with `TrainConfig(lr=2e-4)` (the paper's value) for the same 30 steps: how
+#    much of the drop in the loss is left?
+# 2. Set $\lambda_{world} = 0$ with the widget: which share takes over? What would you expect of the
+#    world metrics of a model trained that way?
+# 3. On which horizon is the gap between the model and the constant-velocity baseline largest, and
+#    which route commands contribute most to it (`samples_by_command`, notebook 05)?
