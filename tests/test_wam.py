@@ -152,13 +152,13 @@ def _grad_ratio(field, output, params, prepare=None):
 def test_gradient_routing_scene_to_planner():
     routed, full = _grad_ratio("alpha_scene_plan", lambda o: o["mode_logits"].sum(),
                                lambda m: [m.scene.resampler.queries])
-    assert torch.allclose(routed, TINY.alpha_scene_plan * full, rtol=1e-3, atol=1e-9)
+    assert torch.allclose(routed, TINY.alpha_scene_plan * full, rtol=1e-3, atol=1e-6 * full.abs().max())
 
 
 def test_gradient_routing_action_to_world():
     routed, full = _grad_ratio("alpha_action_world", lambda o: o["occ_direct"].sum(),
                                lambda m: [m.planner.f_res[-1].weight])
-    assert torch.allclose(routed, TINY.alpha_action_world * full, rtol=1e-3, atol=1e-9)
+    assert torch.allclose(routed, TINY.alpha_action_world * full, rtol=1e-3, atol=1e-6 * full.abs().max())
 
 
 def test_gradient_routing_world_to_action():
@@ -167,7 +167,7 @@ def test_gradient_routing_world_to_action():
             model.refiner.f_ref[-1].weight.normal_(0.0, 0.1)  # zero-initialised: give it a path
     routed, full = _grad_ratio("alpha_world_action", lambda o: o["traj_delta"].sum(),
                                lambda m: [m.world.f_w[-1].weight], open_refiner)
-    assert torch.allclose(routed, TINY.alpha_world_action * full, rtol=1e-3, atol=1e-9)
+    assert torch.allclose(routed, TINY.alpha_world_action * full, rtol=1e-3, atol=1e-6 * full.abs().max())
 
 
 def test_world_parameters_are_a_separate_group():

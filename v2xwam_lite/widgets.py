@@ -21,7 +21,7 @@ import torch
 from matplotlib.figure import Figure
 
 from . import viz
-from .model.comm import SCALE_FLOOR, dense_message_nbytes
+from .model.comm import dense_message_nbytes, symmetric_codes
 
 SLIDER_STYLE = {"description_width": "initial"}
 
@@ -43,13 +43,8 @@ def quantize_symmetric(x: torch.Tensor, bits: int = 8) -> tuple[torch.Tensor, to
         raise ValueError(f"quantize_symmetric: bits must be in 2..16, got {bits}")
     if x.dim() < 2:
         raise ValueError(f"quantize_symmetric: expected (B, C, ...), got {tuple(x.shape)}")
-    q_max = 2 ** (int(bits) - 1) - 1
-    x = x.detach().float()
-    amax = x.abs().flatten(2).amax(dim=2) if x.dim() > 2 else x.abs()  # (B, C)
-    scales = (amax / q_max).clamp_min(SCALE_FLOOR)  # s_c (B, C)
-    s = scales.reshape(scales.shape + (1,) * (x.dim() - 2))  # (B, C, 1, ...)
-    q = torch.round(x / s).clamp(-q_max, q_max).to(torch.int32)  # (B, C, ...)
-    return q, scales
+    q, scales = symmetric_codes(x, 2 ** (int(bits) - 1) - 1)  # (B, C, ...), (B, C)
+    return q.to(torch.int32), scales
 
 
 def dequantize_symmetric(q: torch.Tensor, scales: torch.Tensor) -> torch.Tensor:

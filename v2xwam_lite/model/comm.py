@@ -37,12 +37,20 @@ def quantize_int8(x: torch.Tensor, q_max: int = 127) -> tuple[torch.Tensor, torc
     """
     if x.dim() < 2:
         raise ValueError(f"quantize_int8: expected (B, C, ...), got {tuple(x.shape)}")
+    q, scales = symmetric_codes(x, q_max)
+    return q.to(torch.int8), scales
+
+
+def symmetric_codes(x: torch.Tensor, q_max: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The arithmetic of eq:quantization for any q_max: float codes clip(round(C / s_c)) and s_c.
+
+    x: (B, C, ...) -> codes (B, C, ...) float32 integers in [-q_max, q_max], scales (B, C). No gradient.
+    """
     x = x.detach().float()
     amax = x.abs().flatten(2).amax(dim=2) if x.dim() > 2 else x.abs()  # (B, C)
     scales = (amax / q_max).clamp_min(SCALE_FLOOR)  # s_c (B, C)
     s = scales.reshape(scales.shape + (1,) * (x.dim() - 2))  # (B, C, 1, ...)
-    q = torch.round(x / s).clamp(-q_max, q_max).to(torch.int8)  # (B, C, ...)
-    return q, scales
+    return torch.round(x / s).clamp(-q_max, q_max), scales  # (B, C, ...)
 
 
 def dequantize_int8(q: torch.Tensor, scales: torch.Tensor) -> torch.Tensor:
