@@ -50,6 +50,7 @@ from torch.utils.data import Dataset
 
 from ..config import GridConfig
 from ..geometry import BEVGrid, Transform3D, points_in_boxes_2d, wrap_angle
+from ..model.fusion import temporal_confidence  # eq:temporal_confidence, shared with the model
 from .raster import box_id_raster, drivable_raster, flow_targets, points_to_bev, rasterize_boxes
 from .spd import SIDE_DIRS, Box3D, SPDLayout
 
@@ -69,15 +70,6 @@ _NO_TRACK = ("", "-1")
 
 
 # --------------------------------------------------------------------------- small pieces
-def temporal_confidence(dt: float, tau_c: float) -> float:
-    """kappa_t = exp(-|dt| / tau_c) (eq:temporal_confidence).
-
-    Args:
-        dt: t_inf - t_veh, seconds. tau_c: seconds (ModelConfig.tau_c).
-    """
-    return math.exp(-abs(dt) / tau_c)
-
-
 def pair_geometry(inf_to_ego: Transform3D, dt: float, tau_c: float) -> np.ndarray:
     """g_t = [dx, dy, sin dpsi, cos dpsi, dt, kappa_t] (eq:pair_geometry).
 
