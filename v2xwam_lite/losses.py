@@ -356,23 +356,39 @@ def safety_loss(outputs: dict, batch: dict, weights: LossWeights = LossWeights()
 
 
 # --------------------------------------------------------------------------- occupancy
-def _hard_mean(values: torch.Tensor, mask: torch.Tensor, fraction: float) -> torch.Tensor | None:
-    """Mean of the largest ``ceil(fraction n)`` of the n masked values (None when n = 0).
+def _valid_cells(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None):
+    """The valid cells of ``pred`` and ``target`` as flat vectors (views when every cell is valid).
+
+    Selecting once, before the loss, lets every per-cell operation run without a mask.
+    """
+    if mask is None or bool(mask.all()):
+        return pred.reshape(-1), target.reshape(-1)
+    lead = mask.dim()
+    while lead > 1 and mask.shape[lead - 1] == 1:  # trailing singleton dims: whole planes
+        lead -= 1
+    if lead < mask.dim():                          # e.g. (B, T, 1, 1): select planes, no cell mask
+        keep = mask.reshape(mask.shape[:lead])
+        return pred[keep].reshape(-1), target[keep].reshape(-1)
+    mask = mask.expand_as(pred)
+    return pred[mask], target[mask]
+
+
+def _hard_mean(values: torch.Tensor, fraction: float) -> torch.Tensor | None:
+    """Mean of the largest ``ceil(fraction n)`` of the n values of a flat vector (None when n = 0).
 
     Exactly the top-k mean, computed from the k-th largest value (``kthvalue``) so that no copy
     of the selected cells is made: sum of the values above it plus the ties that complete k.
     """
-    n = int(mask.sum())
+    n = values.numel()
     if n == 0:
         return None
     k = max(1, math.ceil(fraction * n))
-    filled = torch.where(mask, values, torch.full_like(values, -math.inf)).flatten()
-    thr = filled.kthvalue(filled.numel() - k + 1).values                      # k-th largest
-    above = mask & (values > thr)
+    thr = values.kthvalue(n - k + 1).values                                   # k-th largest
+    above = values > thr
     return (torch.where(above, values, torch.zeros_like(values)).sum() + (k - above.sum()) * thr) / k
 
 
-def hbce(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
+def hbce(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None,
          hard_fraction: float = LossWeights.hbce_hard_fraction, pos_weight: float = LossWeights.hbce_pos_weight,
          eps: float = LossWeights.eps) -> torch.Tensor:
     """Hard-pixel balanced binary cross-entropy HBCE (the first term of eq:occupancy_criterion).
@@ -386,35 +402,38 @@ def hbce(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
     0.30 decision threshold.
 
     Args:
-        pred: (...) probabilities. target: (...) in [0, 1]. mask: (...) bool valid cells.
+        pred: (...) probabilities. target: (...) in [0, 1]. mask: (...) bool valid cells, or
+            None (every cell valid).
     Returns:
         scalar.
     """
-    p = pred.clamp(eps, 1.0 - eps)
-    bce = -(pos_weight * target * torch.log(p) + (1.0 - target) * torch.log1p(-p))  # (...)
-    hard = _hard_mean(bce, mask, hard_fraction)
+    p, t = _valid_cells(pred, target, mask)
+    p = p.clamp(eps, 1.0 - eps)
+    bce = -(pos_weight * t * torch.log(p) + (1.0 - t) * torch.log1p(-p))  # (n,)
+    hard = _hard_mean(bce, hard_fraction)
     return pred.sum() * 0.0 if hard is None else hard
 
 
-def tversky(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
+def tversky(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None,
             alpha: float = LossWeights.tv_alpha, beta: float = LossWeights.tv_beta,
             eps: float = LossWeights.eps) -> torch.Tensor:
     """Tversky loss 1 - (TP + eps) / (TP + alpha FP + beta FN + eps) over the valid cells (eq:tversky).
 
-    Soft counts from probabilities, pooled over the batch. pred, target, mask: (...).
+    Soft counts from probabilities, pooled over the batch. pred, target, mask: (...); mask None
+    means every cell is valid. FP = sum p (1 - t) = sum p - TP and FN = sum (1 - p) t = sum t - TP.
     """
-    m = mask.to(pred.dtype)
-    tp = (pred * target * m).sum()
-    fp = (pred * (1.0 - target) * m).sum()
-    fn = ((1.0 - pred) * target * m).sum()
+    p, t = _valid_cells(pred, target, mask)
+    tp = (p * t).sum()
+    fp, fn = p.sum() - tp, t.sum() - tp
     return 1.0 - (tp + eps) / (tp + alpha * fp + beta * fn + eps)
 
 
-def occupancy_criterion(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
+def occupancy_criterion(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None,
                         weights: LossWeights = LossWeights()) -> torch.Tensor:
     """Occupancy criterion Phi_occ = HBCE + lambda_Tv Tv (eq:occupancy_criterion)."""
-    return (hbce(pred, target, mask, weights.hbce_hard_fraction, weights.hbce_pos_weight, weights.eps)
-            + weights.tv * tversky(pred, target, mask, weights.tv_alpha, weights.tv_beta, weights.eps))
+    p, t = _valid_cells(pred, target, mask)
+    return (hbce(p, t, None, weights.hbce_hard_fraction, weights.hbce_pos_weight, weights.eps)
+            + weights.tv * tversky(p, t, None, weights.tv_alpha, weights.tv_beta, weights.eps))
 
 
 def occupancy_loss(outputs: dict, batch: dict, weights: LossWeights = LossWeights()) -> dict:
@@ -427,41 +446,42 @@ def occupancy_loss(outputs: dict, batch: dict, weights: LossWeights = LossWeight
         dict occ_final, occ_direct, occ_present, occ.
     """
     target = batch["occ"].to(outputs["occ"].dtype)                             # (B, T, X, Y)
-    mask = batch["world_valid"].bool()[:, :, None, None].expand_as(target)
+    mask = batch["world_valid"].bool()[:, :, None, None]                       # (B, T, 1, 1)
     pres_t = batch["occ_present"].to(outputs["occ_present"].dtype)             # (B, X, Y)
     parts = {
         "occ_final": occupancy_criterion(outputs["occ"], target, mask, weights),
         "occ_direct": weights.dir * occupancy_criterion(outputs["occ_direct"], target, mask, weights),
-        "occ_present": weights.pres * occupancy_criterion(outputs["occ_present"], pres_t,
-                                                          torch.ones_like(pres_t, dtype=torch.bool), weights),
+        "occ_present": weights.pres * occupancy_criterion(outputs["occ_present"], pres_t, None, weights),
     }
     parts["occ"] = sum(parts.values())
     return parts
 
 
 # --------------------------------------------------------------------------- flow
-def flow_local_error(pred: torch.Tensor, gt: torch.Tensor, weights: LossWeights = LossWeights()) -> torch.Tensor:
+def flow_local_error(pred: torch.Tensor, gt: torch.Tensor, weights: LossWeights = LossWeights(),
+                     dim: int = 2) -> torch.Tensor:
     """Local flow error e_flow = sum_d SL1(V_d, V*_d) + lambda_EPE ||V - V*|| (eq:flow_local_error).
 
     Args:
-        pred, gt: (B, T, 2, X, Y) flow in metres.
+        pred, gt: flow in metres with the (dx, dy) axis at ``dim``: (B, T, 2, X, Y) maps
+            (dim 2) or (n, 2) cells (dim -1).
     Returns:
-        (B, T, X, Y).
+        the error with ``dim`` removed, e.g. (B, T, X, Y).
     """
-    sl1 = F.smooth_l1_loss(pred, gt, reduction="none", beta=weights.sl1_beta).sum(2)
-    return sl1 + weights.epe * safe_norm(pred - gt, dim=2)
+    sl1 = F.smooth_l1_loss(pred, gt, reduction="none", beta=weights.sl1_beta).sum(dim)
+    return sl1 + weights.epe * safe_norm(pred - gt, dim=dim)
 
 
 def motion_target(gt: torch.Tensor, delta_m: float = LossWeights.motion_delta,
-                  s_m: float = LossWeights.motion_scale) -> torch.Tensor:
+                  s_m: float = LossWeights.motion_scale, dim: int = 2) -> torch.Tensor:
     """Soft motion target m* = clip((||V*|| - delta_m) / s_m, 0, 1) (eq:motion_target).
 
     Args:
-        gt: (B, T, 2, X, Y) flow in metres per step.
+        gt: flow in metres per step with the (dx, dy) axis at ``dim``, e.g. (B, T, 2, X, Y).
     Returns:
-        (B, T, X, Y) in [0, 1].
+        ``gt`` without ``dim``, e.g. (B, T, X, Y), in [0, 1].
     """
-    return ((safe_norm(gt, dim=2) - delta_m) / s_m).clamp(0.0, 1.0)
+    return ((safe_norm(gt, dim=dim) - delta_m) / s_m).clamp(0.0, 1.0)
 
 
 def flow_loss(outputs: dict, batch: dict, weights: LossWeights = LossWeights()) -> dict:
@@ -471,6 +491,7 @@ def flow_loss(outputs: dict, batch: dict, weights: LossWeights = LossWeights()) 
     cells of world-valid horizons. flow_reg is the weighted local error over Gamma; flow_motion
     is lambda_mot times the motion-confidence BCE over Gamma; flow_bg is lambda_mot lambda_bg
     BCE(z, 0) plus lambda_bg ||V|| over Gamma-bar. Only ``flow`` and ``motion_logits`` are read.
+    Gamma holds a few hundred cells per sample, so its terms are computed on those cells only.
 
     Returns:
         dict flow_reg, flow_motion, flow_bg, flow.
@@ -480,16 +501,19 @@ def flow_loss(outputs: dict, batch: dict, weights: LossWeights = LossWeights()) 
     wv = batch["world_valid"].bool()[:, :, None, None]                         # (B, T, 1, 1)
     fv = batch["flow_valid"].bool()
     omega = time_weights(weights.flow_time_weights, pred.shape[1], "flow_time_weights", pred)
-    w = omega[None, :, None, None] * (fv & wv).to(pred.dtype)                  # (B, T, X, Y)
-    bg = (~fv & wv).to(pred.dtype)
-    den, den_bg = w.sum() + weights.eps, bg.sum() + weights.eps
-    bce_m = F.binary_cross_entropy_with_logits(z, motion_target(gt, weights.motion_delta, weights.motion_scale),
-                                               reduction="none")
-    bce_0 = F.binary_cross_entropy_with_logits(z, torch.zeros_like(z), reduction="none")
+    cells = (fv & wv).nonzero(as_tuple=True)                                   # Gamma: (b, t, x, y), each (n,)
+    w = omega[cells[1]]                                                        # (n,)
+    p_c, g_c = pred.movedim(2, -1)[cells], gt.movedim(2, -1)[cells]            # (n, 2) each
+    den = w.sum() + weights.eps
+    bce_m = F.binary_cross_entropy_with_logits(
+        z[cells], motion_target(g_c, weights.motion_delta, weights.motion_scale, dim=-1), reduction="none")
+    bg = (~fv & wv).to(pred.dtype)                                             # Gamma-bar, (B, T, X, Y)
+    den_bg = bg.sum() + weights.eps
     parts = {
-        "flow_reg": (w * flow_local_error(pred, gt, weights)).sum() / den,
+        "flow_reg": (w * flow_local_error(p_c, g_c, weights, dim=-1)).sum() / den,
         "flow_motion": weights.mot * (w * bce_m).sum() / den,
-        "flow_bg": (weights.mot * weights.bg * (bg * bce_0).sum() / den_bg
+        # BCE(z, 0) = log(1 + e^z) = softplus(z)
+        "flow_bg": (weights.mot * weights.bg * (bg * F.softplus(z)).sum() / den_bg
                     + weights.bg * (bg * safe_norm(pred, dim=2)).sum() / den_bg),
     }
     parts["flow"] = sum(parts.values())
