@@ -236,12 +236,29 @@ def cmd_evaluate(args) -> int:
         _check_fits(Path(args.dense_ckpt), None)
     data = _check_data(args.data or data_root(), args.split)
     out = _writable_dir(args.out or ckpt.parent)
+    if getattr(args, "faults", False):
+        return _evaluate_faults(args, ckpt, cfg, data, out)
     res = _guarded(evaluate_checkpoint, ckpt, data, args.split, cfg=cfg, dense_ckpt=args.dense_ckpt,
                    device=_device(args.device), batch_size=args.batch_size, max_batches=args.max_batches,
                    out_dir=out, cache_dir=args.cache_dir, data_label=args.data_label)
     print(f"tables: {res['files']['markdown']}, {res['files']['json']}")
     if not args.no_figures:
         _figure(ckpt, cfg, data, args.split, out, args.cache_dir, args.figure_fallback)
+    return 0
+
+
+def _evaluate_faults(args, ckpt, cfg, data, out: Path) -> int:
+    """The fault-injection evaluation (v2xwam_lite.faults); exit 1 if any output is non-finite."""
+    from .faults import evaluate_faults
+
+    res = _guarded(evaluate_faults, ckpt, data, args.split, cfg=cfg, device=_device(args.device),
+                   batch_size=args.batch_size, max_batches=args.max_batches, out_dir=out)
+    files = res["files"]
+    print(f"fault tables: {files['markdown']}, {files['json']}\nplot: {files['plot']}")
+    bad = res["summary"]["nonfinite"]
+    if bad:
+        sys.stderr.write(f"error: non-finite outputs or metrics under: {', '.join(bad)}\n")
+        return 1
     return 0
 
 
@@ -421,6 +438,12 @@ def _add_evaluate(sub):
                    help="take turn directions missing from --split from this split for the figure (e.g. train)")
     p.add_argument("--data-label", default=None,
                    help="what --data is, for the table titles (default: 'synthetic benchmark (<folder>, <split>)')")
+    p.add_argument("--faults", action="store_true",
+                   help="instead of Tables 2 and 3, run the cooperative fault suite: the clean split, the message "
+                        "dropped (ego-only), delayed 0.1/0.3/0.5/1.0 s (flagged: kappa_t falls; hidden: it does "
+                        "not), calibration errors of 0.5/1/2 m and 2/5 deg, 1/5/20%% of the INT8 codes corrupted "
+                        "and half the current roadside points lost; writes faults_tables.json/.md (L2, collision, "
+                        "IoU and their deltas vs clean and vs ego-only) and fault_curves.png to --out")
     p.set_defaults(func=cmd_evaluate)
 
 

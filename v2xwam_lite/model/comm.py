@@ -133,6 +133,7 @@ class V2XChannel(nn.Module):
         self.cfg = cfg
         self.encoder = MessageEncoder(cfg)
         self.decoder = MessageDecoder(cfg)
+        self.payload_fault = None  # optional (q, scales) -> (q, scales): a faulty link (v2xwam_lite.faults)
 
     def forward(self, feat: torch.Tensor) -> dict:
         """Transmit the infrastructure feature.
@@ -150,6 +151,8 @@ class V2XChannel(nn.Module):
             q, scales, c_q = None, None, c_i.float()  # dense float32 baseline
         else:
             q, scales = quantize_int8(c_i, self.cfg.q_max)  # transmitted payload
+            if self.payload_fault is not None:  # what a faulty link delivers instead
+                q, scales = self.payload_fault(q, scales)
             c_bar = dequantize_int8(q, scales).to(c_i.dtype)  # (B, C_m, H_m, W_m)
             c_q = straight_through(c_i, c_bar) if c_i.requires_grad else c_bar  # eq:ste
         return {"C_i": c_i, "q": q, "scales": scales, "C_q": c_q, "C_d": self.decoder(c_q),
