@@ -11,7 +11,7 @@ from v2xwam_lite import AugmentConfig, LossWeights, ModelConfig, TrainConfig
 from v2xwam_lite.cli import build_parser, main
 from v2xwam_lite.model.wam import V2XWAM
 
-SUBCOMMANDS = ("demo", "train", "evaluate", "synth", "info")
+SUBCOMMANDS = ("demo", "train", "evaluate", "synth", "info", "notebooks", "ablate")
 
 
 @pytest.mark.parametrize("name", SUBCOMMANDS)

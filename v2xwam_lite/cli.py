@@ -517,11 +517,55 @@ def _add_notebooks(sub):
     p.set_defaults(func=cmd_notebooks)
 
 
+def cmd_ablate(args) -> int:
+    from .ablate import ABLATIONS, run_ablations
+
+    data = _check_data(_check_data(args.data, "train"), args.split)
+    out = _writable_dir(args.out)
+    unknown = [v for v in args.variant if v not in ABLATIONS]
+    if unknown:
+        raise UserError(f"unknown --variant {unknown}; choose from: {', '.join(ABLATIONS)}")
+    if args.steps < 1:
+        raise UserError(f"--steps must be >= 1, got {args.steps}")
+    _device(args.device)
+    t0 = time.perf_counter()
+    result = _guarded(run_ablations, data, out, seeds=args.seeds, variants=args.variant or None,
+                      base=_preset(args.preset, args.set), steps=args.steps, lr=args.lr, val_split=args.split,
+                      cache_dir=args.cache_dir, device=args.device, progress=_progress(args))
+    print((out / "ablation.md").read_text())
+    print(f"tables: {', '.join(result['files'])}\ncheckpoints: {out / 'checkpoints'}\n"
+          f"total time {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+def _add_ablate(sub):
+    from .ablate import ABLATIONS, DEFAULT_LR, DEFAULT_STEPS
+
+    p = sub.add_parser("ablate", help="retrain the Table 4 ablations and write their table",
+                       description="Retrain the full model and the six Table 4 variants (paper Sec. 4.4) "
+                                   "with identical data, seeds, step budget and optimizer, score each on the "
+                                   "validation split, and write ablation.md / ablation.json (mean and "
+                                   "half-range over seeds) and float16 checkpoints. Finished runs are "
+                                   "kept, so an interrupted suite resumes.")
+    _common(p, data_required=True)
+    _model_opts(p)
+    p.add_argument("--out", default="runs/ablate", help="output folder (default: runs/ablate)")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1], help="seeds, one run each per variant (default 0 1)")
+    p.add_argument("--steps", type=int, default=DEFAULT_STEPS,
+                   help=f"training steps per run, batch 8 (default {DEFAULT_STEPS}: the suite fits ~90 min on 2 CPU cores)")
+    p.add_argument("--lr", type=float, default=DEFAULT_LR, help=f"base learning rate (default {DEFAULT_LR})")
+    p.add_argument("--split", default="val", help="split every variant is scored on (default: val)")
+    p.add_argument("--variant", action="append", default=[], metavar="NAME",
+                   help=f"only this Table 4 row (repeatable; default all: {'; '.join(ABLATIONS)})")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (also: TQDM_DISABLE=1)")
+    p.set_defaults(func=cmd_ablate)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="v2xwam-lite", description="V2X-WAM lite: train, evaluate and inspect the model.")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="{demo,train,evaluate,synth,info,notebooks}",
+    sub = parser.add_subparsers(dest="command", required=True, metavar="{demo,train,evaluate,synth,info,notebooks,ablate}",
                                 parser_class=_Parser)
-    for add in (_add_demo, _add_train, _add_evaluate, _add_synth, _add_info, _add_notebooks):
+    for add in (_add_demo, _add_train, _add_evaluate, _add_synth, _add_info, _add_notebooks, _add_ablate):
         add(sub)
     return parser
 
