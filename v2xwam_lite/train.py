@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import io
 import json
 import math
 import os
@@ -388,18 +389,29 @@ class RunLog:
             return next(csv.reader(f))
 
     def rows(self) -> list[dict]:
+        """The JSON-lines rows; a line cut short by a killed process is left out."""
         if not self.jsonl_path.exists():
             return []
-        return [json.loads(line) for line in self.jsonl_path.read_text().splitlines() if line]
+        out = []
+        for line in self.jsonl_path.read_text().splitlines():
+            with contextlib.suppress(json.JSONDecodeError):
+                out.append(json.loads(line))
+        return out
 
     def truncate(self, step: int) -> None:
-        """Keep only the rows with ``row["step"] <= step`` (both files)."""
+        """Keep only the rows with ``row["step"] <= step`` (both files, each replaced atomically)."""
         kept = [r for r in self.rows() if r.get("step", 0) <= step]
-        for p in (self.csv_path, self.jsonl_path):
-            if p.exists():
-                p.unlink()
-        for r in kept:
-            self.write(r)
+        buf = io.StringIO()
+        if kept:
+            w = csv.DictWriter(buf, fieldnames=list(kept[0]), extrasaction="ignore")
+            w.writeheader()
+            w.writerows(kept)
+        for path, text in ((self.jsonl_path, "".join(json.dumps(r) + "\n" for r in kept)),
+                           (self.csv_path, buf.getvalue())):
+            tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+            with open(tmp, "w", newline="") as f:
+                f.write(text)
+            os.replace(tmp, path)  # a kill here leaves the old or the new file, never a half-written one
 
 
 def _plain(v):
@@ -507,6 +519,7 @@ class Trainer:
         self.step = self.epoch = self.pos = self.bad_epochs = 0
         self.best = math.inf
         self.baselines = None
+        self.validated_step = -1  # step of the latest validation (its val_log row precedes later checkpoints)
         self.last_val: dict | None = None
         if self.dist.is_main:
             self.out_dir.mkdir(parents=True, exist_ok=True)
@@ -632,6 +645,7 @@ class Trainer:
                 crit = [self._validate_main()]
         if self.dist.enabled:
             dist.broadcast_object_list(crit, src=0)
+        self.validated_step = self.step
         return float(crit[0])
 
     def _validate_main(self) -> float:
@@ -692,6 +706,7 @@ class Trainer:
                 "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
                 "step": self.step, "epoch": self.epoch, "pos": self.pos, "total_steps": self.total_steps,
                 "best_criterion": self.best, "bad_epochs": self.bad_epochs, "baselines": self.baselines,
+                "validated_step": self.validated_step,
                 "world_size": self.dist.world_size, "rng": rng,
                 # the shuffle generator of epoch e is torch.Generator().manual_seed(seed + e)
                 "sampler": {"seed": self.cfg.seed, "epoch": self.epoch, "skip": self.pos * self.cfg.batch_size},
@@ -724,10 +739,13 @@ class Trainer:
         self.scheduler.load_state_dict(ckpt["scheduler"])
         self.step, self.epoch, self.pos = ckpt["step"], ckpt["epoch"], ckpt["pos"]
         self.best, self.bad_epochs, self.baselines = ckpt["best_criterion"], ckpt["bad_epochs"], ckpt["baselines"]
+        # a checkpoint written at an epoch's last step but before its validation must drop that
+        # validation's row (a run killed in between validates again on resume)
+        self.validated_step = ckpt.get("validated_step", self.step)
         self._restore_rng(path, ckpt)
         if self.dist.is_main:
             self.train_log.truncate(self.step)
-            self.val_log.truncate(self.step)
+            self.val_log.truncate(self.validated_step)
         barrier(self.dist)
 
     def _restore_rng(self, path, ckpt):

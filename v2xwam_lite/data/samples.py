@@ -206,6 +206,8 @@ class SPDDataset(Dataset):
         specs: one :class:`SampleSpec` per sample.
         skipped: counts of current frames that give no sample: ``history`` (too short),
             ``future`` (too short), ``missing_files`` (a needed point cloud, image or pose file absent).
+        short_sequences: ids of the sequences in which no frame has H history and T future
+            steps (counted and named in :meth:`summary`, which ``verbose`` prints).
         missing_infra: samples with infra_valid False. missing_map: samples without a map.
         partial_infra_history: samples with infra whose infra history has a zero slot.
     """
@@ -230,18 +232,27 @@ class SPDDataset(Dataset):
         self._file_ok: dict = {}
         self.skipped = {"history": 0, "future": 0, "missing_files": 0}
         self.missing_infra = self.missing_map = self.partial_infra_history = 0
+        self.short_sequences: list[str] = []
         self.specs = self._index()
         if not self.specs:
-            raise ValueError(f"SPDDataset: no samples in {self.root} for split {split!r} "
-                             f"(skipped: {self.skipped})")
+            from ..train import EmptySplitError  # a ValueError the command line reports in one line
+            raise EmptySplitError(f"SPDDataset: no samples in {self.root} for split {split!r}: "
+                                  f"{self._span_text()} (skipped frames: {self.skipped})")
         if verbose:
             print(self.summary())
 
+    def _span_text(self) -> str:
+        """How many sequences are too short for H history and T future steps, in words."""
+        ids = ", ".join(self.short_sequences[:5]) + (", ..." if len(self.short_sequences) > 5 else "")
+        return (f"{len(self.short_sequences)} sequence(s) too short for {self.history} history and "
+                f"{self.horizon} future steps at {self.step_dt} s" + (f" ({ids})" if ids else ""))
+
     def summary(self) -> str:
         """One line: samples, skipped frames and missing infrastructure/maps."""
+        short = f"; {self._span_text()} (skipped)" if self.short_sequences else ""
         return (f"SPDDataset({self.root}, split={self.split!r}): {len(self.specs)} samples; skipped "
                 f"{self.skipped}; without infra partner {self.missing_infra}; without map "
-                f"{self.missing_map}; partial infra history {self.partial_infra_history}")
+                f"{self.missing_map}; partial infra history {self.partial_infra_history}{short}")
 
     def __len__(self) -> int:
         return len(self.specs)
@@ -268,10 +279,13 @@ class SPDDataset(Dataset):
         for seq in self.layout.split_sequences(self.split):
             frames = seqs[seq]
             times = self._times("vehicle", frames)
+            too_short = self.skipped["history"] + self.skipped["future"]
             for frame, t0 in zip(frames, times):
                 spec = self._spec(seq, frame, t0, frames, times, infra_seqs)
                 if spec is not None:
                     specs.append(spec)
+            if self.skipped["history"] + self.skipped["future"] - too_short == len(frames):
+                self.short_sequences.append(seq)  # no frame has both H history and T future steps
         return specs
 
     def _spec(self, seq, frame, t0, frames, times, infra_seqs) -> SampleSpec | None:

@@ -329,7 +329,10 @@ class SPDLayout:
         self.root = Path(root)
         missing = [DATA_INFO[k] for k in DATA_INFO if not (self.root / DATA_INFO[k]).is_file()]
         if missing:
-            raise FileNotFoundError(f"{self.root} is not a V2X-Seq-SPD folder: missing {', '.join(missing)}")
+            unfinished = any((self.root / d).is_dir() for d in (*SIDE_DIRS.values(), "cooperative"))
+            hint = (" (it holds sensor folders without their data_info.json, which a writer writes last: "
+                    "an interrupted or unfinished write; write it again)") if unfinished else ""
+            raise FileNotFoundError(f"{self.root} is not a V2X-Seq-SPD folder: missing {', '.join(missing)}{hint}")
         self.vehicle = self._load_side("vehicle")
         self.infra = self._load_side("infrastructure")
         self.pairs = self._load_pairs()

@@ -54,8 +54,9 @@ def _dtype_kind(x: torch.Tensor) -> str:
     return "float" if x.is_floating_point() else "int"
 
 
-def _check_key(batch: dict, key: str, shape: tuple, kind: str, b: int) -> None:
-    """Raise ValueError if batch[key] is not a finite tensor of shape (b,) + shape and that kind."""
+def _check_key(batch: dict, key: str, shape: tuple, kind: str, b: int, dtype=None) -> None:
+    """Raise ValueError if batch[key] is not a finite tensor of shape (b,) + shape and that kind
+    (float tensors of ``dtype`` when it is given)."""
     x = batch[key]
     if not isinstance(x, torch.Tensor):
         raise ValueError(f"batch[{key!r}] must be a torch.Tensor, got {type(x).__name__}")
@@ -63,16 +64,19 @@ def _check_key(batch: dict, key: str, shape: tuple, kind: str, b: int) -> None:
         raise ValueError(f"batch[{key!r}] must have shape {(b,) + shape}, got {tuple(x.shape)}")
     if _dtype_kind(x) != kind:
         raise ValueError(f"batch[{key!r}] must be a {kind} tensor, got {x.dtype}")
+    if kind == "float" and dtype is not None and x.dtype != dtype:
+        raise ValueError(f"batch[{key!r}] is {x.dtype} but the model's weights are {dtype}")
     if kind == "float" and not torch.isfinite(x).all():
         raise ValueError(f"batch[{key!r}] contains non-finite values (NaN or inf)")
 
 
-def validate_batch(batch: dict, cfg: ModelConfig) -> None:
+def validate_batch(batch: dict, cfg: ModelConfig, dtype: torch.dtype | None = None) -> None:
     """Check the model inputs of a collated batch before any computation.
 
     Raises ValueError naming the key for a missing key, a wrong shape or dtype, a non-finite
     value or a route command outside 0..3. Without ``cfg.use_infra`` the infrastructure keys
-    may be absent (they are checked when present).
+    may be absent (they are checked when present). ``dtype``: if given, the floating-point
+    dtype every float input must have (the model passes its weights' dtype).
     """
     if not isinstance(batch, dict):
         raise ValueError(f"batch must be a dict of tensors, got {type(batch).__name__}")
@@ -83,7 +87,7 @@ def validate_batch(batch: dict, cfg: ModelConfig) -> None:
     b = batch["bev_ego"].shape[0] if isinstance(batch["bev_ego"], torch.Tensor) and batch["bev_ego"].dim() else -1
     for key, (shape, kind) in spec.items():
         if key in batch:
-            _check_key(batch, key, shape, kind, b)
+            _check_key(batch, key, shape, kind, b, dtype)
     cmd = batch["command"]
     if ((cmd < 0) | (cmd >= N_COMMANDS)).any():
         raise ValueError(f"batch['command'] values must lie in 0..{N_COMMANDS - 1}, got {cmd.tolist()}")
@@ -201,7 +205,7 @@ class V2XWAM(nn.Module):
             mute_world_message: keep the planner's input from the full cooperative scene but
                 zero the decoded roadside message where it enters the world branch (Sec. 4.5.2).
         """
-        validate_batch(batch, self.cfg)
+        validate_batch(batch, self.cfg, dtype=next(self.parameters()).dtype)
         c = self.cfg
         scene = self.scene(batch, mute_world_message)
         Z = scene.pop("Z")  # (B, N_z, d)
