@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from v2xwam_lite import ModelConfig
-from v2xwam_lite.ablate import (ABLATIONS, FULL, PAPER_TABLE4, mean_spread, run_ablations, slug, summarize,
-                                table_markdown, variant_config)
+from v2xwam_lite.ablate import (ABLATIONS, FULL, PAPER_TABLE4, directions, evaluate_checkpoints, mean_spread,
+                                run_ablations, slug, summarize, table_markdown, variant_config)
 from v2xwam_lite.cli import main
 from v2xwam_lite.geometry import BEVGrid
 from v2xwam_lite.losses import total_loss
@@ -16,17 +16,6 @@ from v2xwam_lite.model.wam import V2XWAM
 from utils import random_batch
 
 TINY = ModelConfig.tiny()
-
-
-@pytest.fixture(scope="module")
-def spd_folder(tmp_path_factory):
-    """Two short synthetic scenes (one train, one val sequence) with coarse sensors."""
-    from v2xwam_lite.data.synth import synthesize
-
-    root = tmp_path_factory.mktemp("spd") / "data"
-    synthesize(root, scenes=2, seed=0, duration_s=7.5, progress=False, ego_beams=8, rsu_beams=8,
-               image_width=96, image_height=54)
-    return root
 
 
 @pytest.mark.parametrize("variant", list(ABLATIONS))
@@ -78,8 +67,25 @@ def test_suite_writes_table_and_checkpoints_and_resumes(spd_folder, tmp_path):
     stamp = done.stat().st_mtime_ns
     run_ablations(spd_folder, tmp_path, seeds=(0,), variants=variants, base=TINY, steps=2, log=lambda *_: None)
     assert done.stat().st_mtime_ns == stamp  # a finished run is read back, not retrained
+    with pytest.raises(FileNotFoundError, match="wo_action_conditioning_s0.pt"):
+        evaluate_checkpoints(tmp_path / "checkpoints", spd_folder)
 
 
 def test_cli_rejects_an_unknown_variant(spd_folder, tmp_path, capsys):
     assert main(["ablate", "--data", str(spd_folder), "--out", str(tmp_path), "--variant", "w/o Wheels"]) == 2
     assert "unknown --variant" in capsys.readouterr().err
+
+
+def test_directions_compare_signs_beyond_the_spread():
+    def row(l2, iou, spread=0.0):
+        return {"l2_avg": (l2, spread), "collision_avg": (0.0, 0.0), "iou_avg": (iou, spread),
+                "epe_avg": (1.0, 0.0), "seeds": [0, 1]}
+
+    # paper: Ego Only is worse than the full model on L2 (1.11 > 0.97) and IoU (19.80 < 23.07)
+    table = {"Ego Only": row(1.5, 30.0), FULL: row(1.0, 20.0, spread=0.1)}
+    d = directions(table)["Ego Only"]
+    assert d["l2_avg"]["paper"] == "worse" and d["l2_avg"]["ours"] == "worse" and d["l2_avg"]["holds"]
+    assert d["iou_avg"]["paper"] == "worse" and d["iou_avg"]["ours"] == "better" and not d["iou_avg"]["holds"]
+    assert d["l2_avg"]["change"] == pytest.approx(0.5) and d["l2_avg"]["margin"] == pytest.approx(0.1)
+    table["Ego Only"] = row(1.05, 20.0)  # 0.05 m worse, inside the 0.1 m spread
+    assert directions(table)["Ego Only"]["l2_avg"]["ours"] == "within spread"

@@ -87,17 +87,6 @@ def test_module_entry_point_exits_2_without_traceback():
     assert "Traceback" not in run.stderr
 
 
-@pytest.fixture(scope="module")
-def spd_folder(tmp_path_factory):
-    """Two short synthetic scenes (one train, one val sequence) with coarse sensors."""
-    from v2xwam_lite.data.synth import synthesize
-
-    root = tmp_path_factory.mktemp("spd") / "data"
-    synthesize(root, scenes=2, seed=0, duration_s=7.5, progress=False, ego_beams=8, rsu_beams=8,
-               image_width=96, image_height=54)
-    return root
-
-
 def test_train_then_evaluate_on_a_synthetic_spd_folder(spd_folder, tmp_path, capsys):
     run = tmp_path / "run"
     assert main(["train", "--data", str(spd_folder), "--preset", "tiny", "--out", str(run), "--epochs", "2",

@@ -45,7 +45,7 @@ PAPER_TABLE4: dict[str, tuple[float, float, float, float]] = {
 }
 METRICS = ("l2_avg", "collision_avg", "iou_avg", "epe_avg")
 PER_HORIZON = tuple(f"{m}_{s}s" for m in ("l2", "collision", "iou", "epe") for s in (1, 2, 3))
-DEFAULT_STEPS = 400
+DEFAULT_STEPS = 500
 # the default checkpoint's learning rate (README): 10x the paper's 2e-4, for CPU-sized budgets
 DEFAULT_LR = 2e-3
 
@@ -173,3 +173,60 @@ def run_ablations(data_root, out_dir, *, seeds=(0, 1), variants=None, base: Mode
     (out / "ablation.md").write_text(table_markdown(table, title))
     result["files"] = [str(out / "ablation.json"), str(out / "ablation.md")]
     return result
+
+
+# lower is better for every metric except occupied IoU
+HIGHER_IS_BETTER = {"l2_avg": False, "collision_avg": False, "iou_avg": True, "epe_avg": False}
+
+
+def directions(table: dict) -> dict:
+    """Which of the paper's Table 4 directions hold on our table, beyond the seed spread.
+
+    For each variant and metric, the paper's direction is the sign of its change from the full
+    model in :data:`PAPER_TABLE4` (worse, better or equal). Ours is the change of the seed means;
+    it counts only when larger than the sum of the two rows' spreads (half-ranges over seeds).
+
+    Args:
+        table: :func:`summarize`'s table (must hold :data:`FULL`).
+    Returns:
+        {variant: {metric: {"paper": "worse"|"better"|"equal", "ours": "worse"|"better"|"within spread",
+        "change": signed change of the mean (variant - full), "margin": the spread sum,
+        "holds": bool}}} for every variant other than the full model.
+    """
+    full = table[FULL]
+    out = {}
+    for variant, row in table.items():
+        if variant == FULL:
+            continue
+        out[variant] = {}
+        for k, metric in enumerate(METRICS):
+            sign = -1.0 if HIGHER_IS_BETTER[metric] else 1.0  # sign * change > 0 means worse
+            p = sign * (PAPER_TABLE4[variant][k] - PAPER_TABLE4[FULL][k])
+            paper = "worse" if p > 0 else "better" if p < 0 else "equal"
+            change = row[metric][0] - full[metric][0]
+            margin = row[metric][1] + full[metric][1]
+            ours = "within spread" if abs(change) <= margin else ("worse" if sign * change > 0 else "better")
+            out[variant][metric] = {"paper": paper, "ours": ours, "change": change, "margin": margin,
+                                    "holds": ours == paper}
+    return out
+
+
+def evaluate_checkpoints(folder, data_root, split: str = "val", seed: int = 0, device=None) -> dict:
+    """Re-score the exported ablation checkpoints ``<slug>_s<seed>.pt`` of ``folder`` on a split.
+
+    Returns:
+        {variant: flat metric dict (evaluate.evaluate_model's "model")} in :data:`ABLATIONS` order;
+        a missing checkpoint raises FileNotFoundError naming it.
+    """
+    from .evaluate import evaluate_model, model_from_checkpoint, split_loader
+
+    out, batches = {}, None
+    for variant in ABLATIONS:
+        path = Path(folder) / f"{slug(variant)}_s{seed}.pt"
+        if not path.is_file():
+            raise FileNotFoundError(f"ablation checkpoint {path} of {variant!r} does not exist "
+                                    f"(run `python -m v2xwam_lite ablate`)")
+        model, cfg = model_from_checkpoint(path, device=device)
+        batches = batches or list(split_loader(data_root, cfg, split))  # the same samples for every variant
+        out[variant] = evaluate_model(model, batches, cfg, baselines=False)["metrics"]["model"]
+    return out
