@@ -10,7 +10,8 @@
 # 4. the learned spatial reliability map $\mathbf{R}_{spa}$ on that frame;
 # 5. the effective message $\widetilde{\mathbf{C}}^i = \kappa_t \mathbf{R}_{spa} \odot \mathbf{C}^d$;
 # 6. the cooperative scene feature $\mathbf{F}^c$ and the geometry feature $\mathbf{F}^w$ built from it;
-# 7. a widget for the timestamp offset and the time constant $\tau_c$.
+# 7. the model under delayed, hidden-delay and misplaced messages over the validation split;
+# 8. a widget for the timestamp offset and the time constant $\tau_c$.
 #
 # **Prerequisites.** Notebooks 01 to 03.
 #
@@ -225,7 +226,60 @@ fig.tight_layout()
 plt.show()
 
 # %% [markdown]
-# ## 7. Widget: timestamp offset and $\tau_c$
+# ## 7. The message under faults, over the validation split
+#
+# The same library code as `python -m v2xwam_lite evaluate --faults` (module `v2xwam_lite.faults`)
+# scores the model with a degraded message, here on a subset of its suite:
+#
+# * **delay** $d$: the roadside content is $d$ seconds staler (points inside each moving actor's box
+#   moved back by $-\mathbf{v}d$) and the timestamps say so, so $\kappa_t$ falls;
+# * **delay, hidden**: the same stale content with the clean timestamps, so $\kappa_t$ does not
+#   fall. The gap between the two is what the attenuation by $\kappa_t$ buys (or costs);
+# * **calibration error** of $m$ metres or a yaw error in degrees: the ego places the roadside data
+#   with a wrong transform, and $\mathbf{g}_t$ is built from that believed transform;
+# * the **ego-only** level: the message dropped, as for a frame without a roadside partner.
+
+# %%
+from v2xwam_lite.faults import Fault, evaluate_model_faults, plot_fault_curves
+
+faults = ([Fault(kind, d) for kind in ("delay", "delay_hidden") for d in (0.3, 1.0)]
+          + [Fault("calib_m", m) for m in (1.0, 2.0)] + [Fault("calib_deg", 5.0)])
+fault_result = evaluate_model_faults(model, cfg, ds, faults)
+rows = {r["name"]: r for r in fault_result["rows"]}
+for name, r in rows.items():
+    m = r["metrics"]
+    print(f"{name:30s} kappa {r['kappa']:.2f}  L2 {m['l2_avg']:.2f} m  IoU {m['iou_avg']:.1f} %")
+plot_fault_curves(fault_result)
+plt.show()
+
+# %%
+assert all(r["finite"] for r in fault_result["rows"]), "no fault may produce NaN or inf"
+clean, ego = rows["clean"]["metrics"], rows["ego-only (message dropped)"]["metrics"]
+assert rows["delay 1 s"]["kappa"] < rows["delay 0.3 s"]["kappa"] < rows["clean"]["kappa"]
+assert abs(rows["delay_hidden 1 s"]["kappa"] - rows["clean"]["kappa"]) < 1e-6
+assert clean["iou_avg"] > ego["iou_avg"], "the clean message improves the predicted world"
+assert rows["calib_m 2 m"]["metrics"]["iou_avg"] < rows["calib_m 1 m"]["metrics"]["iou_avg"] < clean["iou_avg"]
+# the observations written below, checked so that a retrained checkpoint cannot silently contradict them
+assert rows["calib_deg 5 deg"]["metrics"]["iou_avg"] < ego["iou_avg"]
+assert rows["delay_hidden 1 s"]["metrics"]["iou_avg"] > rows["delay 1 s"]["metrics"]["iou_avg"]
+assert ego["l2_avg"] < clean["l2_avg"]
+
+# %% [markdown]
+# **Reading the curves (our checkpoint, our benchmark).** The clean message lifts occupied IoU well
+# above the ego-only level, and every fault gives some of that back: the larger the delay or the
+# calibration error, the lower the IoU, ending near (or for the 5° yaw error, below) the ego-only
+# line. Two observations are less flattering and worth an exercise:
+#
+# * on this checkpoint the stale message with *hidden* timestamps keeps more IoU than the flagged one:
+#   $\kappa_t$ attenuates a message that is still worth more than it lets through, so with
+#   $\tau_c = 0.5$ s the temporal confidence is too pessimistic for our simulator's actors;
+# * planning L2 hardly reacts to the faults; on this checkpoint the ego-only plan is even slightly
+#   better than the cooperative one, so the message helps the world model, not the planner.
+#
+# Neither is a statement about the paper's model on real data.
+
+# %% [markdown]
+# ## 8. Widget: timestamp offset and $\tau_c$
 #
 # The learned map $\mathbf{R}_{spa}$ stays fixed; the offset and $\tau_c$ scale the whole message
 # through $\kappa_t$. The static figure is this frame's offset with our $\tau_c$.
@@ -246,6 +300,8 @@ reliability_explorer(r_spa, grid, dt=round(dt, 2), tau_c=cfg.tau_c, infra_xy=g[:
 #   $\kappa_t \mathbf{R}_{spa}$, and `effective_message` reproduces it.
 # * Recomputing $\mathbf{F}^c$ and $\mathbf{F}^w$ with the library's fusion modules gives the scene
 #   encoder's own features.
+# * Under every fault the outputs stay finite; $\kappa_t$ falls with the flagged delay and not with
+#   the hidden one; the clean message beats ego-only on IoU and a larger calibration error costs more.
 #
 # ## Exercises
 #
@@ -255,3 +311,7 @@ reliability_explorer(r_spa, grid, dt=round(dt, 2), tau_c=cfg.tau_c, infra_xy=g[:
 #    $\tau_c \ln 2$.
 # 3. Train a short model with `ModelConfig.lite().replace(reliability=False)` (R = 1) and compare how
 #    much of $\mathbf{F}^w$ the message changes on this frame.
+# 4. Run `python -m v2xwam_lite evaluate --ckpt data_samples/checkpoints/lite_default.pt --faults` for
+#    the whole suite (corrupted codes, half the roadside points). Which fault costs the most IoU per
+#    unit of damage? Rebuild the model with a larger $\tau_c$ (`cfg.replace(tau_c=1.0)`, same weights):
+#    does the flagged delay now keep as much IoU as the hidden one?
