@@ -23,6 +23,7 @@ from v2xwam_lite.cli import main
 from v2xwam_lite.config import ModelConfig, TrainConfig
 from v2xwam_lite.data import SPDLayout
 from v2xwam_lite.data.samples import CACHE_VERSION, SPDDataset, collate
+from v2xwam_lite.data.spd import DATA_INFO
 from v2xwam_lite.train import Trainer, load_checkpoint
 
 TINY = ModelConfig.tiny()
@@ -247,9 +248,10 @@ def _kill_synth(out: Path, extra=()) -> None:
     log = out.with_name(out.name + "_stderr.txt")
     proc = _start([sys.executable, "-m", "v2xwam_lite", "synth", "--out", str(out), "--scenes", "3",
                    "--duration", "10", "--no-progress", *extra], log)
-    clouds, info, t0 = out / "vehicle-side" / "velodyne", out / "vehicle-side" / "data_info.json", time.monotonic()
-    try:
-        while info.exists() or not (clouds.is_dir() and len(list(clouds.iterdir())) >= 3):  # old layout goes first
+    clouds, t0 = out / "vehicle-side" / "velodyne", time.monotonic()
+    infos = [out / rel for rel in DATA_INFO.values()]
+    try:  # an old layout loses its three data_info files first, then new clouds are written
+        while any(p.exists() for p in infos) or not (clouds.is_dir() and len(list(clouds.iterdir())) >= 3):
             assert proc.poll() is None, log.read_text()[-2000:]
             assert time.monotonic() - t0 < WAIT_S
             time.sleep(0.02)

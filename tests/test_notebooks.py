@@ -42,3 +42,16 @@ def test_shipped_subset_has_the_simulator_record_and_calibration_errors():
     errors = nb.calibration_errors()
     assert errors, "the shipped subset should contain frames with an injected calibration error"
     assert all({"dx", "dy"} <= set(e) for e in errors.values())
+
+
+def test_stored_notebooks_match_their_sources():
+    """Each stored notebook holds exactly the cells of its percent-format source (regenerate otherwise)."""
+    import nbformat
+
+    sources = sorted((nb.REPO / "notebooks" / "src").glob("*.py"))
+    assert sources
+    for src in sources:
+        stored = nbformat.read(nb.REPO / "notebooks" / f"{src.stem}.ipynb", as_version=4)
+        want = [(c.cell_type, c.source) for c in nb.to_notebook(src).cells]
+        assert [(c.cell_type, c.source) for c in stored.cells] == want, (
+            f"notebooks/{src.stem}.ipynb differs from {src.name}: run `python -m v2xwam_lite notebooks --execute {src.stem}`")
