@@ -89,3 +89,7 @@ def test_directions_compare_signs_beyond_the_spread():
     assert d["l2_avg"]["change"] == pytest.approx(0.5) and d["l2_avg"]["margin"] == pytest.approx(0.1)
     table["Ego Only"] = row(1.05, 20.0)  # 0.05 m worse, inside the 0.1 m spread
     assert directions(table)["Ego Only"]["l2_avg"]["ours"] == "within spread"
+    # exactly as large as the spread: 1.2 - 1.3 rounds to -0.10000000000000009 > 0.05 + 0.05
+    table = {"Ego Only": row(1.2, 20.0, spread=0.05), FULL: row(1.3, 20.0, spread=0.05)}
+    assert abs(1.2 - 1.3) > 0.05 + 0.05
+    assert directions(table)["Ego Only"]["l2_avg"]["ours"] == "within spread"

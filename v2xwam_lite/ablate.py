@@ -81,7 +81,7 @@ def run_variant(variant: str, seed: int, data_root, out_dir, *, base: ModelConfi
 
     Returns:
         {"variant", "seed", "metrics": flat metric dict (evaluate.evaluate_model's "model"),
-         "checkpoint": path}.
+         "checkpoint": the file name in out_dir/checkpoints}.
     """
     from .evaluate import evaluate_model, model_from_checkpoint, split_loader
     from .train import export_weights, train
@@ -101,7 +101,7 @@ def run_variant(variant: str, seed: int, data_root, out_dir, *, base: ModelConfi
     loader = split_loader(data_root, cfg, val_split, cache_dir=cache_dir)
     metrics = evaluate_model(model, loader, cfg, baselines=False)["metrics"]["model"]
     result = {"variant": variant, "seed": seed, "steps": summary["step"], "metrics": metrics,
-              "checkpoint": str(ckpt)}
+              "checkpoint": ckpt.name}  # in out_dir/checkpoints
     tmp = done.with_name("metrics.json.tmp")
     tmp.write_text(json.dumps(result, indent=1))
     tmp.replace(done)
@@ -162,9 +162,11 @@ def run_ablations(data_root, out_dir, *, seeds=(0, 1), variants=None, base: Mode
             log(f"ablation {variant!r}, seed {seed}: {steps} steps")
             runs.append(run_variant(variant, seed, data_root, out, base=base, steps=steps, lr=lr,
                                     val_split=val_split, cache_dir=cache_dir, device=device, progress=progress))
+    for r in runs:  # file names only: the table must not depend on where it was made
+        r["checkpoint"] = Path(r["checkpoint"]).name
     table = summarize(runs)
     budget = {"steps": steps, "batch_size": TrainConfig().batch_size, "lr": lr, "seeds": list(seeds),
-              "data": str(data_root), "val_split": val_split}
+              "data": Path(data_root).name, "val_split": val_split}
     title = (f"Table 4 shape -- ablations retrained on the synthetic benchmark ({Path(data_root).name}, "
              f"split {val_split!r}; {steps} steps x batch {budget['batch_size']} each, seeds "
              f"{', '.join(map(str, seeds))}; mean ± half-range over seeds)")
@@ -205,7 +207,10 @@ def directions(table: dict) -> dict:
             paper = "worse" if p > 0 else "better" if p < 0 else "equal"
             change = row[metric][0] - full[metric][0]
             margin = row[metric][1] + full[metric][1]
-            ours = "within spread" if abs(change) <= margin else ("worse" if sign * change > 0 else "better")
+            # a change equal to the spread (up to rounding: means and half-ranges of the same
+            # numbers) is not larger than it
+            within = abs(change) <= margin or math.isclose(abs(change), margin, rel_tol=1e-9, abs_tol=1e-12)
+            ours = "within spread" if within else ("worse" if sign * change > 0 else "better")
             out[variant][metric] = {"paper": paper, "ours": ours, "change": change, "margin": margin,
                                     "holds": ours == paper}
     return out
