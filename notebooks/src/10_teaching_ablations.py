@@ -10,13 +10,15 @@
 #    the forward pass (this is NOT a retrained ablation);
 # 4. the switches that change the architecture, checked on a freshly initialised tiny model: what
 #    the variant can no longer see;
-# 5. how the retrained ablation table is made.
+# 5. the retrained ablation suite: seven models, two seeds, beside the paper's Table 4, and which of
+#    the paper's directions hold on our benchmark.
 #
 # **Prerequisites.** Notebooks 01 to 08 (each switch removes a part explained there).
 #
 # > All numbers in this notebook come from our synthetic benchmark (`data_samples/`, written by our
-# > simulator in the V2X-Seq-SPD layout) and our CPU-trained lite model, except the paper's Table 4,
-# > which is quoted from the paper (real V2X-Seq-SPD data). Nothing here reproduces Table 4.
+# > simulator in the V2X-Seq-SPD layout) and our CPU-trained lite models, except the paper's Table 4,
+# > which is quoted from the paper (real V2X-Seq-SPD data). Our retrained table is a teaching
+# > measurement on a synthetic benchmark with a CPU-sized budget; it does not reproduce Table 4.
 
 # %%
 from v2xwam_lite.notebooks import setup
@@ -24,6 +26,8 @@ from v2xwam_lite.notebooks import setup
 setup()
 
 # %%
+import math
+
 import matplotlib.pyplot as plt
 import torch
 from IPython.display import display
@@ -59,10 +63,10 @@ from v2xwam_lite.widgets import ablation_explorer, ablation_figure, edit_plan, w
 # from the full model (positive = worse):
 
 # %%
-TABLE4 = {"Ego Only": (1.11, 0.05, 19.80, 1.15), "w/o Action Conditioning": (1.15, 0.02, 23.02, 1.09),
-          "w/o Flow Transport": (1.02, 0.24, 22.40, 1.10), "w/o Reliability": (1.22, 0.10, 22.15, 1.15),
-          "w/o Temporal Modeling": (1.10, 0.08, 20.58, 1.46), "w/o World-Action Coupling": (1.08, 0.02, 22.82, 1.14)}
-FULL = (0.97, 0.01, 23.07, 1.08)  # V2X-WAM, Table 4 of the paper
+from v2xwam_lite.ablate import FULL as FULL_NAME, PAPER_TABLE4
+
+TABLE4 = {k: v for k, v in PAPER_TABLE4.items() if k != FULL_NAME}
+FULL = PAPER_TABLE4[FULL_NAME]  # V2X-WAM, Table 4 of the paper
 fig, axes = plt.subplots(1, 4, figsize=(15, 3.4), sharey=True)
 metrics = ("L2 (m)", "collision (%)", "occupied IoU (points)", "flow EPE (m)")
 for k, (ax, metric) in enumerate(zip(axes, metrics)):
@@ -270,18 +274,125 @@ assert out_ego["message_bytes"] == 0 and out_ego["message_q"] is None
 # ## 5. The retrained ablations
 #
 # A row of Table 4 is a model trained from scratch with its switch, under the same recipe, data and
-# evaluation as the full model, and compared over several seeds (a single short run cannot separate
-# variants whose differences are a few tenths of a metre or a point of IoU). That does not fit a
-# notebook that must run in 90 s on a CPU, so nothing above is such a comparison. One variant can be
-# trained and scored with the command-line tools:
+# evaluation as the full model, compared over several seeds: a single short run cannot separate
+# variants whose differences are a few tenths of a metre or a point of IoU. One command retrains all
+# seven and writes the table (`v2xwam_lite/ablate.py`):
 #
 # ```bash
-# python -m v2xwam_lite train --data data_samples --set use_infra=false --out runs/ego_only
-# python -m v2xwam_lite evaluate --ckpt runs/ego_only/best.pt --split val
+# python -m v2xwam_lite synth --out train48 --scenes 48 --seed 1 --duration 20 --pcd-precision half
+# python -m v2xwam_lite ablate --data train48 --cache-dir cache48 --out runs/ablate --seeds 0 1
 # ```
 #
-# The full retrained ablation table (seven models, several seeds) is produced by a separate command
-# that is not part of this notebook yet.
+# Every variant gets the same 972 training samples, the same seeds (0 and 1: initialisation, data
+# order, augmentation), the same number of steps and the same optimizer and schedule, and is scored
+# with its final EMA weights on the 324 validation samples of that set. The budget (below) is what
+# fits 90 minutes on a 2-core CPU; it is a few percent of the paper's 40 epochs. We ship the seed-0
+# checkpoints and the table in `data_samples/checkpoints/ablations/`.
+
+# %%
+import json
+
+from v2xwam_lite.ablate import ABLATIONS, METRICS, directions, evaluate_checkpoints
+from v2xwam_lite.notebooks import data_root
+
+ABL = data_root() / "checkpoints" / "ablations"
+suite = json.loads((ABL / "ablation.json").read_text())
+budget = suite["budget"]
+table = {v: {k: (x if k == "seeds" else tuple(x)) for k, x in row.items()} for v, row in suite["table"].items()}
+print(f"budget: {budget['steps']} steps x batch {budget['batch_size']}, lr {budget['lr']}, seeds {budget['seeds']}, "
+      f"scored on {budget['data']} split {budget['val_split']!r}")
+print(f"{'variant':28s}{'L2 (m)':>14s}{'col. (%)':>14s}{'IoU (%)':>14s}{'EPE (m)':>14s}   paper: L2 / col. / IoU / EPE")
+for v, row in table.items():
+    cells = "".join(f"{row[m][0]:8.2f} ± {row[m][1]:.2f}" for m in METRICS)
+    print(f"{v:28s}{cells}   " + " / ".join(f"{x:.2f}" for x in PAPER_TABLE4[v]))
+
+# %%
+fig, axes = plt.subplots(1, 4, figsize=(15, 3.6), sharey=True)
+variants = [v for v in ABLATIONS if v != FULL_NAME]
+for k, (ax, metric, label) in enumerate(zip(axes, METRICS, metrics)):
+    sign = -1 if metric == "iou_avg" else 1  # plotted as "worse than full" > 0
+    paper = [sign * (PAPER_TABLE4[v][k] - FULL[k]) for v in variants]
+    ours = [sign * (table[v][metric][0] - table[FULL_NAME][metric][0]) for v in variants]
+    spread = [table[v][metric][1] + table[FULL_NAME][metric][1] for v in variants]
+    y = range(len(variants))
+    ax.barh([i - 0.2 for i in y], paper, height=0.4, color="0.6", label="paper (real data)")
+    ax.barh([i + 0.2 for i in y], ours, height=0.4, xerr=spread, color="tab:blue", label="ours (synthetic)")
+    ax.axvline(0, color="k", lw=0.8)
+    ax.set_title(f"{label}: worse than full →", fontsize=9)
+axes[0].set_yticks(list(range(len(variants))), variants)
+axes[0].invert_yaxis()
+axes[0].legend(fontsize=7)
+fig.suptitle("Change from the full model: paper Table 4 vs our retrained suite (bars ± summed seed spreads)",
+             fontsize=10)
+fig.tight_layout()
+plt.show()
+
+# %% [markdown]
+# **Which of the paper's directions hold here?** A direction "holds" when our change from the full
+# model has the paper's sign and is larger than the two rows' summed seed spreads; a smaller change
+# is "within spread" and is not read as an effect.
+
+# %%
+verdicts = directions(table)
+for v, per_metric in verdicts.items():
+    print(f"{v:28s}" + "  ".join(f"{m[:-4]}: paper {d['paper']}, ours {d['ours']}" for m, d in per_metric.items()))
+held = sum(d["holds"] for per_metric in verdicts.values() for d in per_metric.values())
+print(f"{held} of {4 * len(verdicts)} paper directions hold beyond the spread on our benchmark")
+
+# %% [markdown]
+# **What this says, on our benchmark and at this budget.** In the paper every variant is worse than
+# the full model on every metric. Here:
+#
+# * *Holds:* without temporal modelling the plan is worse in L2 and in collisions, beyond the spread:
+#   with only the present frame, the model cannot tell where the other actors are going.
+# * *Holds, by a few centimetres:* flow EPE is worse without flow transport, without reliability and
+#   without world–action coupling; the full model has the lowest EPE of all seven rows.
+# * *Within the spread:* every occupied-IoU difference, and most L2 differences. At 500 steps every
+#   variant's IoU is between about 4 and 11 %, far below the default checkpoint's 21 % after 1,210
+#   steps, and the two seeds of one variant differ by up to 11 points. The world model has only
+#   begun to learn occupancy, so this table cannot rank the parts that serve it; that is a property of
+#   the budget, not evidence against the paper.
+# * *Opposite:* without action conditioning the plans collide less than the full model's, beyond
+#   the spread. Collision rates here are 0.5–2 %, rare events on 324 samples, and two seeds are a
+#   thin estimate of their spread. Ego Only's collision change equals its spread
+#   exactly and is not counted.
+#
+# The likely reasons are the budget (500 steps is a few percent of the paper's 40 epochs), the two
+# seeds, and a benchmark on which even the full model is still far from the physical baselines
+# (notebook 09). We did not tune the benchmark or the variants to make a direction appear.
+# A longer schedule with more seeds is one command (`ablate --steps ... --seeds ...`).
+
+# %%
+def verdict(variant, metric):
+    return verdicts[variant][metric]["ours"]
+
+
+assert verdict("w/o Temporal Modeling", "l2_avg") == verdict("w/o Temporal Modeling", "collision_avg") == "worse"
+assert all(verdict(v, "epe_avg") == "worse" for v in ("w/o Flow Transport", "w/o Reliability", "w/o World-Action Coupling"))
+assert min(table, key=lambda v: table[v]["epe_avg"][0]) == FULL_NAME
+assert all(verdict(v, "iou_avg") == "within spread" for v in verdicts)
+assert all(3.5 <= row["iou_avg"][0] <= 11.5 for row in table.values())
+assert max(2 * row["iou_avg"][1] for row in table.values()) > 10.0
+assert verdict("w/o Action Conditioning", "collision_avg") == "better"
+assert verdict("Ego Only", "collision_avg") == "within spread"
+assert held == 5
+
+# %% [markdown]
+# The shipped seed-0 checkpoints, re-scored here on the shipped validation split (36 samples, so
+# noisier than the table above, which uses 324):
+
+# %%
+shipped = evaluate_checkpoints(ABL, data_root(), "val")
+print(f"{'variant':28s}{'L2 (m)':>9s}{'col. (%)':>10s}{'IoU (%)':>9s}{'EPE (m)':>9s}{'B/s':>9s}")
+for v, m in shipped.items():
+    print(f"{v:28s}{m['l2_avg']:9.2f}{m['collision_avg']:10.2f}{m['iou_avg']:9.2f}{m['epe_avg']:9.2f}"
+          f"{m['bytes_per_s']:9,.0f}")
+
+# %%
+assert list(shipped) == list(ABLATIONS) and list(table) == list(ABLATIONS)
+assert all(math.isfinite(m[k]) for m in shipped.values() for k in METRICS)
+assert shipped["Ego Only"]["bytes_per_s"] == 0 and shipped[FULL_NAME]["bytes_per_s"] == 98_400
+assert all(row["seeds"] == budget["seeds"] for row in table.values())
 
 # %% [markdown]
 # ## What we checked
@@ -294,7 +405,12 @@ assert out_ego["message_bytes"] == 0 and out_ego["message_q"] is None
 #   predicted world is the same for any plan.
 # * On untrained tiny models: the Ego Only output does not depend on the infrastructure inputs, the
 #   w/o Temporal output does not depend on the past BEV frames, and without reliability R = 1.
-# * None of this is Table 4: those rows are retrained models.
+# * Sections 1 to 4 are not Table 4. Section 5 is: seven models retrained under one budget and two
+#   seeds, where 5 of the paper's 24 directions hold beyond the seed spread (temporal modelling for
+#   planning; flow transport, reliability and coupling for flow EPE), one is reversed (collisions
+#   without action conditioning) and the rest, every occupied-IoU row among them, are within it.
+# * The shipped seed-0 checkpoints load, score finitely on the shipped split, and send 0 bytes
+#   (Ego Only) or 98,400 B/s (the full model).
 #
 # ## Exercises
 #
