@@ -197,7 +197,8 @@ ERROR_TEXT = re.compile(r"Traceback|\b\w+(Error|Exception)\b")
 
 def _menu(page, top: str, item: str) -> None:
     page.locator(".lm-MenuBar-itemLabel", has_text=re.compile(f"^{top}$")).click()
-    page.get_by_role("menuitem", name=item, exact=True).click()
+    # by Lumino's label class: JupyterLab's accessible names for menu items change between versions
+    page.locator(".lm-Menu .lm-Menu-itemLabel", has_text=re.compile(f"^{re.escape(item)}$")).click()
 
 
 def _wait_for_kernel(page) -> None:
