@@ -81,8 +81,8 @@ with torch.no_grad():
     out = model(batch)
     loss, parts = total_loss(out, batch, weights, grid)
 for group, keys in viz.LOSS_GROUPS.items():
-    print(f"{group:5s} = {float(parts[group]):8.4f} = " + " + ".join(f"{k} {float(parts[k]):.4f}" for k in keys))
-print(f"world = {float(parts['world']):.4f}; total = {float(loss):.4f}")
+    print(f"{group:5s} = {float(parts[group]):7.3f} = " + " + ".join(f"{k} {float(parts[k]):.3f}" for k in keys))
+print(f"world = {float(parts['world']):.3f}; total = {float(loss):.3f}")
 
 # %%
 fig, ax = plt.subplots(figsize=(6, 4.2))

@@ -286,7 +286,8 @@ assert out_ego["message_bytes"] == 0 and out_ego["message_q"] is None
 # Every variant gets the same 972 training samples, the same seeds (0 and 1: initialisation, data
 # order, augmentation), the same number of steps and the same optimizer and schedule, and is scored
 # with its final EMA weights on the 324 validation samples of that set. The budget (below) is what
-# fits 90 minutes on a 2-core CPU; it is a few percent of the paper's 40 epochs. We ship the seed-0
+# fits 90 minutes on a 2-core CPU: about 4 epochs of our small training set, against the paper's 40
+# epochs of the real one (the suite took 76 minutes here). We ship the seed-0
 # checkpoints and the table in `data_samples/checkpoints/ablations/`.
 
 # %%
@@ -357,7 +358,7 @@ print(f"{held} of {4 * len(verdicts)} paper directions hold beyond the spread on
 #   thin estimate of their spread. Ego Only's collision change equals its spread
 #   exactly and is not counted.
 #
-# The likely reasons are the budget (500 steps is a few percent of the paper's 40 epochs), the two
+# The likely reasons are the budget (500 steps, about 4 epochs, against the paper's 40), the two
 # seeds, and a benchmark on which even the full model is still far from the physical baselines
 # (notebook 09). We did not tune the benchmark or the variants to make a direction appear.
 # A longer schedule with more seeds is one command (`ablate --steps ... --seeds ...`).
