@@ -62,7 +62,9 @@ def test_suite_writes_table_and_checkpoints_and_resumes(spd_folder, tmp_path):
         assert ck.is_file()
         stored = torch.load(ck, weights_only=False)["configs"]["model"]
         assert stored["use_infra"] == (v != "Ego Only")
-    assert json.loads((tmp_path / "ablation.json").read_text())["budget"]["steps"] == 2
+    table_json = (tmp_path / "ablation.json").read_text()
+    assert json.loads(table_json)["budget"]["steps"] == 2
+    assert str(tmp_path) not in table_json and str(spd_folder) not in table_json  # names, not paths
     done = tmp_path / "ego_only_s0" / "metrics.json"
     stamp = done.stat().st_mtime_ns
     run_ablations(spd_folder, tmp_path, seeds=(0,), variants=variants, base=TINY, steps=2, log=lambda *_: None)

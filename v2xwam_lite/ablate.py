@@ -162,8 +162,6 @@ def run_ablations(data_root, out_dir, *, seeds=(0, 1), variants=None, base: Mode
             log(f"ablation {variant!r}, seed {seed}: {steps} steps")
             runs.append(run_variant(variant, seed, data_root, out, base=base, steps=steps, lr=lr,
                                     val_split=val_split, cache_dir=cache_dir, device=device, progress=progress))
-    for r in runs:  # file names only: the table must not depend on where it was made
-        r["checkpoint"] = Path(r["checkpoint"]).name
     table = summarize(runs)
     budget = {"steps": steps, "batch_size": TrainConfig().batch_size, "lr": lr, "seeds": list(seeds),
               "data": Path(data_root).name, "val_split": val_split}
