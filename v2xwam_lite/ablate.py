@@ -165,7 +165,7 @@ def run_ablations(data_root, out_dir, *, seeds=(0, 1), variants=None, base: Mode
     table = summarize(runs)
     budget = {"steps": steps, "batch_size": TrainConfig().batch_size, "lr": lr, "seeds": list(seeds),
               "data": Path(data_root).name, "val_split": val_split}
-    title = (f"Table 4 shape -- ablations retrained on the synthetic benchmark ({Path(data_root).name}, "
+    title = (f"Table 4 shape -- ablations retrained on the synthetic benchmark ({budget['data']}, "
              f"split {val_split!r}; {steps} steps x batch {budget['batch_size']} each, seeds "
              f"{', '.join(map(str, seeds))}; mean ± half-range over seeds)")
     result = {"runs": runs, "table": table, "budget": budget}

@@ -293,13 +293,13 @@ assert out_ego["message_bytes"] == 0 and out_ego["message_q"] is None
 # %%
 import json
 
-from v2xwam_lite.ablate import ABLATIONS, METRICS, directions, evaluate_checkpoints
+from v2xwam_lite.ablate import ABLATIONS, HIGHER_IS_BETTER, METRICS, directions, evaluate_checkpoints
 from v2xwam_lite.notebooks import data_root
 
 ABL = data_root() / "checkpoints" / "ablations"
 suite = json.loads((ABL / "ablation.json").read_text())
 budget = suite["budget"]
-table = {v: {k: (x if k == "seeds" else tuple(x)) for k, x in row.items()} for v, row in suite["table"].items()}
+table = suite["table"]  # {variant: {metric: [mean, spread], "seeds": [...]}}
 print(f"budget: {budget['steps']} steps x batch {budget['batch_size']}, lr {budget['lr']}, seeds {budget['seeds']}, "
       f"scored on {budget['data']} split {budget['val_split']!r}")
 print(f"{'variant':28s}{'L2 (m)':>14s}{'col. (%)':>14s}{'IoU (%)':>14s}{'EPE (m)':>14s}   paper: L2 / col. / IoU / EPE")
@@ -308,13 +308,14 @@ for v, row in table.items():
     print(f"{v:28s}{cells}   " + " / ".join(f"{x:.2f}" for x in PAPER_TABLE4[v]))
 
 # %%
+verdicts = directions(table)  # per variant and metric: our change from the full model and its spread
 fig, axes = plt.subplots(1, 4, figsize=(15, 3.6), sharey=True)
-variants = [v for v in ABLATIONS if v != FULL_NAME]
+variants = list(verdicts)
 for k, (ax, metric, label) in enumerate(zip(axes, METRICS, metrics)):
-    sign = -1 if metric == "iou_avg" else 1  # plotted as "worse than full" > 0
+    sign = -1 if HIGHER_IS_BETTER[metric] else 1  # plotted as "worse than full" > 0
     paper = [sign * (PAPER_TABLE4[v][k] - FULL[k]) for v in variants]
-    ours = [sign * (table[v][metric][0] - table[FULL_NAME][metric][0]) for v in variants]
-    spread = [table[v][metric][1] + table[FULL_NAME][metric][1] for v in variants]
+    ours = [sign * verdicts[v][metric]["change"] for v in variants]
+    spread = [verdicts[v][metric]["margin"] for v in variants]
     y = range(len(variants))
     ax.barh([i - 0.2 for i in y], paper, height=0.4, color="0.6", label="paper (real data)")
     ax.barh([i + 0.2 for i in y], ours, height=0.4, xerr=spread, color="tab:blue", label="ours (synthetic)")
@@ -334,7 +335,6 @@ plt.show()
 # is "within spread" and is not read as an effect.
 
 # %%
-verdicts = directions(table)
 for v, per_metric in verdicts.items():
     print(f"{v:28s}" + "  ".join(f"{m[:-4]}: paper {d['paper']}, ours {d['ours']}" for m, d in per_metric.items()))
 held = sum(d["holds"] for per_metric in verdicts.values() for d in per_metric.values())
