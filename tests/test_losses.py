@@ -194,6 +194,29 @@ def test_road_cost_on_and_off_map():
 
 
 # --------------------------------------------------------------------------- occupancy
+@pytest.mark.parametrize("k", [1, 7, 12_500, 49_999, 50_000])
+def test_kth_largest_index_on_a_permutation_with_ties_and_a_misleading_subsample(k):
+    n = 50_000  # large enough for the bracketed search (>= 256 subsampled values)
+    perm = torch.randperm(n, generator=torch.Generator().manual_seed(k)).float()
+    assert perm[L.kth_largest_index(perm, k)].item() == n - k            # values 0 .. n-1
+    ties = torch.div(perm, 1000, rounding_mode="floor")                   # 50 values, 1000 copies each
+    assert ties[L.kth_largest_index(ties, k)].item() == (n - k) // 1000
+    skewed = perm.clone()
+    skewed[::131] += n                   # every sampled entry is larger than all others: bracket fails
+    expected = skewed.sort(descending=True).values[k - 1]
+    assert skewed[L.kth_largest_index(skewed, k)] == expected
+
+
+def test_hbce_hard_mean_gradient_is_one_over_k_on_the_hardest_cells():
+    values = torch.randperm(40_000, generator=torch.Generator().manual_seed(0)).float().requires_grad_()
+    k = 10_000                                               # a quarter of the cells
+    hard = L._hard_mean(values, 0.25)
+    assert hard.item() == pytest.approx((40_000 - 1 + 30_000) / 2)     # mean of 30,000 .. 39,999
+    hard.backward()
+    top = values.detach() >= 30_000
+    assert torch.all(values.grad[top] == 1.0 / k) and torch.all(values.grad[~top] == 0)
+
+
 def test_hbce_and_tversky_near_zero_for_a_perfect_prediction():
     target = (torch.rand(2, 4, 8, 8, generator=torch.Generator().manual_seed(1)) > 0.7).float()
     mask = torch.ones_like(target, dtype=torch.bool)

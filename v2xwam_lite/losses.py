@@ -373,17 +373,43 @@ def _valid_cells(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | 
     return pred[mask], target[mask]
 
 
+def kth_largest_index(values: torch.Tensor, k: int, stride: int = 131) -> torch.Tensor:
+    """Index of an entry of a flat vector that is its k-th largest value (a 0-d long tensor).
+
+    ``kthvalue`` over a million cells is the slowest single operation of a lite training step.
+    Every ``stride``-th value (a prime, so the sample covers every column of a grid) brackets
+    the k-th largest between two of its quantiles, ``lo <= v_k <= hi``. When the counts confirm
+    it (fewer than k entries above ``hi``, at least k from ``lo`` up), ``kthvalue`` runs only on
+    the few percent of entries inside the bracket; otherwise on the whole vector. Either way
+    the value is exactly the k-th largest.
+    """
+    values, n = values.detach(), values.numel()
+    m = -(-n // stride)
+    if m >= 256:
+        sub = values[::stride].sort().values                        # (m,) ascending
+        r = m - k * m / n                                           # where v_k falls in sub
+        d = max(32.0, 0.02 * m)                                     # bracket half-width in ranks
+        lo, hi = sub[max(0, int(r - d))], sub[min(m - 1, int(r + d))]
+        n_above, n_from_lo = int(torch.count_nonzero(values > hi)), int(torch.count_nonzero(values >= lo))
+        if n_above < k <= n_from_lo:
+            band = values[(values >= lo) & (values <= hi)]          # the k-th largest lies here
+            thr = band.kthvalue(band.numel() - (k - n_above) + 1).values
+            return (values == thr).nonzero()[0, 0]                  # first entry holding it
+    return values.kthvalue(n - k + 1).indices
+
+
 def _hard_mean(values: torch.Tensor, fraction: float) -> torch.Tensor | None:
     """Mean of the largest ``ceil(fraction n)`` of the n values of a flat vector (None when n = 0).
 
-    Exactly the top-k mean, computed from the k-th largest value (``kthvalue``) so that no copy
-    of the selected cells is made: sum of the values above it plus the ties that complete k.
+    Exactly the top-k mean, computed from the k-th largest value (:func:`kth_largest_index`) so
+    that no copy of the selected cells is made: sum of the values above it plus the ties that
+    complete k.
     """
     n = values.numel()
     if n == 0:
         return None
     k = max(1, math.ceil(fraction * n))
-    thr = values.kthvalue(n - k + 1).values                                   # k-th largest
+    thr = values[kth_largest_index(values, k)]                                # k-th largest
     above = values > thr
     return (torch.where(above, values, torch.zeros_like(values)).sum() + (k - above.sum()) * thr) / k
 
