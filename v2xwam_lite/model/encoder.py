@@ -186,6 +186,17 @@ class _ShiftedInnerProducts(torch.autograd.Function):
         return grad_a, grad_padded[..., r:r + h, r:r + w], None
 
 
+def channel_normalize(x: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
+    """N(x) = x / max(||x||_2, eps) over the channel axis (B, C, h, w), as ``F.normalize(x, dim=1)``.
+
+    The norm is written as a square root of a channel sum: on CPU, ``F.normalize``'s vector-norm
+    reduction over a non-innermost axis of a few channels is ~30x slower (12 ms of a lite step).
+    The two agree to float32 rounding. The clamp comes before the root (sqrt(max(s, eps^2)) =
+    max(sqrt(s), eps)) so that an all-zero cell gets gradient 0, not 0 / 0.
+    """
+    return x / x.square().sum(dim=1, keepdim=True).clamp_min(eps * eps).sqrt()
+
+
 def local_correlation(u_plus: torch.Tensor, u_minus: torch.Tensor, radius: int) -> torch.Tensor:
     """Local correlation K(x, delta) = <N(U^+(x)), N(U^-(x + delta))> (eq:local_correlation).
 
@@ -200,7 +211,7 @@ def local_correlation(u_plus: torch.Tensor, u_minus: torch.Tensor, radius: int) 
         (B, (2r+1)^2, h, w) cosine similarities in [-1, 1]; channel k is displacement
         ``displacements(radius)[k]`` = (di, dj) in cells of the feature map.
     """
-    n_plus, n_minus = F.normalize(u_plus, dim=1), F.normalize(u_minus, dim=1)  # (B, C, h, w)
+    n_plus, n_minus = channel_normalize(u_plus), channel_normalize(u_minus)  # (B, C, h, w)
     return _ShiftedInnerProducts.apply(n_plus, n_minus, radius)  # (B, (2r+1)^2, h, w)
 
 
