@@ -4,7 +4,7 @@ import torch
 
 from v2xwam_lite import BEVGrid, GridConfig, ModelConfig
 from v2xwam_lite.model.world import (WorldModel, adaptive_deadzone, flow_shrinkage, flow_ste,
-                                     warp_bev)
+                                     planes_linear, upsample_bilinear, warp_bev)
 
 CFG = ModelConfig.tiny()
 B = 2
@@ -120,6 +120,39 @@ def test_warp_rejects_wrong_shapes():
 
 
 # --------------------------------------------------------------------------- world model
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_upsample_x2_forward_is_interpolate_and_every_cell_gets_total_weight_four(channels_last):
+    x = torch.randn(3, 2, 5, 7, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last)
+    x.requires_grad_()
+    up = upsample_bilinear(x, (10, 14))
+    ref = torch.nn.functional.interpolate(x, size=(10, 14), mode="bilinear", align_corners=False)
+    assert torch.equal(up, ref)
+    up.sum().backward()  # each input cell's bilinear weights over the output sum to 2 x 2
+    assert torch.allclose(x.grad, torch.full_like(x, 4.0), rtol=0, atol=1e-12)
+    g = torch.randn(3, 2, 10, 14, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    ours, = torch.autograd.grad(upsample_bilinear(x, (10, 14)), x, g)
+    theirs, = torch.autograd.grad(ref, x, g)
+    assert torch.allclose(ours, theirs, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_planes_linear_is_a_per_cell_channel_map(channels_last):
+    x = torch.zeros(2, 2, 3, 4)
+    x[:, 0], x[:, 1] = 1.0, 10.0
+    x[1, :, 2, 3] = torch.tensor([2.0, 3.0])
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last)
+    w, b = torch.tensor([[1.0, 2.0], [0.0, -1.0], [1.0, 1.0]]), torch.tensor([0.5, 0.0, -1.0])
+    out = planes_linear(x, w, b)
+    assert out.shape == (2, 3, 3, 4)
+    assert torch.equal(out[0, :, 0, 0], torch.tensor([21.5, -10.0, 10.0]))
+    assert torch.equal(out[1, :, 2, 3], torch.tensor([8.5, -3.0, 4.0]))
+    conv = torch.nn.Conv2d(2, 3, 1)
+    assert torch.allclose(planes_linear(x, conv.weight, conv.bias), conv(x), atol=1e-6)
+
+
 def test_output_shapes_and_ranges():
     out = make_world()(*world_inputs())
     T, X, Y, d = CFG.horizon, CFG.grid.nx, CFG.grid.ny, CFG.d_model

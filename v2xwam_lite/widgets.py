@@ -489,7 +489,7 @@ def world_features(world, scene: dict, traj: torch.Tensor) -> dict:
 
     U (eq:world_base), e^a (eq:action_embedding; None without action conditioning), gamma and beta
     (eq:affine_parameters), the FiLM scale and shift (eq:action_time_modulation), and the decoded
-    features H^o, H^v (B*T, X, Y, Cd), pixel-major.
+    features H^o, H^v (B*T, Cd, X, Y).
 
     Args:
         world: a WorldModel. scene: ``model.scene(batch)``. traj: (B, T, 2) metres.
@@ -501,8 +501,8 @@ def world_features(world, scene: dict, traj: torch.Tensor) -> dict:
     e_a = world.action_embedding(traj, action_sequence(traj)) if world.uses_action else None  # (B, T, d)
     gamma, beta = world.affine_parameters(e_a, F_w.shape[0])  # (B, T, C) each
     scale, shift = world.modulation(gamma, beta)  # (B, T, C) each
-    H_o = world.occ_fuse(world.occ_core(U, scale, shift), F_h)  # (B*T, X, Y, Cd)
-    H_v = world.flow_fuse(world.flow_core(U, scale, shift), F_h)  # (B*T, X, Y, Cd)
+    H_o = world.occ_fuse(world.occ_core(U, scale, shift), F_h)  # (B*T, Cd, X, Y)
+    H_v = world.flow_fuse(world.flow_core(U, scale, shift), F_h)  # (B*T, Cd, X, Y)
     return dict(U=U, e_a=e_a, gamma=gamma, beta=beta, scale=scale, shift=shift, H_o=H_o, H_v=H_v)
 
 

@@ -219,7 +219,7 @@ plt.show()
 with torch.no_grad():
     scene = model.scene(batch)
     feats = world_features(model.world, scene, out["traj_prelim"])
-    pooled = 0.5 * (feats["H_o"] + feats["H_v"]).mean(dim=(1, 2))  # (B*T, Cd) GAP
+    pooled = 0.5 * (feats["H_o"] + feats["H_v"]).mean(dim=(2, 3))  # (B*T, Cd) GAP over the grid
     tokens = model.world.f_w(pooled).unflatten(0, (len(samples), cfg.horizon))  # (B, T, d)
 assert torch.allclose(tokens, out["world_tokens"], atol=1e-5)
 norms = out["world_tokens"].norm(dim=-1)  # (B, T)

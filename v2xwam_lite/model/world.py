@@ -18,8 +18,9 @@ Cost (the T per-horizon copies dominate, DESIGN.md section 6): the per-horizon c
 feature resolution with ``core_channels`` channels and depthwise-separable convolutions; their
 first 1 x 1 projection is evaluated with the modulation folded into its weights, so U_tau is never
 built at full width. On the full grid only 1 x 1 maps run, with ``decoder_channels`` channels,
-in a pixel-major layout; a 1 x 1 projection commutes with bilinear upsampling, so projecting
-before upsampling equals the 1 x 1 fusion of the concatenation [up(core); F^h].
+as batched products over the planes (:func:`planes_linear`); a 1 x 1 projection commutes with
+bilinear upsampling, so projecting before upsampling equals the 1 x 1 fusion of the
+concatenation [up(core); F^h].
 
 Flow convention: V_tau(p) in metres (dx, dy) of the current ego frame, stored at the cell p where
 the actor is at step tau and pointing from where that point was at tau - 1 (DESIGN.md section 3);
@@ -32,6 +33,7 @@ import math
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from torch.autograd.function import once_differentiable
 
 from ..config import ModelConfig
 from ..geometry import BEVGrid
@@ -115,6 +117,49 @@ def _channels_last(x: torch.Tensor) -> torch.Tensor:
     return x.contiguous(memory_format=torch.channels_last)
 
 
+class _Upsample2x(torch.autograd.Function):
+    """Bilinear x2 upsampling (align_corners=False): ``F.interpolate``'s forward, a separable backward.
+
+    The adjoint of x2 bilinear upsampling filters the gradient with [1, 3, 3, 1] / 4 at stride 2
+    along each axis, the border cell replicated once; as strided slices this runs ~2x faster
+    on CPU than PyTorch's scatter-based backward, with the same values up to float32 rounding.
+    """
+
+    @staticmethod
+    def forward(ctx, x):
+        return F.interpolate(x, size=(2 * x.shape[-2], 2 * x.shape[-1]), mode="bilinear", align_corners=False)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad):
+        g = F.pad(grad, (1, 1, 1, 1), mode="replicate")  # (N, C, 2h + 2, 2w + 2)
+        g = 0.25 * (g[..., 0:-2:2] + g[..., 3::2]) + 0.75 * (g[..., 1:-1:2] + g[..., 2::2])  # (N, C, 2h + 2, w)
+        return 0.25 * (g[..., 0:-2:2, :] + g[..., 3::2, :]) + 0.75 * (g[..., 1:-1:2, :] + g[..., 2::2, :])
+
+
+def upsample_bilinear(x: torch.Tensor, size) -> torch.Tensor:
+    """``F.interpolate(x, size, mode="bilinear", align_corners=False)``; x2 with a faster backward."""
+    if tuple(size) == (2 * x.shape[-2], 2 * x.shape[-1]):
+        return _Upsample2x.apply(x)
+    return F.interpolate(x, size=size, mode="bilinear", align_corners=False)
+
+
+def planes_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+    """A 1 x 1 map ``W x + b`` over the channels of planes (N, C, X, Y) -> (N, O, X, Y).
+
+    ``weight`` is an ``nn.Linear``'s (O, C) or a 1 x 1 ``nn.Conv2d``'s (O, C, 1, 1); ``x`` may be
+    contiguous or channels-last. Evaluated as one batched product W (O x C) x_n (C x XY) per
+    sample: on the full grid with a few channels this is ~3x faster on CPU, forward and backward,
+    than ``nn.Linear`` on the N X Y pixel rows (a matrix product of inner size C, which MKL
+    handles poorly) or a 1 x 1 convolution.
+    """
+    N, C, X, Y = x.shape
+    w = weight.reshape(weight.shape[0], C).expand(N, -1, C)  # (N, O, C)
+    xs = x.flatten(2)  # (N, C, XY), a view in either layout
+    out = torch.bmm(w, xs) if bias is None else torch.baddbmm(bias.view(1, -1, 1).expand(N, -1, 1), w, xs)
+    return out.view(N, -1, X, Y)
+
+
 class MultiScaleCore(nn.Module):
     """Multi-scale spatial core: depthwise 3 x 3 convs at full, 1/2, ... resolution, mixed by a 1 x 1.
 
@@ -141,7 +186,7 @@ class MultiScaleCore(nn.Module):
         acc = self.dw[0](y)  # (N, C, h, w)
         for s, dw in enumerate(self.dw[1:], start=1):
             coarse = dw(F.avg_pool2d(y, 2 ** s))  # (N, C, h / 2^s, w / 2^s)
-            acc = acc + F.interpolate(coarse, size=x.shape[-2:], mode="bilinear", align_corners=False)
+            acc = acc + upsample_bilinear(coarse, x.shape[-2:])
         return x + F.gelu(self.mix(acc))  # (N, C, h, w)
 
 
@@ -190,9 +235,7 @@ class HighResFusion(nn.Module):
     (W_u is applied before the bilinear upsampling, which is exact for a 1 x 1 map). F^h is
     projected once per sample and broadcast over the ``n`` horizons batched in x.
 
-    The result is pixel-major, (B*n, X, Y, C_out): on the full grid every 1 x 1 map is an
-    ``nn.Linear`` over the last axis, which keeps all full-resolution tensors (and their
-    gradients) in one contiguous layout, the fastest on CPU.
+    The result H is in planes (B*n, C_out, X, Y), as the heads' :func:`planes_linear` reads it.
     """
 
     def __init__(self, channels: int, hr_channels: int, out_channels: int):
@@ -201,12 +244,13 @@ class HighResFusion(nn.Module):
         self.proj_hr = nn.Linear(hr_channels, out_channels, bias=False)
 
     def forward(self, x: torch.Tensor, F_h: torch.Tensor) -> torch.Tensor:
-        """x (B*n, C, h, w), F_h (B, Chr, X, Y) -> H (B*n, X, Y, C_out)."""
+        """x (B*n, C, h, w), F_h (B, Chr, X, Y) -> H (B*n, C_out, X, Y)."""
         B, n = F_h.shape[0], x.shape[0] // F_h.shape[0]
-        up = F.interpolate(self.proj_low(x), size=F_h.shape[-2:], mode="bilinear", align_corners=False)
-        up = up.permute(0, 2, 3, 1).unflatten(0, (B, n))  # (B, n, X, Y, C_out)
-        hr = self.proj_hr(F_h.permute(0, 2, 3, 1))  # (B, X, Y, C_out)
-        return F.gelu((up + hr[:, None]).flatten(0, 1))  # (B*n, X, Y, C_out)
+        # the 1 x 1 conv keeps the core's channels-last layout for its gradient; then planes
+        low = self.proj_low(x).contiguous()  # (B*n, C_out, h, w)
+        up = upsample_bilinear(low, F_h.shape[-2:])  # (B*n, C_out, X, Y)
+        hr = planes_linear(F_h, self.proj_hr.weight)  # (B, C_out, X, Y)
+        return F.gelu((up.unflatten(0, (B, n)) + hr[:, None]).flatten(0, 1))  # (B*n, C_out, X, Y)
 
 
 def _gate(shape=()) -> nn.Parameter:
@@ -237,7 +281,7 @@ class WorldModel(nn.Module):
         self.flow_core = HorizonCore(C, Cc, cfg.ms_depth)
         self.occ_fuse, self.flow_fuse = HighResFusion(Cc, Chr, Cd), HighResFusion(Cc, Chr, Cd)
         self.present_fuse = HighResFusion(C, Chr, Cd)
-        # 1 x 1 heads on the pixel-major full-grid features (see HighResFusion)
+        # 1 x 1 heads on the full-grid features, applied by planes_linear
         self.f_dir, self.f_pres = nn.Linear(Cd, 1), nn.Linear(Cd, 1)
         # occupancy and motion heads start at the prior of a sparse grid (as RetinaNet's
         # classification bias), not at sigma(0) = 0.5 where every cell exceeds the 0.30 threshold
@@ -302,15 +346,17 @@ class WorldModel(nn.Module):
     def decode_flow(self, H_o: torch.Tensor, H_v: torch.Tensor) -> dict:
         """Flow head: eq:occupancy_flow_fusion, eq:raw_flow, eq:motion_confidence .. eq:flow_ste.
 
-        H_o, H_v (N, X, Y, Cd) pixel-major -> flow_raw, flow (N, 2, X, Y) metres;
+        H_o, H_v (N, Cd, X, Y) -> flow_raw, flow (N, 2, X, Y) metres;
         motion_logits, motion_conf (N, X, Y).
         """
         # eq:occupancy_flow_fusion: H~_v = H_v + alpha_ov sg(H_o), one fused pass
-        H_v = torch.addcmul(H_v, torch.sigmoid(self.eta_ov), H_o.detach())  # (N, X, Y, Cd)
+        H_v = torch.addcmul(H_v, torch.sigmoid(self.eta_ov), H_o.detach())  # (N, Cd, X, Y)
         v_max = self.cfg.v_max
-        f_v = self.f_v(H_v).permute(0, 3, 1, 2).contiguous()  # (N, 2, X, Y)
-        flow_raw = v_max * torch.tanh(f_v / v_max)  # eq:raw_flow
-        motion_logits = self.f_m(H_v).squeeze(-1)  # (N, X, Y)
+        # f_v and f_m read the same H~_v: one product with their stacked weights, one pass over it
+        heads = planes_linear(H_v, torch.cat([self.f_v.weight, self.f_m.weight]),
+                              torch.cat([self.f_v.bias, self.f_m.bias]))  # (N, 3, X, Y)
+        flow_raw = v_max * torch.tanh(heads[:, :2] / v_max)  # eq:raw_flow, (N, 2, X, Y)
+        motion_logits = heads[:, 2]  # (N, X, Y)
         motion_conf = torch.sigmoid(motion_logits)  # eq:motion_confidence
         dead = adaptive_deadzone(motion_conf, self.cfg.d0, self.cfg.d_max)  # (N, X, Y)
         # V^s enters V-hat only under sg(.), so it is computed without building a graph
@@ -321,9 +367,10 @@ class WorldModel(nn.Module):
     def decode_occupancy(self, H_o: torch.Tensor, B: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Direct occupancy O^dir = sigma(L^dir), L^dir = f_dir(H^o) (eq:direct_occupancy).
 
-        H_o (B*T, X, Y, Cd) pixel-major -> (L^dir logits, O^dir probabilities), each (B, T, X, Y).
+        H_o (B*T, Cd, X, Y) -> (L^dir logits, O^dir probabilities), each (B, T, X, Y).
         """
-        L_dir = self.f_dir(H_o).squeeze(-1).unflatten(0, (B, -1))  # (B, T, X, Y)
+        L_dir = planes_linear(H_o, self.f_dir.weight, self.f_dir.bias)[:, 0]  # (B*T, X, Y)
+        L_dir = L_dir.unflatten(0, (B, -1))  # (B, T, X, Y)
         return L_dir, torch.sigmoid(L_dir)
 
     def transport(self, occ_direct: torch.Tensor, occ_present: torch.Tensor, flow: torch.Tensor):
@@ -348,11 +395,11 @@ class WorldModel(nn.Module):
         return torch.stack(occ, 1), torch.stack(trans, 1), mu
 
     def world_tokens(self, H_o: torch.Tensor, H_v: torch.Tensor, B: int) -> torch.Tensor:
-        """w_tau = f_w(GAP((H^o + H^v) / 2)) (eq:world_token); (B*T, X, Y, Cd) x2 -> (B, T, d)."""
+        """w_tau = f_w(GAP((H^o + H^v) / 2)) (eq:world_token); (B*T, Cd, X, Y) x2 -> (B, T, d)."""
         # GAP is linear: GAP(H^o + H^v) = GAP(H^o) + GAP(H^v). Summing and then dividing the
         # small pooled tensor spares mean()'s backward a division over every full-grid cell.
-        cells = H_o.shape[1] * H_o.shape[2]
-        pooled = 0.5 * (H_o.sum(dim=(1, 2)) + H_v.sum(dim=(1, 2))) / cells  # (B*T, Cd)
+        cells = H_o.shape[2] * H_o.shape[3]
+        pooled = 0.5 * (H_o.sum(dim=(2, 3)) + H_v.sum(dim=(2, 3))) / cells  # (B*T, Cd)
         return self.f_w(pooled).unflatten(0, (B, -1))  # (B, T, d)
 
     def forward(self, F_w: torch.Tensor, F_h: torch.Tensor, z_bar: torch.Tensor,
@@ -377,11 +424,12 @@ class WorldModel(nn.Module):
         U = self.world_base(F_w, z_bar)  # (B, C, h, w)
         e_a = self.action_embedding(traj, actions) if self.uses_action else None
         scale, shift = self.modulation(*self.affine_parameters(e_a, B))  # (B, T, C) each
-        H_o = self.occ_fuse(self.occ_core(U, scale, shift), F_h)  # (B*T, X, Y, Cd)
-        H_v = self.flow_fuse(self.flow_core(U, scale, shift), F_h)  # (B*T, X, Y, Cd)
+        H_o = self.occ_fuse(self.occ_core(U, scale, shift), F_h)  # (B*T, Cd, X, Y)
+        H_v = self.flow_fuse(self.flow_core(U, scale, shift), F_h)  # (B*T, Cd, X, Y)
         out = {k: v.unflatten(0, (B, T)) for k, v in self.decode_flow(H_o, H_v).items()}
         L_dir, occ_direct = self.decode_occupancy(H_o, B)  # (B, T, X, Y) each
-        L_pres = self.f_pres(self.present_fuse(U, F_h)).squeeze(-1)  # (B, X, Y), U before modulation
+        H_p = self.present_fuse(U, F_h)  # (B, Cd, X, Y), U before modulation
+        L_pres = planes_linear(H_p, self.f_pres.weight, self.f_pres.bias)[:, 0]  # (B, X, Y)
         occ_present = torch.sigmoid(L_pres)  # (B, X, Y)
         if self.cfg.flow_transport:
             occ, occ_tr, mu = self.transport(occ_direct, occ_present, out["flow"])
