@@ -4,6 +4,8 @@ For each preset: samples/s of full training steps (forward, loss, backward, clip
 on a random batch of the contract's shapes), the step's FLOPs (torch.utils.flop_counter),
 the achieved FLOP/s, and that as a fraction of the FLOP/s of a large float32 matmul measured
 in the same run. Then a torch.profiler table of one lite step (top operators by self time).
+The lite preset is timed twice, first with the C library's default allocation and then after
+:func:`~v2xwam_lite.train.retain_freed_memory` (as the trainer runs on CPU), with the ratio.
 
     python benchmarks/train_throughput.py                 # lite batch 8, paper batch 2, 3 steps each
     python benchmarks/train_throughput.py --steps 5 --json out.json
@@ -26,7 +28,7 @@ from v2xwam_lite.cli import step_flops
 from v2xwam_lite.geometry import BEVGrid
 from v2xwam_lite.losses import total_loss
 from v2xwam_lite.model.wam import V2XWAM
-from v2xwam_lite.train import build_optimizer, example_batch, move_batch
+from v2xwam_lite.train import build_optimizer, example_batch, move_batch, retain_freed_memory
 
 
 def matmul_flops_per_s(n: int = 2048, repeats: int = 5, device="cpu") -> float:
@@ -106,15 +108,22 @@ def main(argv=None) -> dict:
     device = torch.device(args.device)
     peak = matmul_flops_per_s(device=device)
     print(f"device {device}, {torch.get_num_threads()} threads; 2048^2 float32 matmul: {peak / 1e9:.1f} GFLOP/s")
+    default_alloc = measure("lite", args.lite_batch, args.steps, device, peak)
+    retained = retain_freed_memory()
     runs = [("lite", args.lite_batch)] + ([] if args.no_paper else [("paper", args.paper_batch)])
     rows = [measure(n, b, args.steps, device, peak) for n, b in runs]
+    if retained:
+        print(f"lite step with freed memory retained (as the trainer runs): {rows[0]['step_s']:.2f} s "
+              f"vs {default_alloc['step_s']:.2f} s with the default allocation "
+              f"({default_alloc['step_s'] / rows[0]['step_s']:.2f}x)")
     for r in rows:
         print(f"{r['preset']:6} batch {r['batch']:2d}: {r['step_s']:.2f} s/step, {r['samples_per_s']:.2f} samples/s, "
               f"{r['gflop_per_step']:.1f} GFLOP/step, {r['achieved_gflop_s']:.1f} GFLOP/s "
               f"= {100 * r['fraction_of_matmul']:.0f}% of the matmul")
     table = profile_step(args.lite_batch, device)
     print(f"\ntorch.profiler, one lite training step (batch {args.lite_batch}):\n{table}")
-    result = {"matmul_gflop_s": peak / 1e9, "threads": torch.get_num_threads(), "runs": rows, "profile": table}
+    result = {"matmul_gflop_s": peak / 1e9, "threads": torch.get_num_threads(), "runs": rows,
+              "lite_default_allocation": default_alloc, "freed_memory_retained": retained, "profile": table}
     if args.json:
         with open(args.json, "w") as f:
             json.dump(result, f, indent=2)

@@ -233,3 +233,15 @@ def test_exported_half_precision_weights_load_like_the_full_checkpoint(tmp_path)
     assert cfg == CFG and slim_path.stat().st_size < (tmp_path / "run" / "last.pt").stat().st_size / 2
     for (k, a), b in zip(full.state_dict().items(), slim.state_dict().values()):
         assert b.dtype == a.dtype and torch.allclose(a, b, atol=1e-3 * (1 + a.abs().max()), rtol=0), k
+
+
+def test_retain_freed_memory_takes_effect_under_glibc():
+    import platform
+
+    from v2xwam_lite.train import retain_freed_memory
+
+    result = retain_freed_memory()
+    if platform.system() == "Linux" and platform.libc_ver()[0] == "glibc":
+        assert result is True
+    else:
+        assert result is False

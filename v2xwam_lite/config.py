@@ -138,7 +138,11 @@ class ModelConfig(_Replace):
 
     @staticmethod
     def lite() -> "ModelConfig":
-        """Paper grid, horizons and message; widths shrunk for CPU training."""
+        """Paper grid, horizons and message; widths shrunk for CPU training.
+
+        One training step at batch 8 (forward, loss, backward, AdamW) takes ~0.48 s on 2 CPU
+        cores (``python benchmarks/train_throughput.py``).
+        """
         # bev_channels 24 (< world_channels): the scene encoders, run for both agents at 64 x 64,
         # fit ~0.2 s forward + backward at batch 8 on 2 CPU cores; F^c reaches F^w by a 1 x 1 conv
         return ModelConfig(d_model=64, heads=4, n_latents=32, world_channels=32, bev_channels=24,

@@ -20,11 +20,13 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import ctypes
 import io
 import json
 import math
 import os
 import random
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -469,6 +471,27 @@ def _default_augment():
 
 
 # --------------------------------------------------------------------------- trainer
+def retain_freed_memory() -> bool:
+    """Let glibc's malloc keep freed memory for reuse instead of handing it back to the OS.
+
+    By default glibc serves large blocks with fresh ``mmap`` pages and trims freed heap memory,
+    so every full-grid tensor of a training step (a few MB to tens of MB) is page-faulted in
+    again: ~20,000 page faults per lite step, ~10 % of its time on a 2-core CPU
+    (``benchmarks/train_throughput.py`` measures both). Raising the mmap and trim thresholds
+    (``mallopt``) keeps the process's peak memory mapped instead. Affects the whole process;
+    a no-op (returning False) where the C library is not glibc.
+    """
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    m_trim_threshold, m_mmap_threshold, limit = -1, -3, 2 ** 31 - 1  # malloc.h; mallopt takes an int
+    return bool(mallopt(m_mmap_threshold, limit)) and bool(mallopt(m_trim_threshold, limit))
+
+
 class Trainer:
     """Trains a :class:`V2XWAM` with the Sec. 4.1.2 recipe and writes ``out_dir``.
 
@@ -502,6 +525,8 @@ class Trainer:
         self.checkpoint_every, self.bf16 = int(checkpoint_every), bool(bf16)
         self.dist = init_distributed(resolve_device(device).type)
         self.device = resolve_device(device, self.dist)
+        if self.device.type == "cpu":
+            retain_freed_memory()
         if self.bf16 and self.device.type != "cuda":
             raise ValueError("--bf16 needs a CUDA device (bfloat16 autocast is used on CUDA only)")
         self.progress = (os.environ.get("TQDM_DISABLE", "0") in ("", "0")) if progress is None else progress
