@@ -476,7 +476,7 @@ def retain_freed_memory() -> bool:
 
     By default glibc serves large blocks with fresh ``mmap`` pages and trims freed heap memory,
     so every full-grid tensor of a training step (a few MB to tens of MB) is page-faulted in
-    again: ~20,000 page faults per lite step, ~10 % of its time on a 2-core CPU
+    again: 5,000-20,000 page faults per lite step, 3-9 % of its time on a 2-core CPU
     (``benchmarks/train_throughput.py`` measures both). Raising the mmap and trim thresholds
     (``mallopt``) keeps the process's peak memory mapped instead. Affects the whole process;
     a no-op (returning False) where the C library is not glibc.
