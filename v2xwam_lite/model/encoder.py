@@ -190,8 +190,8 @@ def channel_normalize(x: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
     """N(x) = x / max(||x||_2, eps) over the channel axis (B, C, h, w), as ``F.normalize(x, dim=1)``.
 
     The norm is written as a square root of a channel sum: on CPU, ``F.normalize``'s vector-norm
-    reduction over a non-innermost axis of a few channels is ~30x slower (12 ms of a lite step).
-    The two agree to float32 rounding. The clamp comes before the root (sqrt(max(s, eps^2)) =
+    reduction over a non-innermost axis of a few channels is ~5x slower, forward and backward
+    (``benchmarks/step_kernels.py``). The two agree to float32 rounding. The clamp comes before the root (sqrt(max(s, eps^2)) =
     max(sqrt(s), eps)) so that an all-zero cell gets gradient 0, not 0 / 0.
     """
     return x / x.square().sum(dim=1, keepdim=True).clamp_min(eps * eps).sqrt()

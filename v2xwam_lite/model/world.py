@@ -121,8 +121,9 @@ class _Upsample2x(torch.autograd.Function):
     """Bilinear x2 upsampling (align_corners=False): ``F.interpolate``'s forward, a separable backward.
 
     The adjoint of x2 bilinear upsampling filters the gradient with [1, 3, 3, 1] / 4 at stride 2
-    along each axis, the border cell replicated once; as strided slices this runs ~2x faster
-    on CPU than PyTorch's scatter-based backward, with the same values up to float32 rounding.
+    along each axis, the border cell replicated once. As strided slices it beats PyTorch's
+    scatter-based backward on CPU (forward and backward together ~1.2x faster on the lite
+    decoder's shapes, ``benchmarks/step_kernels.py``), with the same values up to float32 rounding.
     """
 
     @staticmethod
@@ -149,9 +150,9 @@ def planes_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | No
 
     ``weight`` is an ``nn.Linear``'s (O, C) or a 1 x 1 ``nn.Conv2d``'s (O, C, 1, 1); ``x`` may be
     contiguous or channels-last. Evaluated as one batched product W (O x C) x_n (C x XY) per
-    sample: on the full grid with a few channels this is ~3x faster on CPU, forward and backward,
+    sample: on the full grid with a few channels this is ~4x faster on CPU, forward and backward,
     than ``nn.Linear`` on the N X Y pixel rows (a matrix product of inner size C, which MKL
-    handles poorly) or a 1 x 1 convolution.
+    handles poorly) followed by the copy to planes (``benchmarks/step_kernels.py``).
     """
     N, C, X, Y = x.shape
     w = weight.reshape(weight.shape[0], C).expand(N, -1, C)  # (N, O, C)
