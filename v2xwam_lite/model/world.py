@@ -117,13 +117,33 @@ def _channels_last(x: torch.Tensor) -> torch.Tensor:
     return x.contiguous(memory_format=torch.channels_last)
 
 
+def _upsample2x_adjoint(g: torch.Tensor, dim: int) -> torch.Tensor:
+    """Adjoint of 1-D x2 bilinear upsampling (align_corners=False) along ``dim``: 2n -> n cells.
+
+    Output n receives 3/4 of g[2n], g[2n+1] and 1/4 of g[2n-1], g[2n+2]; a border cell's missing
+    outer neighbour is the border sample itself (the forward clamps there).
+    """
+    def sl(s):
+        idx = [slice(None)] * g.dim()
+        idx[dim] = s
+        return tuple(idx)
+
+    even, odd = g[sl(slice(0, None, 2))], g[sl(slice(1, None, 2))]  # g[2n], g[2n+1]
+    out = (even + odd).mul_(0.75)
+    out[sl(slice(1, None))].add_(odd[sl(slice(None, -1))], alpha=0.25)    # g[2n-1]
+    out[sl(slice(None, -1))].add_(even[sl(slice(1, None))], alpha=0.25)   # g[2n+2]
+    out[sl(slice(0, 1))].add_(even[sl(slice(0, 1))], alpha=0.25)          # border: g[-1] := g[0]
+    out[sl(slice(-1, None))].add_(odd[sl(slice(-1, None))], alpha=0.25)   # border: g[2N] := g[2N-1]
+    return out
+
+
 class _Upsample2x(torch.autograd.Function):
     """Bilinear x2 upsampling (align_corners=False): ``F.interpolate``'s forward, a separable backward.
 
     The adjoint of x2 bilinear upsampling filters the gradient with [1, 3, 3, 1] / 4 at stride 2
-    along each axis, the border cell replicated once. As strided slices it beats PyTorch's
-    scatter-based backward on CPU (forward and backward together ~1.2x faster on the lite
-    decoder's shapes, ``benchmarks/step_kernels.py``), with the same values up to float32 rounding.
+    along each axis (:func:`_upsample2x_adjoint`). As strided slices it beats PyTorch's
+    scatter-based backward on CPU (see ``benchmarks/step_kernels.py``), with the same values up
+    to float32 rounding.
     """
 
     @staticmethod
@@ -133,9 +153,7 @@ class _Upsample2x(torch.autograd.Function):
     @staticmethod
     @once_differentiable
     def backward(ctx, grad):
-        g = F.pad(grad, (1, 1, 1, 1), mode="replicate")  # (N, C, 2h + 2, 2w + 2)
-        g = 0.25 * (g[..., 0:-2:2] + g[..., 3::2]) + 0.75 * (g[..., 1:-1:2] + g[..., 2::2])  # (N, C, 2h + 2, w)
-        return 0.25 * (g[..., 0:-2:2, :] + g[..., 3::2, :]) + 0.75 * (g[..., 1:-1:2, :] + g[..., 2::2, :])
+        return _upsample2x_adjoint(_upsample2x_adjoint(grad, -1), -2)  # (N, C, h, w)
 
 
 def upsample_bilinear(x: torch.Tensor, size) -> torch.Tensor:
@@ -356,8 +374,9 @@ class WorldModel(nn.Module):
         # f_v and f_m read the same H~_v: one product with their stacked weights, one pass over it
         heads = planes_linear(H_v, torch.cat([self.f_v.weight, self.f_m.weight]),
                               torch.cat([self.f_v.bias, self.f_m.bias]))  # (N, 3, X, Y)
-        flow_raw = v_max * torch.tanh(heads[:, :2] / v_max)  # eq:raw_flow, (N, 2, X, Y)
-        motion_logits = heads[:, 2]  # (N, X, Y)
+        f_v, f_m = heads.split([2, 1], dim=1)  # split and squeeze: backward without zero-filled copies
+        flow_raw = v_max * torch.tanh(f_v / v_max)  # eq:raw_flow, (N, 2, X, Y)
+        motion_logits = f_m.squeeze(1)  # (N, X, Y)
         motion_conf = torch.sigmoid(motion_logits)  # eq:motion_confidence
         dead = adaptive_deadzone(motion_conf, self.cfg.d0, self.cfg.d_max)  # (N, X, Y)
         # V^s enters V-hat only under sg(.), so it is computed without building a graph
@@ -370,7 +389,7 @@ class WorldModel(nn.Module):
 
         H_o (B*T, Cd, X, Y) -> (L^dir logits, O^dir probabilities), each (B, T, X, Y).
         """
-        L_dir = planes_linear(H_o, self.f_dir.weight, self.f_dir.bias)[:, 0]  # (B*T, X, Y)
+        L_dir = planes_linear(H_o, self.f_dir.weight, self.f_dir.bias).squeeze(1)  # (B*T, X, Y)
         L_dir = L_dir.unflatten(0, (B, -1))  # (B, T, X, Y)
         return L_dir, torch.sigmoid(L_dir)
 
@@ -430,7 +449,7 @@ class WorldModel(nn.Module):
         out = {k: v.unflatten(0, (B, T)) for k, v in self.decode_flow(H_o, H_v).items()}
         L_dir, occ_direct = self.decode_occupancy(H_o, B)  # (B, T, X, Y) each
         H_p = self.present_fuse(U, F_h)  # (B, Cd, X, Y), U before modulation
-        L_pres = planes_linear(H_p, self.f_pres.weight, self.f_pres.bias)[:, 0]  # (B, X, Y)
+        L_pres = planes_linear(H_p, self.f_pres.weight, self.f_pres.bias).squeeze(1)  # (B, X, Y)
         occ_present = torch.sigmoid(L_pres)  # (B, X, Y)
         if self.cfg.flow_transport:
             occ, occ_tr, mu = self.transport(occ_direct, occ_present, out["flow"])
