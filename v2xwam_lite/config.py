@@ -140,7 +140,7 @@ class ModelConfig(_Replace):
     def lite() -> "ModelConfig":
         """Paper grid, horizons and message; widths shrunk for CPU training.
 
-        One training step at batch 8 (forward, loss, backward, AdamW) takes ~0.48 s on 2 CPU
+        One training step at batch 8 (forward, loss, backward, AdamW) takes ~0.47 s on 2 CPU
         cores (``python benchmarks/train_throughput.py``).
         """
         # bev_channels 24 (< world_channels): the scene encoders, run for both agents at 64 x 64,
