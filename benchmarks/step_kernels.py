@@ -23,8 +23,8 @@ import torch
 import torch.nn.functional as F
 
 from v2xwam_lite.losses import kth_largest_index
-from v2xwam_lite.model.encoder import channel_normalize
-from v2xwam_lite.model.world import planes_linear, upsample_bilinear
+from v2xwam_lite.model.encoder import channel_normalize, upsample_bilinear
+from v2xwam_lite.model.world import planes_linear
 
 
 def median_ms(fns, repeat: int) -> list[float]:

@@ -3,8 +3,9 @@ import pytest
 import torch
 
 from v2xwam_lite import BEVGrid, GridConfig, ModelConfig
+from v2xwam_lite.model.encoder import upsample_bilinear
 from v2xwam_lite.model.world import (WorldModel, adaptive_deadzone, flow_shrinkage, flow_ste,
-                                     planes_linear, upsample_bilinear, warp_bev)
+                                     planes_linear, warp_bev)
 
 CFG = ModelConfig.tiny()
 B = 2

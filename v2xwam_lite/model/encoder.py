@@ -96,6 +96,52 @@ class DWBlock(nn.Module):
         return x + F.gelu(self.pw(self.norm(self.dw(x))))  # (B, C, h, w)
 
 
+def _upsample2x_adjoint(g: torch.Tensor, dim: int) -> torch.Tensor:
+    """Adjoint of 1-D x2 bilinear upsampling (align_corners=False) along ``dim``: 2n -> n cells.
+
+    Output n receives 3/4 of g[2n], g[2n+1] and 1/4 of g[2n-1], g[2n+2]; a border cell's missing
+    outer neighbour is the border sample itself (the forward clamps there).
+    """
+    def sl(s):
+        idx = [slice(None)] * g.dim()
+        idx[dim] = s
+        return tuple(idx)
+
+    even, odd = g[sl(slice(0, None, 2))], g[sl(slice(1, None, 2))]  # g[2n], g[2n+1]
+    out = (even + odd).mul_(0.75)
+    out[sl(slice(1, None))].add_(odd[sl(slice(None, -1))], alpha=0.25)    # g[2n-1]
+    out[sl(slice(None, -1))].add_(even[sl(slice(1, None))], alpha=0.25)   # g[2n+2]
+    out[sl(slice(0, 1))].add_(even[sl(slice(0, 1))], alpha=0.25)          # border: g[-1] := g[0]
+    out[sl(slice(-1, None))].add_(odd[sl(slice(-1, None))], alpha=0.25)   # border: g[2N] := g[2N-1]
+    return out
+
+
+class _Upsample2x(torch.autograd.Function):
+    """Bilinear x2 upsampling (align_corners=False): ``F.interpolate``'s forward, a separable backward.
+
+    The adjoint of x2 bilinear upsampling filters the gradient with [1, 3, 3, 1] / 4 at stride 2
+    along each axis (:func:`_upsample2x_adjoint`). As strided slices it beats PyTorch's
+    scatter-based backward on CPU (see ``benchmarks/step_kernels.py``), with the same values up
+    to float32 rounding.
+    """
+
+    @staticmethod
+    def forward(ctx, x):
+        return F.interpolate(x, size=(2 * x.shape[-2], 2 * x.shape[-1]), mode="bilinear", align_corners=False)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad):
+        return _upsample2x_adjoint(_upsample2x_adjoint(grad, -1), -2)  # (N, C, h, w)
+
+
+def upsample_bilinear(x: torch.Tensor, size) -> torch.Tensor:
+    """``F.interpolate(x, size, mode="bilinear", align_corners=False)``; x2 with a faster backward."""
+    if tuple(size) == (2 * x.shape[-2], 2 * x.shape[-1]):
+        return _Upsample2x.apply(x)
+    return F.interpolate(x, size=size, mode="bilinear", align_corners=False)
+
+
 def feature_stride(cfg: ModelConfig) -> int:
     """Integer ratio between the BEV grid and the feature resolution ``cfg.feat_size``."""
     (h, w), (nx, ny) = cfg.feat_size, (cfg.grid.nx, cfg.grid.ny)

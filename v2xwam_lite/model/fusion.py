@@ -22,7 +22,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ..config import GridConfig, ModelConfig
-from .encoder import DWBlock, PatchConv, conv_norm_act, feature_stride, norm_groups
+from .encoder import (DWBlock, PatchConv, conv_norm_act, feature_stride, norm_groups,
+                      upsample_bilinear)
 
 KAPPA_INDEX = 5  # position of kappa_t in g_t
 
@@ -185,5 +186,5 @@ class HighResFeature(nn.Module):
         low = self.proj_world(f_w)  # (B, Chr, h, w)
         if c_eff is not None:
             low = low + self.proj_msg(c_eff)
-        up = F.interpolate(low, size=hr_ego.shape[-2:], mode="bilinear", align_corners=False)  # (B, Chr, X, Y)
+        up = upsample_bilinear(low, hr_ego.shape[-2:])  # (B, Chr, X, Y)
         return F.gelu(self.proj_ego(hr_ego) + up)  # (B, Chr, X, Y)

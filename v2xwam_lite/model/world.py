@@ -33,10 +33,10 @@ import math
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-from torch.autograd.function import once_differentiable
 
 from ..config import ModelConfig
 from ..geometry import BEVGrid
+from .encoder import upsample_bilinear
 
 # Initial value of every learned gate logit (eta_z, eta_a, eta_ov, eta^mix_tau): not given in the
 # paper; chosen because sigma(0) = 1/2 opens each gate half-way, neither branch favoured at start.
@@ -115,52 +115,6 @@ def warp_bev(occ: torch.Tensor, flow: torch.Tensor, grid: BEVGrid) -> torch.Tens
 def _channels_last(x: torch.Tensor) -> torch.Tensor:
     """Channels-last layout: on CPU, convolutions with few channels run several times faster."""
     return x.contiguous(memory_format=torch.channels_last)
-
-
-def _upsample2x_adjoint(g: torch.Tensor, dim: int) -> torch.Tensor:
-    """Adjoint of 1-D x2 bilinear upsampling (align_corners=False) along ``dim``: 2n -> n cells.
-
-    Output n receives 3/4 of g[2n], g[2n+1] and 1/4 of g[2n-1], g[2n+2]; a border cell's missing
-    outer neighbour is the border sample itself (the forward clamps there).
-    """
-    def sl(s):
-        idx = [slice(None)] * g.dim()
-        idx[dim] = s
-        return tuple(idx)
-
-    even, odd = g[sl(slice(0, None, 2))], g[sl(slice(1, None, 2))]  # g[2n], g[2n+1]
-    out = (even + odd).mul_(0.75)
-    out[sl(slice(1, None))].add_(odd[sl(slice(None, -1))], alpha=0.25)    # g[2n-1]
-    out[sl(slice(None, -1))].add_(even[sl(slice(1, None))], alpha=0.25)   # g[2n+2]
-    out[sl(slice(0, 1))].add_(even[sl(slice(0, 1))], alpha=0.25)          # border: g[-1] := g[0]
-    out[sl(slice(-1, None))].add_(odd[sl(slice(-1, None))], alpha=0.25)   # border: g[2N] := g[2N-1]
-    return out
-
-
-class _Upsample2x(torch.autograd.Function):
-    """Bilinear x2 upsampling (align_corners=False): ``F.interpolate``'s forward, a separable backward.
-
-    The adjoint of x2 bilinear upsampling filters the gradient with [1, 3, 3, 1] / 4 at stride 2
-    along each axis (:func:`_upsample2x_adjoint`). As strided slices it beats PyTorch's
-    scatter-based backward on CPU (see ``benchmarks/step_kernels.py``), with the same values up
-    to float32 rounding.
-    """
-
-    @staticmethod
-    def forward(ctx, x):
-        return F.interpolate(x, size=(2 * x.shape[-2], 2 * x.shape[-1]), mode="bilinear", align_corners=False)
-
-    @staticmethod
-    @once_differentiable
-    def backward(ctx, grad):
-        return _upsample2x_adjoint(_upsample2x_adjoint(grad, -1), -2)  # (N, C, h, w)
-
-
-def upsample_bilinear(x: torch.Tensor, size) -> torch.Tensor:
-    """``F.interpolate(x, size, mode="bilinear", align_corners=False)``; x2 with a faster backward."""
-    if tuple(size) == (2 * x.shape[-2], 2 * x.shape[-1]):
-        return _Upsample2x.apply(x)
-    return F.interpolate(x, size=size, mode="bilinear", align_corners=False)
 
 
 def planes_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
