@@ -21,8 +21,8 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from v2xwam_lite.data import Box3D, Lane, MapData, SPDWriter
 from v2xwam_lite.data.samples import SPDDataset, collate
-from v2xwam_lite.data.spd import Box3D, Lane, MapData, SPDWriter
 from v2xwam_lite.geometry import Transform3D
 
 

@@ -1,7 +1,8 @@
-"""The lite training step's rewritten kernels against the straightforward formulations they replace.
+"""The lite training step's kernels (v2xwam_lite/model/kernels.py) against the plain formulations.
 
 Each pair runs on the lite preset's shapes at batch 8, forward and backward, in one process, is
-checked to agree, and is timed side by side (median of ``--repeat`` interleaved runs):
+checked to agree, and is timed side by side (median of ``--repeat`` interleaved runs); the
+measured figures are in benchmarks/README.md:
 
 * the k-th largest of the 1.3 M HBCE cells: ``kth_largest_index`` against ``torch.kthvalue``;
 * channel normalization of the correlation features (16, 6, 64, 64): ``channel_normalize``
@@ -22,9 +23,7 @@ import time
 import torch
 import torch.nn.functional as F
 
-from v2xwam_lite.losses import kth_largest_index
-from v2xwam_lite.model.encoder import channel_normalize, upsample_bilinear
-from v2xwam_lite.model.world import planes_linear
+from v2xwam_lite.model.kernels import channel_normalize, kth_largest_index, planes_linear, upsample_bilinear
 
 
 def median_ms(fns, repeat: int) -> list[float]:

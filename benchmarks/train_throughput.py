@@ -5,7 +5,7 @@ on a random batch of the contract's shapes), the step's FLOPs (torch.utils.flop_
 the achieved FLOP/s, and that as a fraction of the FLOP/s of a large float32 matmul measured
 in the same run. Then a torch.profiler table of one lite step (top operators by self time).
 The lite preset is timed twice, first with the C library's default allocation and then after
-:func:`~v2xwam_lite.train.retain_freed_memory` (as the trainer runs on CPU), with the ratio.
+:func:`~v2xwam_lite.runtime.retain_freed_memory` (as the trainer runs on CPU), with the ratio.
 
     python benchmarks/train_throughput.py                 # lite batch 8, paper batch 2, 3 steps each
     python benchmarks/train_throughput.py --steps 5 --json out.json
@@ -25,10 +25,12 @@ from torch.profiler import ProfilerActivity, profile
 
 from v2xwam_lite import ModelConfig, TrainConfig
 from v2xwam_lite.cli import step_flops
+from v2xwam_lite.contract import random_batch
 from v2xwam_lite.geometry import BEVGrid
 from v2xwam_lite.losses import total_loss
 from v2xwam_lite.model.wam import V2XWAM
-from v2xwam_lite.train import build_optimizer, example_batch, move_batch, retain_freed_memory
+from v2xwam_lite.runtime import move_batch, retain_freed_memory
+from v2xwam_lite.train import build_optimizer
 
 
 def matmul_flops_per_s(n: int = 2048, repeats: int = 5, device="cpu") -> float:
@@ -64,7 +66,7 @@ def make_step(cfg: ModelConfig, batch: dict):
 
 def measure(name: str, batch_size: int, steps: int, device, peak: float) -> dict:
     cfg = ModelConfig.preset(name)
-    batch = move_batch(example_batch(cfg, batch_size), device)
+    batch = move_batch(random_batch(cfg, batch_size, agents=4, valid_fraction=1.0), device)
     model, step = make_step(cfg, batch)
     step()  # warm-up (allocations, first-call overheads)
     times = []
@@ -84,7 +86,7 @@ def measure(name: str, batch_size: int, steps: int, device, peak: float) -> dict
 def profile_step(batch_size: int, device, rows: int = 15) -> str:
     """torch.profiler table of one lite training step, sorted by self CPU time."""
     cfg = ModelConfig.lite()
-    batch = move_batch(example_batch(cfg, batch_size), device)
+    batch = move_batch(random_batch(cfg, batch_size, agents=4, valid_fraction=1.0), device)
     _, step = make_step(cfg, batch)
     step()
     acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])

@@ -24,7 +24,7 @@ from v2xwam_lite.cli import main
 from v2xwam_lite.data import SPDLayout, read_pcd, write_pcd
 from v2xwam_lite.data.samples import SPDDataset
 from v2xwam_lite.model.wam import V2XWAM, validate_batch
-from v2xwam_lite.train import EmptySplitError
+from v2xwam_lite.data import EmptySplitError
 
 TINY = ModelConfig.tiny()
 COARSE = dict(progress=False, ego_beams=8, rsu_beams=8, image_width=96, image_height=54)

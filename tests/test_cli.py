@@ -1,14 +1,19 @@
 """Command line: --help of every subcommand, and one-line user errors with exit code 2."""
 from __future__ import annotations
 
+import json
+import shutil
 import subprocess
 import sys
 
+import matplotlib.pyplot as plt
 import pytest
 import torch
 
 from v2xwam_lite import AugmentConfig, LossWeights, ModelConfig, TrainConfig
+from v2xwam_lite.checkpoint import load_checkpoint
 from v2xwam_lite.cli import build_parser, main
+from v2xwam_lite.data.spd_read import SPLIT_FILE
 from v2xwam_lite.model.wam import V2XWAM
 
 SUBCOMMANDS = ("demo", "train", "evaluate", "synth", "info", "notebooks", "ablate")
@@ -92,6 +97,9 @@ def test_train_then_evaluate_on_a_synthetic_spd_folder(spd_folder, tmp_path, cap
     assert main(["train", "--data", str(spd_folder), "--preset", "tiny", "--out", str(run), "--epochs", "2",
                  "--batch-size", "2", "--log-every", "1", "--no-progress"]) == 0
     assert {"best.pt", "last.pt", "train_log.csv", "val_log.jsonl"} <= {p.name for p in run.iterdir()}
+    # a tiny (CPU) run keeps the EMA warm-up of short runs; --preset paper trains with TrainConfig()
+    assert load_checkpoint(run / "best.pt")["configs"]["train"] == TrainConfig.lite().replace(
+        epochs=2, batch_size=2, log_every=1).to_dict()
     assert main(["evaluate", "--ckpt", str(run / "best.pt"), "--data", str(spd_folder), "--no-figures"]) == 0
     md = (run / "eval_tables.md").read_text()
     assert "tiny preset (ours, EMA)" in md and "not measured here" in md
@@ -104,3 +112,40 @@ def test_train_then_evaluate_on_a_synthetic_spd_folder(spd_folder, tmp_path, cap
 def test_split_without_samples(spd_folder, tmp_path, capsys):
     assert main(["train", "--data", str(spd_folder), "--train-split", "test", "--out", str(tmp_path)]) == 2
     assert "test" in _one_error_line(capsys)
+
+
+def test_split_file_outside_the_data_folder(spd_folder, tmp_path, capsys):
+    """The real V2X-Seq-SPD has no split file: --split-file names the one shipped with the UniV2X code."""
+    data, split = tmp_path / "spd", tmp_path / "elsewhere" / "split.json"
+    shutil.copytree(spd_folder, data)
+    split.parent.mkdir()
+    (data / SPLIT_FILE).rename(split)
+    ckpt = _tiny_checkpoint(tmp_path / "tiny.pt")
+    args = ["evaluate", "--ckpt", str(ckpt), "--data", str(data), "--out", str(tmp_path / "out"),
+            "--batch-size", "1", "--max-batches", "1"]
+    assert main(args) == 2
+    assert SPLIT_FILE in _one_error_line(capsys)
+    open_figures = plt.get_fignums()
+    assert main(args + ["--split-file", str(split)]) == 0
+    assert json.loads((tmp_path / "out" / "eval_tables.json").read_text())["samples"] == 1
+    printed = capsys.readouterr().out
+    assert f"figure: {tmp_path / 'out' / 'qualitative.png'}" in printed
+    assert (tmp_path / "out" / "qualitative.png").stat().st_size > 10_000
+    assert plt.get_fignums() == open_figures  # drawn on a Figure of its own, no pyplot state
+    assert main(args + ["--split-file", str(tmp_path / "none.json")]) == 2
+    assert "none.json" in _one_error_line(capsys)
+
+
+def test_strict_names_the_missing_file_where_the_default_counts_it(spd_folder, tmp_path, capsys):
+    data = tmp_path / "spd"
+    shutil.copytree(spd_folder, data)
+    cloud = sorted((data / "vehicle-side" / "velodyne").glob("*.pcd"))[3]      # a history frame
+    cloud.unlink()
+    ckpt = _tiny_checkpoint(tmp_path / "tiny.pt")
+    args = ["evaluate", "--ckpt", str(ckpt), "--data", str(data), "--out", str(tmp_path / "out"),
+            "--batch-size", "1", "--max-batches", "1", "--no-figures"]
+    assert main(args) == 2                            # its only val sample is skipped; the summary names why
+    assert f"missing files (1): {cloud}" in _one_error_line(capsys)
+    assert main(args + ["--strict"]) == 2
+    line = _one_error_line(capsys)
+    assert f"{cloud} does not exist" in line and "missing files" not in line

@@ -1,4 +1,6 @@
-"""Message, INT8 quantization, straight-through estimator and bytes (Sec. 3.2.2)."""
+"""Message, INT8 quantization, straight-through estimator and bytes (Sec. 3.2.2); the b-bit quantizer."""
+import math
+
 import pytest
 import torch
 from hypothesis import given, settings
@@ -6,7 +8,9 @@ from hypothesis import strategies as st
 
 from v2xwam_lite import ModelConfig
 from v2xwam_lite.model.comm import (SCALE_FLOOR, V2XChannel, config_message_nbytes, dense_message_nbytes,
-                                    dequantize_int8, message_nbytes, quantize_int8, straight_through)
+                                    dequantize_int8, dequantize_symmetric, message_nbytes,
+                                    packed_message_nbytes, quantize_int8, quantize_symmetric, rate_distortion,
+                                    rate_distortion_table, straight_through)
 
 TINY = ModelConfig.tiny()
 
@@ -86,3 +90,55 @@ def test_dense_fusion_sends_float32_without_scales():
     assert out["q"] is None and out["scales"] is None
     assert torch.equal(out["C_q"], out["C_i"])
     assert out["nbytes"] == 4 * 4 * 16 * 16
+
+
+# --------------------------------------------------------------------------- b-bit teaching quantizer
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), log_scale=st.floats(-4.0, 3.0))
+def test_eight_bit_quantizer_is_quantize_int8(seed, log_scale):
+    gen = torch.Generator().manual_seed(seed)
+    x = torch.randn(2, 4, 5, 3, generator=gen) * 10 ** log_scale
+    x[0, 1] = 0.0  # an all-zero channel takes the scale floor in both
+    q, s = quantize_symmetric(x, bits=8)
+    q8, s8 = quantize_int8(x)
+    assert torch.equal(q, q8.to(torch.int32)) and torch.equal(s, s8)
+    assert torch.equal(dequantize_symmetric(q, s), dequantize_int8(q8, s8))
+
+
+@pytest.mark.parametrize("bits", [2, 3, 4, 6, 8, 12])
+def test_b_bit_codes_and_error_bound(bits):
+    x = torch.randn(1, 3, 6, 6, generator=torch.Generator().manual_seed(bits))
+    q, s = quantize_symmetric(x, bits)
+    q_max = 2 ** (bits - 1) - 1
+    assert int(q.abs().max()) == q_max  # the channel maximum maps to +-q_max
+    assert torch.allclose(s, x.abs().flatten(2).amax(2) / q_max)
+    err = (dequantize_symmetric(q, s) - x).abs()
+    assert torch.all(err <= s[..., None, None] / 2 * (1 + 1e-5))
+
+
+def test_quantizer_rejects_bad_bit_widths_and_shapes():
+    with pytest.raises(ValueError, match="bits"):
+        quantize_symmetric(torch.zeros(1, 2, 3), bits=1)
+    with pytest.raises(ValueError, match="B, C"):
+        quantize_symmetric(torch.zeros(3), bits=8)
+
+
+def test_packed_bytes():
+    assert packed_message_nbytes(12, 64, 64, 8) == message_nbytes(12, 64, 64) == 49_200
+    assert packed_message_nbytes(12, 64, 64, 4) == 12 * 64 * 64 // 2 + 48
+    assert packed_message_nbytes(1, 1, 3, 3) == math.ceil(9 / 8) + 4
+
+
+def test_rate_distortion_of_dropped_channels_and_fine_bits():
+    m = torch.zeros(2, 4, 4)
+    m[0], m[1] = 1.0, -1.0  # two channels of equal energy
+    half = rate_distortion(m, bits=8, channels=1)
+    assert half["rel_error"] == pytest.approx(math.sqrt(0.5)) and half["bytes"] == 16 + 4
+    full = rate_distortion(torch.randn(3, 8, 8), bits=16, channels=None, hz=2.0)
+    assert full["rel_error"] < 1e-4 and full["bytes_per_s"] == 2.0 * full["bytes"]
+    msg = torch.randn(1, 3, 8, 8, generator=torch.Generator().manual_seed(0))
+    errs = [rate_distortion(msg, b)["rel_error"] for b in (2, 4, 8)]
+    assert errs[0] > errs[1] > errs[2]
+    with pytest.raises(ValueError, match="channels"):
+        rate_distortion(m, bits=8, channels=3)
+    assert len(rate_distortion_table(m, bits=(4, 8))) == 4

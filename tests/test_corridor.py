@@ -16,7 +16,7 @@ from v2xwam_lite import corridor as C  # noqa: E402
 from v2xwam_lite import viz, widgets  # noqa: E402
 from v2xwam_lite.config import GridConfig, ModelConfig  # noqa: E402
 from v2xwam_lite.data.raster import rasterize_boxes  # noqa: E402
-from v2xwam_lite.data.spd import Box3D, Lane, MapData  # noqa: E402
+from v2xwam_lite.data.spd_read import Box3D, Lane, MapData  # noqa: E402
 from v2xwam_lite.geometry import BEVGrid, Transform3D  # noqa: E402
 
 GRID = BEVGrid()  # the paper grid: 1.171875 x 0.78125 m cells

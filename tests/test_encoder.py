@@ -5,9 +5,10 @@ import pytest
 import torch
 
 from v2xwam_lite import ModelConfig
-from v2xwam_lite.model.encoder import (AgentEncoder, ImageEncoder, SemanticGate, TemporalBEVEncoder,
-                                       bev_differences, channel_normalize, displacements,
+from v2xwam_lite.model.encoder import (AgentEncoder, ImageEncoder, PatchConv, SemanticGate,
+                                       TemporalBEVEncoder, bev_differences, displacements,
                                        encoder_in_channels, local_correlation, temporal_bev_input)
+from v2xwam_lite.model.kernels import space_to_depth
 
 TINY = ModelConfig.tiny()
 
@@ -138,7 +139,6 @@ def test_both_agents_share_the_same_encoders():
 
 
 def test_space_to_depth_matches_pixel_unshuffle_and_patch_conv_is_a_strided_conv():
-    from v2xwam_lite.model.encoder import PatchConv, space_to_depth
     x = torch.randn(2, 3, 8, 12)
     assert torch.equal(space_to_depth(x, 2), torch.nn.functional.pixel_unshuffle(x, 2))
     patch = PatchConv(3, 5, 2)
@@ -147,18 +147,3 @@ def test_space_to_depth_matches_pixel_unshuffle_and_patch_conv_is_a_strided_conv
         conv.weight.copy_(patch.proj.weight.view(5, 3, 2, 2))
         conv.bias.copy_(patch.proj.bias)
     assert torch.allclose(patch(x), conv(x), atol=1e-5)
-
-
-def test_channel_normalize_gives_unit_vectors_and_a_zero_cell_stays_zero_with_zero_gradient():
-    x = torch.zeros(1, 2, 1, 2)
-    x[0, :, 0, 0] = torch.tensor([3.0, 4.0])  # norm 5; the second cell is all zero
-    x.requires_grad_()
-    n = channel_normalize(x)
-    assert torch.allclose(n[0, :, 0, 0], torch.tensor([0.6, 0.8]))
-    assert torch.equal(n[0, :, 0, 1], torch.zeros(2))
-    n.sum().backward()
-    # d/dx of sum(x / |x|) at (3, 4): (1 - 0.6 (0.6 + 0.8)) / 5 and (1 - 0.8 (0.6 + 0.8)) / 5
-    assert torch.allclose(x.grad[0, :, 0, 0], torch.tensor([0.032, -0.024]), atol=1e-6)
-    assert torch.isfinite(x.grad).all()
-    y = torch.randn(2, 6, 4, 4, generator=torch.Generator().manual_seed(0))
-    assert torch.allclose(channel_normalize(y), torch.nn.functional.normalize(y, dim=1), atol=1e-6)

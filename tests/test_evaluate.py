@@ -12,10 +12,11 @@ from v2xwam_lite import ModelConfig
 from v2xwam_lite.baselines import (constant_velocity_plan, dense_fusion_bytes_per_s,
                                    extrapolate_present_occupancy, hold_present_occupancy)
 from v2xwam_lite.data.raster import rasterize_boxes
-from v2xwam_lite.evaluate import (PAPER_GROUP, evaluate_model, plot_plan_and_occupancy, preset_name,
-                                  table_markdown, write_report)
+from v2xwam_lite.evaluate import PAPER_GROUP, evaluate_model, preset_name, table_markdown, write_report
+from v2xwam_lite.evaluate import UNIV2X_PLANNING, UNIV2X_WORLD
 from v2xwam_lite.geometry import BEVGrid
 from v2xwam_lite.model.wam import V2XWAM
+from v2xwam_lite.viz import plot_plan_and_occupancy
 
 matplotlib.use("Agg")
 CFG = ModelConfig.tiny()
@@ -140,3 +141,39 @@ def test_trained_dense_fusion_row_replaces_the_byte_cost_only_row():
     assert list(rows) == ["Dense float32 fusion (trained, no INT8)"]
     assert rows["Dense float32 fusion (trained, no INT8)"][-1] == 4 * 16 * 16 * 4 * 2  # float32, no scales
     assert [r["method"] for r in res["world"]["groups"][0]["rows"]] == ["Dense float32 fusion (trained, no INT8)"]
+
+
+def _with_univ2x(batch):
+    """The batch plus the UniV2X obstacle keys: its future agents, the present step a copy of the first."""
+    b = dict(batch)
+    b["agents_univ2x"] = torch.cat([batch["agents"][:, :1], batch["agents"]], 1)       # (B, T + 1, N, 5)
+    b["agents_univ2x_valid"] = torch.cat([batch["agents_valid"][:, :1], batch["agents_valid"]], 1)
+    return b
+
+
+def test_the_report_holds_the_univ2x_group_beside_ours(result, tmp_path):
+    torch.manual_seed(0)
+    model = V2XWAM(CFG)                            # the model and batches of the `result` fixture
+    loader = [_with_univ2x(random_batch(CFG, 2, torch.Generator().manual_seed(i))) for i in range(2)]
+    res = evaluate_model(model, loader, CFG, univ2x=True)
+    for key, protocol in (("planning", UNIV2X_PLANNING), ("world", UNIV2X_WORLD)):
+        table, default = res[key], result[key]
+        suffix = f", by our protocol and by the UniV2X protocol ({protocol})"
+        assert table["title"] == default["title"] + suffix
+        ours, univ2x, paper = table["groups"]
+        assert ours == default["groups"][0] and paper == default["groups"][1]   # our rows unchanged
+        assert univ2x["name"].startswith(ours["name"] + ", UniV2X protocol: " + protocol)
+        measured = [r["method"] for r in ours["rows"] if r["values"][0] is not None]
+        assert [r["method"] for r in univ2x["rows"]] == measured
+    theirs = res["metrics"]["univ2x"]["model"]
+    plan_row = res["planning"]["groups"][1]["rows"][0]["values"]
+    horizons = ("1s", "2s", "3s", "avg")
+    assert plan_row[:8] == [theirs[f"{m}_{h}"] for m in ("l2", "collision") for h in horizons]
+    assert all(r["values"][4:] == [None] * 4 for r in res["world"]["groups"][1]["rows"])   # no flow EPE
+    files = write_report(res, tmp_path)
+    payload = json.loads(files["json"].read_text())
+    assert set(payload["metrics"]["univ2x"]) == {"model", "cv", "hold", "extrapolate"}
+    md = files["markdown"].read_text()
+    assert md.count("UniV2X protocol: ") == 2 and md.count(PAPER_GROUP) == 2
+    with pytest.raises(ValueError, match="agents_univ2x"):
+        evaluate_model(model, [random_batch(CFG, 2)], CFG, univ2x=True)

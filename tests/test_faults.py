@@ -11,17 +11,19 @@ import json
 import math
 
 import matplotlib
+import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 import torch
+from matplotlib.figure import Figure
 
 from v2xwam_lite import ModelConfig
 from v2xwam_lite.cli import main
 from v2xwam_lite.config import AugmentConfig, LossWeights, TrainConfig
+from v2xwam_lite.data import Box3D, SPDWriter
 from v2xwam_lite.data.samples import SPDDataset, collate
-from v2xwam_lite.data.spd import Box3D, SPDWriter
 from v2xwam_lite.faults import (CodeCorruption, Fault, FaultyDataset, channel_fault, corrupt_codes,
-                                default_faults)
+                                default_faults, fault_curves, plot_fault_curves)
 from v2xwam_lite.geometry import Transform3D, points_in_boxes_2d
 from v2xwam_lite.model.wam import V2XWAM
 
@@ -291,3 +293,27 @@ def test_fault_evaluation_runs_end_to_end_without_nan(scene, tmp_path, capsys):
     assert rows[1]["with_message"] == 0 and by_name["delay 0.5 s"]["unmatched_tracks"] == 0
     assert "ego-only" in (out / "faults_tables.md").read_text()
     assert (out / "fault_curves.png").stat().st_size > 10_000
+
+
+def _row(kind: str, magnitude: float, l2: float, iou: float) -> dict:
+    return {"fault": Fault(kind, magnitude).to_dict(), "metrics": {"l2_avg": l2, "iou_avg": iou}}
+
+
+def test_fault_curves_are_computed_here_and_drawn_without_pyplot(tmp_path):
+    rows = [_row("none", 0.0, 1.0, 20.0), _row("drop", 0.0, 1.5, 10.0), _row("delay", 0.5, 1.2, 15.0),
+            _row("delay", 0.1, 1.1, 18.0), _row("calib_m", 1.0, 1.3, 12.0)]
+    result = {"rows": rows, "ego_only": rows[1], "samples": 3}
+    curves = fault_curves(result)
+    # the clean run at magnitude 0, then the kind's rows by magnitude; a kind without rows is the clean run
+    assert curves["series"]["l2_avg"]["delay"] == ([0.0, 0.1, 0.5], [1.0, 1.1, 1.2])
+    assert curves["series"]["iou_avg"]["calib_m"] == ([0.0, 1.0], [20.0, 12.0])
+    assert curves["series"]["l2_avg"]["calib_deg"] == ([0.0], [1.0])
+    assert curves["ego"] == {"l2_avg": 1.5, "iou_avg": 10.0} and curves["samples"] == 3
+    backend, open_figures = matplotlib.get_backend(), plt.get_fignums()
+    fig = plot_fault_curves(result)
+    assert isinstance(fig, Figure) and len(fig.axes) == 6
+    assert plt.get_fignums() == open_figures and matplotlib.get_backend() == backend  # no pyplot state
+    delay_l2 = fig.axes[0].get_lines()[0].get_xydata()
+    assert delay_l2.tolist() == [[0.0, 1.0], [0.1, 1.1], [0.5, 1.2]]
+    plot_fault_curves(result, tmp_path / "curves.png")
+    assert (tmp_path / "curves.png").stat().st_size > 10_000

@@ -6,9 +6,9 @@ import pytest
 import torch
 
 from v2xwam_lite import GridConfig, ModelConfig
+from v2xwam_lite.data.pair import pair_geometry, temporal_confidence
 from v2xwam_lite.model.fusion import (HighResFeature, MapEncoder, SceneFusion, SpatialReliability, WorldFeature,
-                                      effective_message, normalize_pair_geometry, pair_geometry, pair_kappa,
-                                      temporal_confidence)
+                                      effective_message, normalize_pair_geometry, pair_kappa)
 
 TINY = ModelConfig.tiny()
 CB = TINY.bev_channels

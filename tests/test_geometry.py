@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from v2xwam_lite import BEVGrid, GridConfig, ModelConfig
-from v2xwam_lite.geometry import Transform3D, box_corners_2d, points_in_boxes_2d, wrap_angle
+from v2xwam_lite.geometry import Transform3D, box_corners_2d, points_in_boxes_2d, points_in_polygon, wrap_angle
 
 
 def test_paper_grid_cell_sizes():
@@ -75,3 +75,25 @@ def test_presets_and_config_round_trip():
     assert ModelConfig.paper().report_steps == (2, 4, 6)
     with pytest.raises(ValueError, match="unknown preset 'huge'"):
         ModelConfig.preset("huge")
+
+
+def test_points_in_polygon_of_a_concave_l_shape():
+    # L-shape: the unit-2 square minus its top-right unit square.
+    poly = np.array([[0, 0], [2, 0], [2, 1], [1, 1], [1, 2], [0, 2]], dtype=float)
+    px = np.array([0.5, 1.5, 0.5, 1.5, -0.5, 2.5, 0.5])
+    py = np.array([0.5, 0.5, 1.5, 1.5, 0.5, 0.5, 2.5])
+    inside = points_in_polygon(px, py, poly)
+    np.testing.assert_array_equal(inside, [True, True, True, False, False, False, False])
+
+
+def test_points_in_polygon_agrees_with_matplotlib_on_random_star_polygons():
+    from matplotlib.path import Path
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        n = int(rng.integers(3, 12))
+        ang = np.sort(rng.uniform(0, 2 * np.pi, n))
+        rad = rng.uniform(0.3, 3.0, n)
+        poly = np.column_stack([rad * np.cos(ang), rad * np.sin(ang)]) + rng.normal(size=2)
+        pts = rng.uniform(-4, 4, size=(500, 2))
+        expected = Path(poly).contains_points(pts)
+        np.testing.assert_array_equal(points_in_polygon(pts[:, 0], pts[:, 1], poly), expected)

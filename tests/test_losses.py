@@ -1,5 +1,6 @@
 """The joint objective (Sec. 3.5.3) on inputs with closed-form answers."""
 import math
+import re
 
 import pytest
 import torch
@@ -7,6 +8,7 @@ import torch
 from v2xwam_lite import BEVGrid, GridConfig, LossWeights
 from v2xwam_lite import losses as L
 from v2xwam_lite.geometry import EGO_LENGTH, EGO_WIDTH
+from v2xwam_lite.model.kernels import kth_largest_index
 
 W = LossWeights()
 T = 10
@@ -198,13 +200,13 @@ def test_road_cost_on_and_off_map():
 def test_kth_largest_index_on_a_permutation_with_ties_and_a_misleading_subsample(k):
     n = 50_000  # large enough for the bracketed search (>= 256 subsampled values)
     perm = torch.randperm(n, generator=torch.Generator().manual_seed(k)).float()
-    assert perm[L.kth_largest_index(perm, k)].item() == n - k            # values 0 .. n-1
+    assert perm[kth_largest_index(perm, k)].item() == n - k            # values 0 .. n-1
     ties = torch.div(perm, 1000, rounding_mode="floor")                   # 50 values, 1000 copies each
-    assert ties[L.kth_largest_index(ties, k)].item() == (n - k) // 1000
+    assert ties[kth_largest_index(ties, k)].item() == (n - k) // 1000
     skewed = perm.clone()
     skewed[::131] += n                   # every sampled entry is larger than all others: bracket fails
     expected = skewed.sort(descending=True).values[k - 1]
-    assert skewed[L.kth_largest_index(skewed, k)] == expected
+    assert skewed[kth_largest_index(skewed, k)] == expected
 
 
 def test_hbce_hard_mean_gradient_is_one_over_k_on_the_hardest_cells():
@@ -278,3 +280,59 @@ def test_flow_and_occupancy_losses_touch_only_their_outputs():
     L.occupancy_loss(outputs, batch, W)["occ"].backward()
     assert outputs["flow"].grad is None and outputs["motion_logits"].grad is None
     assert all(outputs[k].grad.abs().sum() > 0 for k in ("occ", "occ_direct", "occ_present"))
+
+
+# --------------------------------------------------------------------------- target contract
+LOSS_TARGETS = ("traj", "traj_valid", "occ", "occ_present", "world_valid", "flow", "flow_valid", "agents",
+                "agents_valid", "drivable")
+
+
+def _names(key: str) -> str:
+    return re.escape(f"batch[{key!r}]")
+
+
+@pytest.mark.parametrize("key", LOSS_TARGETS)
+def test_missing_target_names_the_key(key):
+    outputs, batch = random_case()
+    del batch[key]
+    with pytest.raises(ValueError, match=re.escape(f"missing key(s) [{key!r}] of the target contract")):
+        L.total_loss(outputs, batch, W, GRID)
+
+
+@pytest.mark.parametrize("key, damage", [
+    ("traj", lambda x: x[..., :1]),                 # one coordinate
+    ("occ", lambda x: x[:, :, :8]),
+    ("occ_present", lambda x: x[:, None]),
+    ("flow", lambda x: x[:, :, :1]),
+    ("flow_valid", lambda x: x[:, :5]),
+    ("agents", lambda x: x[..., :4]),
+    ("agents_valid", lambda x: x[:, :, :2]),        # N disagrees with agents
+    ("drivable", lambda x: x[:, 0]),
+])
+def test_target_of_the_wrong_shape_names_the_key(key, damage):
+    outputs, batch = random_case()
+    batch[key] = damage(batch[key])
+    with pytest.raises(ValueError, match=_names(key) + " must have shape"):
+        L.total_loss(outputs, batch, W, GRID)
+
+
+@pytest.mark.parametrize("key, dtype", [("traj", torch.long), ("traj_valid", torch.float32),
+                                        ("occ", torch.bool), ("world_valid", torch.float32),
+                                        ("flow_valid", torch.uint8), ("agents_valid", torch.float32)])
+def test_target_of_the_wrong_dtype_names_the_key(key, dtype):
+    outputs, batch = random_case()
+    batch[key] = batch[key].to(dtype)
+    with pytest.raises(ValueError, match=_names(key) + " must be a (float|bool) tensor"):
+        L.total_loss(outputs, batch, W, GRID)
+
+
+@pytest.mark.parametrize("key, value", [("traj", float("nan")), ("occ", float("nan")),
+                                        ("occ_present", float("inf")), ("flow", float("nan")),
+                                        ("agents", float("nan")), ("drivable", -float("inf"))])
+def test_non_finite_target_names_the_key(key, value):
+    outputs, batch = random_case()
+    bad = batch[key].clone()
+    bad.view(-1)[bad.numel() // 2] = value
+    batch[key] = bad
+    with pytest.raises(ValueError, match=_names(key) + " contains non-finite values"):
+        L.total_loss(outputs, batch, W, GRID)

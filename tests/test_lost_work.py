@@ -19,12 +19,13 @@ import torch
 from torch.utils.data import Dataset
 from utils import random_batch
 
+from v2xwam_lite.checkpoint import load_checkpoint
 from v2xwam_lite.cli import main
 from v2xwam_lite.config import ModelConfig, TrainConfig
 from v2xwam_lite.data import SPDLayout
 from v2xwam_lite.data.samples import CACHE_VERSION, SPDDataset, collate
-from v2xwam_lite.data.spd import DATA_INFO
-from v2xwam_lite.train import Trainer, load_checkpoint
+from v2xwam_lite.data.spd_read import DATA_INFO
+from v2xwam_lite.train import Trainer
 
 TINY = ModelConfig.tiny()
 COARSE = dict(progress=False, ego_beams=8, rsu_beams=8, image_width=96, image_height=54)

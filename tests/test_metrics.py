@@ -1,13 +1,16 @@
 """Sec. 4.1.3 metrics on hand-computed cases, and their accumulation over a split."""
 import math
 
+import numpy as np
 import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from v2xwam_lite import metrics as M
-from v2xwam_lite.geometry import box_overlap_depth, ego_boxes, trajectory_headings
+from v2xwam_lite.config import GridConfig
+from v2xwam_lite.geometry import (BEVGrid, box_overlap_depth, ego_boxes, points_in_boxes_2d,
+                                  trajectory_headings, wrap_angle)
 
 T = 6
 
@@ -219,3 +222,121 @@ def test_metrics_do_not_depend_on_sample_order_or_batching(seed, B, chunk, perm_
             assert math.isnan(got[k]), k
         else:
             assert got[k] == pytest.approx(v, rel=1e-9, abs=1e-9), k
+
+
+# --------------------------------------------------------------------------- the UniV2X protocol
+def test_univ2x_l2_is_the_error_at_the_step_not_the_mean_up_to_it():
+    gt = line(2)
+    tau = torch.arange(1, T + 1, dtype=torch.float32)
+    pred = gt + torch.stack([tau, torch.zeros(T)], -1)      # error tau at step tau
+    ours, theirs = M.l2_error(pred, gt), M.univ2x_l2_error(pred, gt)
+    assert (ours["1s"], ours["2s"], ours["3s"]) == pytest.approx((1.5, 2.5, 3.5))
+    assert (theirs["1s"], theirs["2s"], theirs["3s"], theirs["avg"]) == pytest.approx((2.0, 4.0, 6.0, 4.0))
+    valid = torch.ones(2, T, dtype=torch.bool)
+    valid[1, 3] = False                            # sample 1 has no waypoint at 2 s
+    assert M.univ2x_l2_error(pred, gt, valid)["2s"] == pytest.approx((4.0 + 0.0) / 2)   # counted, as zero
+    assert M.l2_error(pred, gt, valid)["per_step"][3] == pytest.approx(4.0)             # ours skips it
+
+
+def box_between(x0, x1, y0, y1, steps=T + 1):
+    """(1, steps, 1, 5) one axis-aligned box x in [x0, x1], y in [y0, y1] at every step, and its mask."""
+    box = torch.tensor([(x0 + x1) / 2, (y0 + y1) / 2, x1 - x0, y1 - y0, 0.0])
+    return box.expand(1, steps, 1, 5).clone(), torch.ones(1, steps, 1, dtype=torch.bool)
+
+
+def test_univ2x_raster_adds_one_row_and_one_column_to_a_lattice_aligned_box():
+    box, valid = box_between(10.0, 12.0, 0.0, 1.0, steps=1)   # 4 x 2 cells of 0.5 m
+    raster = M.univ2x_box_raster(box[0], valid[0])[0]          # (200, 200)
+    i, j = torch.nonzero(raster, as_tuple=True)
+    # cell i spans x in [-50 + 0.5 i, -50 + 0.5 (i + 1)]: the box covers i 120..123 and j 100..101,
+    # fillPoly includes the snapped boundary i = 124 and j = 102 as well
+    assert sorted(set(i.tolist())) == [120, 121, 122, 123, 124] and sorted(set(j.tolist())) == [100, 101, 102]
+    cx, cy = BEVGrid(M.UNIV2X_GRID).cell_centers(dtype=torch.float64)
+    b = box[0, 0, 0].double()
+    centres_inside = points_in_boxes_2d(cx.flatten(), cy.flatten(), *b[:, None])
+    assert int(centres_inside.sum()) == 4 * 2 and int(raster.sum()) == (4 + 1) * (2 + 1)
+
+
+def test_univ2x_raster_collision_through_the_added_row():
+    pred = torch.zeros(1, T, 2)                    # standing at the origin: footprint x in [-1.542, 2.542]
+    gt = torch.zeros(1, T, 2) + torch.tensor([0.0, -20.0])
+    box, valid = box_between(-3.5, -1.5, -0.5, 0.5)   # behind the footprint; +x edge on the lattice at -1.5
+    theirs = M.univ2x_collision_rate(pred, gt, box, valid)
+    assert (theirs["1s"], theirs["2s"], theirs["3s"], theirs["avg"]) == pytest.approx((100.0,) * 4)
+    # the cells whose centres lie in the box stop at x = -1.75: no collision without the added row
+    centre_test = M.collision_rate(pred, gt, box[:, 1:], valid[:, 1:], protocol="univ2x")
+    assert centre_test["avg"] == 0.0
+    far = M.univ2x_collision_rate(pred, gt, *box_between(-4.0, -2.0, -0.5, 0.5))
+    assert far["avg"] == 0.0                       # one row further back: the added row is x in [-2, -1.5]
+
+
+def test_univ2x_counts_a_cyclist_as_an_obstacle():
+    from v2xwam_lite.data.samples import UNIV2X_CLASSES, SPDDataset, StepLabels
+
+    cyclist = np.array([[3.0, 0.0, 1.8, 0.6, 0.0]])            # on the path of a standing ego
+    labels = [StepLabels(cyclist, ["7"], ["Cyclist"], np.zeros((1, 5))) for _ in range(T + 1)]
+    builder = SPDDataset.__new__(SPDDataset)                    # the slot builder reads only its labels
+    ours, theirs = builder._agents(labels[1:]), builder._agents(labels, UNIV2X_CLASSES)
+    assert ours["agents"].shape == (T, 0, 5)                    # vehicles only: no obstacle
+    assert theirs["agents"].shape == (T + 1, 1, 5) and bool(theirs["agents_valid"].all())
+    pred, gt = torch.zeros(1, T, 2), torch.zeros(1, T, 2) + torch.tensor([0.0, -20.0])
+    assert M.collision_rate(pred, gt, ours["agents"][None], ours["agents_valid"][None])["avg"] == 0.0
+    got = M.univ2x_collision_rate(pred, gt, theirs["agents"][None], theirs["agents_valid"][None])
+    assert got["avg"] == pytest.approx(100.0)
+    pedestrian = [StepLabels(cyclist, ["8"], ["Pedestrian"], np.zeros((1, 5))) for _ in range(T + 1)]
+    assert builder._agents(pedestrian, UNIV2X_CLASSES)["agents"].shape == (T + 1, 0, 5)
+
+
+def test_univ2x_interpolates_a_track_gap():
+    boxes = torch.zeros(1, 5, 1, 5)
+    valid = torch.tensor([[[True], [False], [False], [True], [False]]])
+    boxes[0, 0, 0] = torch.tensor([0.0, 0.0, 4.0, 2.0, 3.0])
+    boxes[0, 3, 0] = torch.tensor([3.0, 6.0, 5.0, 2.5, -3.0])   # yaw turns 2 pi - 6 the short way
+    filled, ok = M.interpolate_track_gaps(boxes, valid)
+    assert ok[0, :, 0].tolist() == [True, True, True, True, False]   # nothing after the last step
+    turn = 2 * math.pi - 6.0
+    for s in (1, 2):
+        want = [s, 2.0 * s, 4.0, 2.0, wrap_angle(torch.tensor(3.0 + s / 3 * turn)).item()]
+        assert filled[0, s, 0].tolist() == pytest.approx(want, abs=1e-6)
+    assert torch.equal(filled[0, [0, 3], 0], boxes[0, [0, 3], 0])
+
+
+def test_univ2x_collision_in_a_track_gap():
+    pred = torch.zeros(1, T, 2)
+    gt = torch.zeros(1, T, 2) + torch.tensor([0.0, -20.0])
+    box, valid = box_between(2.0, 4.0, -0.5, 0.5)               # in the footprint at every step ...
+    valid[0, [0, 1, 3, 4, 5]] = False                           # ... annotated at steps 2 and 6 only
+    got = M.univ2x_collision_rate(pred, gt, box, valid)
+    assert (got["1s"], got["2s"], got["3s"]) == pytest.approx((100.0, 100.0, 100.0))   # step 4 filled
+    unfilled = M.univ2x_box_raster(box[:, [2, 4, 6]], valid[:, [2, 4, 6]])
+    raw = M.UniV2XCollisionAccumulator().update(pred, gt, unfilled).compute()
+    assert (raw["1s"], raw["2s"], raw["3s"]) == pytest.approx((100.0, 0.0, 100.0))
+
+
+def test_univ2x_iou_pools_the_horizons_and_skips_unannotated_samples():
+    n = M.UNIV2X_CELLS
+    raster = torch.zeros(2, 3, n, n, dtype=torch.bool)          # steps 2, 4, 6
+    pred = torch.zeros(2, T, n, n)
+    raster[0, 0, 100:102, 100:102] = True                       # 1 s: 4 cells, all predicted
+    pred[0, 1, 100:102, 100:102] = 0.9
+    raster[0, 1, 100:102, 100:102] = True                       # 2 s: 4 cells, none predicted
+    raster[0, 2, 10, 10:12] = True                              # 3 s: 2 cells far out, both predicted
+    pred[0, 5, 10, 10:12] = 0.9
+    raster[1] = True                                            # sample 1: every cell, but step 3 unannotated
+    world_valid = torch.ones(2, T, dtype=torch.bool)
+    world_valid[1, 2] = False
+    # predictions on a grid equal to their lattice are read cell for cell
+    acc = M.UniV2XOccupancyAccumulator(grid=M.UNIV2X_GRID).update(pred, raster, world_valid)
+    out = acc.compute()
+    assert (out["1s"], out["2s"], out["3s"]) == pytest.approx((100.0, 0.0, 100.0))
+    assert out["avg"] == pytest.approx(100 * 6 / 10)            # not the mean of the horizons, 66.7
+    assert out["near_avg"] == pytest.approx(100 * 4 / 8)        # cells 70..129 only: the far pair is out
+
+
+def test_univ2x_lattice_reads_the_prediction_grid_at_its_cell_centres():
+    paper = GridConfig()                                        # 1.171875 x 0.78125 m cells, x up to 100 m
+    occ = torch.zeros(128, 128)
+    occ[64, 64] = 1.0                                           # x in [25, 26.17], y in [0, 0.78]
+    occ[120, 64] = 1.0                                          # x = 90.6 m: beyond their 50 m
+    got = M.to_univ2x_lattice(occ, paper)
+    assert torch.nonzero(got).tolist() == [[150, 100], [150, 101], [151, 100], [151, 101]]

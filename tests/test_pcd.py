@@ -1,12 +1,20 @@
-"""PCD read/write in all three encodings and the LZF codec behind binary_compressed."""
+"""PCD read/write in all three encodings and the LZF codec behind binary_compressed.
+
+pypcd4 (an independent reader and writer, with its own LZF codec) checks that the files we
+write are standard PCD and that we read standard PCD files as they are.
+"""
 import re
 import struct
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from v2xwam_lite.data import read_pcd, write_pcd
 from v2xwam_lite.data.pcd import lzf_compress, lzf_decompress
+
+DATA_SAMPLES = Path(__file__).resolve().parents[1] / "data_samples"
+FIELDS = ("x", "y", "z", "intensity")
 
 
 def _cloud(n=2000, seed=0):
@@ -157,3 +165,57 @@ def test_unknown_encoding_missing_x_and_garbled_header(tmp_path):
         read_pcd(tmp_path / "absent.pcd")
     with pytest.raises(ValueError, match="unknown PCD DATA encoding"):
         write_pcd(tmp_path / "w.pcd", _cloud(3), data="lzma")
+
+
+# --------------------------------------------------------------------------- standard PCD (pypcd4)
+@pytest.mark.parametrize("data", ["ascii", "binary", "binary_compressed"])
+@pytest.mark.parametrize("n", [0, 1, 3000])
+def test_pypcd4_reads_what_we_write(tmp_path, data, n):
+    from pypcd4 import PointCloud
+
+    pts = _cloud(max(n, 1))[:n]
+    path = tmp_path / f"{data}_{n}.pcd"
+    write_pcd(path, pts, data=data)
+    cloud = PointCloud.from_path(path)
+    assert cloud.fields == FIELDS and all(np.dtype(t) == np.float32 for t in cloud.types)
+    theirs = cloud.numpy(FIELDS)
+    assert theirs.shape == (n, 4)
+    assert np.array_equal(theirs.astype(np.float32).view(np.uint32), read_pcd(path).view(np.uint32))
+    assert np.array_equal(read_pcd(path), pts)
+
+
+@pytest.mark.parametrize("encoding", ["ascii", "binary", "binary_compressed"])
+def test_read_pcd_reads_pypcd4_files(tmp_path, encoding):
+    from pypcd4 import Encoding, PointCloud
+
+    pts = _cloud(1500, seed=4)
+    path = tmp_path / f"pypcd4_{encoding}.pcd"
+    PointCloud.from_xyzi_points(pts).save(path, encoding=Encoding(encoding))
+    assert np.array_equal(read_pcd(path), pts)
+
+
+def test_written_header_declares_float32_fields(tmp_path):
+    path = tmp_path / "h.pcd"
+    write_pcd(path, _cloud(5), data="binary_compressed")
+    head = path.read_bytes()[:300].decode("ascii", errors="replace")
+    assert "\nFIELDS x y z intensity\nSIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 1\n" in head
+
+
+def test_two_byte_float_field_is_refused_naming_the_file(tmp_path):
+    # a field the PCD format does not define: floats are 4 or 8 bytes
+    path = tmp_path / "half.pcd"
+    xyz = np.array([[1.0, 2.0, 3.0]], dtype="<f2")
+    path.write_bytes(_header(["x", "y", "z"], [2, 2, 2], ["F", "F", "F"], 1, "binary") + xyz.tobytes())
+    with pytest.raises(ValueError, match=_named(path) + ".*'x' has TYPE F SIZE 2.*4 or 8 bytes"):
+        read_pcd(path)
+
+
+def test_pypcd4_reads_every_shipped_cloud():
+    """Every cloud in data_samples/ is standard PCD: pypcd4 reads it and agrees with read_pcd."""
+    from pypcd4 import PointCloud
+
+    paths = sorted(DATA_SAMPLES.glob("*-side/velodyne/*.pcd"))
+    assert len(paths) >= 2
+    for path in paths:
+        theirs = PointCloud.from_path(path).numpy(FIELDS).astype(np.float32)
+        assert np.array_equal(theirs, read_pcd(path)), path

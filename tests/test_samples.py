@@ -9,6 +9,7 @@ unit also labels the ego itself. A pole is seen by both LiDARs. Vehicle frames
 from __future__ import annotations
 
 import math
+import re
 import shutil
 
 import numpy as np
@@ -16,10 +17,11 @@ import pytest
 import torch
 
 from v2xwam_lite.config import GridConfig
+from v2xwam_lite.data import Box3D, Lane, MapData, SPDWriter
+from v2xwam_lite.data.pair import temporal_confidence
 from v2xwam_lite.data.raster import box_id_raster, rasterize_boxes
 from v2xwam_lite.data.samples import (FOLLOW, LEFT, RIGHT, STOP, SPDDataset, collate, ego_state_from_poses,
-                                      route_command, temporal_confidence)
-from v2xwam_lite.data.spd import Box3D, Lane, MapData, SPDWriter
+                                      route_command)
 from v2xwam_lite.geometry import BEVGrid, Transform3D
 
 N_FRAMES, V, HEADING = 76, 6.0, 0.3
@@ -39,7 +41,8 @@ SHAPES_H4_T10 = {
     "pair_geometry": (6,), "drivable": (1, 128, 128), "infra_valid": (), "traj": (10, 2),
     "traj_valid": (10,), "occ_present": (128, 128), "occ": (10, 128, 128), "world_valid": (10,),
     "flow": (10, 2, 128, 128), "flow_valid": (10, 128, 128), "agents": (10, 1, 5),
-    "agents_valid": (10, 1), "agents_present": (1, 7), "agents_present_valid": (1,)}
+    "agents_valid": (10, 1), "agents_present": (1, 7), "agents_present_valid": (1,),
+    "agents_univ2x": (11, 1, 5), "agents_univ2x_valid": (11, 1)}
 
 
 # --------------------------------------------------------------------------- the scene
@@ -287,6 +290,55 @@ def test_missing_vehicle_history_cloud_is_counted(scene2, tmp_path):
     ds = SPDDataset(root, split="all", verbose=False)
     assert [s.frame for s in ds.specs] == ["000025"] and ds.skipped["missing_files"] == 2
     assert "missing_files': 2" in ds.summary()
+    cloud = root / "vehicle-side" / "velodyne" / "000005.pcd"
+    assert ds.missing_files == [str(cloud)] and f"missing files (1): {cloud}" in ds.summary()
+
+
+def test_summary_names_the_first_missing_files(scene2, tmp_path):
+    root = tmp_path / "copy"
+    shutil.copytree(scene2, root)
+    gone = [root / "vehicle-side/calib/novatel_to_world/000005.json",       # a past pose of 000015, 000020
+            root / "cooperative/label/000050.json",                        # a future step's labels
+            root / "infrastructure-side/velodyne/000110.pcd",              # an infra history cloud
+            root / "cooperative/label/000060.json"]
+    for path in gone:
+        path.unlink()
+    ds = SPDDataset(root, split="all", verbose=False)
+    assert sorted(ds.missing_files) == sorted(map(str, gone))
+    summary = ds.summary()
+    assert "missing files (4): " in summary and summary.endswith(", ...")
+    assert sum(str(path) in summary for path in gone) == 3                  # the first three are named
+    assert [s.frame for s in ds.specs] == ["000025"] and ds.skipped["missing_files"] == 2
+
+
+@pytest.mark.parametrize("rel, key", [
+    ("vehicle-side/velodyne/000005.pcd", "key 'pointcloud_path' of vehicle"),
+    ("vehicle-side/calib/lidar_to_novatel/000005.json", "key 'calib_lidar_to_novatel_path' of vehicle"),
+    ("infrastructure-side/image/000115.jpg", "key 'image_path' of infrastructure"),
+    ("cooperative/label/000035.json", "cooperative labels of vehicle frame")])
+def test_strict_raises_naming_the_first_missing_file(scene2, tmp_path, rel, key):
+    root = tmp_path / "copy"
+    shutil.copytree(scene2, root)
+    (root / rel).unlink()
+    SPDDataset(root, split="all", verbose=False)                           # skips or degrades, no error
+    with pytest.raises(FileNotFoundError, match=re.escape(str(root / rel)) + " does not exist.*" + key):
+        SPDDataset(root, split="all", verbose=False, strict=True)
+
+
+def test_split_file_outside_the_folder(scene2, tmp_path):
+    root, split = tmp_path / "copy", tmp_path / "elsewhere" / "split.json"
+    shutil.copytree(scene2, root)
+    split.parent.mkdir()
+    (root / "cooperative-split-data-spd.json").rename(split)
+    with pytest.raises(FileNotFoundError) as err:
+        SPDDataset(root, split="train", verbose=False)
+    text = str(err.value)
+    assert str(root / "cooperative-split-data-spd.json") in text and "--split-file PATH" in text
+    assert "DAIR-V2X" in text and "UniV2X" in text
+    ds = SPDDataset(root, split="train", verbose=False, split_file=split)
+    assert [s.frame for s in ds.specs] == ["000015", "000020", "000025"] and ds.layout.split_file == split
+    with pytest.raises(FileNotFoundError, match=re.escape(str(tmp_path / "absent.json"))):
+        SPDDataset(root, split="train", verbose=False, split_file=tmp_path / "absent.json")
 
 
 def test_keyframe_folder_gives_the_same_samples(ds10, scene2):

@@ -396,3 +396,21 @@ def test_garbled_data_info_and_split(spd):
     path.write_text("{not json")
     with pytest.raises(ValueError, match="cooperative/data_info.json: invalid JSON"):
         SPDLayout(spd)
+
+
+def test_split_file_given_by_path(spd, tmp_path):
+    """The real dataset lacks the split file (DAIR-V2X / UniV2X ship it): it may live anywhere."""
+    moved = tmp_path / "split_datas" / "cooperative-split-data-spd.json"
+    moved.parent.mkdir()
+    (spd / "cooperative-split-data-spd.json").rename(moved)
+    with pytest.raises(FileNotFoundError) as err:
+        SPDLayout(spd).split_sequences("train")
+    text = str(err.value)
+    assert text.startswith(str(spd / "cooperative-split-data-spd.json") + " does not exist")
+    assert "DAIR-V2X and UniV2X" in text and "--split-file PATH" in text
+    assert SPDLayout(spd).split_sequences("all") == ["0000"]                   # 'all' needs no split file
+    lay = SPDLayout(spd, split_file=moved)
+    assert lay.split_file == moved and lay.split_sequences("train") == ["0000"]
+    assert lay.split_sequences("val") == []
+    with pytest.raises(FileNotFoundError, match=re.escape(str(tmp_path / "absent.json"))):
+        SPDLayout(spd, split_file=tmp_path / "absent.json")

@@ -1,4 +1,4 @@
-"""The scene simulator: files, geometry, occlusion, calibration, timing and determinism.
+"""The scene simulator: files, geometry, occlusion, calibration, timing, determinism and the crop.
 
 One small scene (8 s, sparse beams, small images) is synthesized once per module and read
 back through SPDLayout like real data; the geometric tests build their inputs directly.
@@ -8,9 +8,12 @@ import math
 
 import numpy as np
 import pytest
+import torch
 
-from v2xwam_lite.data import synth as S
-from v2xwam_lite.data.spd import SIDE_DIRS, SPDLayout
+from v2xwam_lite.data import synth
+from v2xwam_lite.data.samples import INFRA_MATCH_TOL, MATCH_TOL, SPDDataset
+from v2xwam_lite.data.spd_read import SIDE_DIRS, SPDLayout
+from v2xwam_lite.data.synth import crop, expert, lidar, options, rig, scene, traffic, world
 from v2xwam_lite.geometry import Transform3D
 
 FAST = dict(ego_beams=16, ego_az_step_deg=1.5, rsu_beams=20, rsu_az_step_deg=1.5, image_width=160,
@@ -20,7 +23,7 @@ FAST = dict(ego_beams=16, ego_az_step_deg=1.5, rsu_beams=20, rsu_az_step_deg=1.5
 @pytest.fixture(scope="module")
 def synth_dir(tmp_path_factory):
     root = tmp_path_factory.mktemp("synth") / "spd"
-    summary = S.synthesize(root, scenes=1, seed=3, duration_s=8.0, progress=False, **FAST)
+    summary = synth.synthesize(root, scenes=1, seed=3, duration_s=8.0, progress=False, **FAST)
     return root, summary
 
 
@@ -31,7 +34,7 @@ def layout(synth_dir):
 
 @pytest.fixture(scope="module")
 def meta(synth_dir):
-    return json.loads((synth_dir[0] / S.META_FILE).read_text())
+    return json.loads((synth_dir[0] / synth.META_FILE).read_text())
 
 
 # --------------------------------------------------------------------------- files
@@ -61,7 +64,7 @@ def test_calibration_and_camera_geometry(layout):
     vf = next(iter(layout.vehicle))
     rel = layout.vehicle[vf]["calib_lidar_to_novatel_path"]
     t = json.loads((layout.root / "vehicle-side" / rel).read_text())["transform"]["translation"]
-    assert np.allclose(np.ravel(t), [S.LIDAR_ON_NOVATEL[0], 0.0, 1.8])  # roof LiDAR 1.8 m above ground
+    assert np.allclose(np.ravel(t), [options.LIDAR_ON_NOVATEL[0], 0.0, 1.8])  # roof LiDAR 1.8 m above ground
     K, lidar_to_cam = layout.camera("vehicle", vf)
     assert K[0, 2] == pytest.approx(80) and K[1, 2] == pytest.approx(45)
     forward = lidar_to_cam.R @ np.array([1.0, 0.0, 0.0])              # LiDAR x is the camera's depth axis
@@ -113,11 +116,11 @@ def test_written_calibration_closes_the_chain():
     true_inf = Transform3D.from_pose2d(2610.0, 1705.0, 0.7, 26.0)
     veh = Transform3D.from_pose2d(2590.0, 1690.0, -1.2, 21.8)
     offset = (0.42, -0.31)
-    written = S.written_infra_calib(true_inf, veh, offset)
+    written = rig.written_infra_calib(true_inf, veh, offset)
     p = np.array([[3.0, -4.0, -5.0], [30.0, 2.0, -6.0]])
     chain = veh.inverse() @ written
     assert np.allclose(chain.apply(p) + [offset[0], offset[1], 0.0], (veh.inverse() @ true_inf).apply(p))
-    bad = S.written_infra_calib(true_inf, veh, offset, (1.0, 0.0, math.radians(3.0)))
+    bad = rig.written_infra_calib(true_inf, veh, offset, (1.0, 0.0, math.radians(3.0)))
     assert abs(bad.yaw - written.yaw - math.radians(3.0)) < 1e-9
     assert np.allclose(bad.t - written.t, [1.0, 0.0, 0.0])
 
@@ -179,42 +182,42 @@ def _car(x, y, yaw):
 
 def test_building_hides_a_car_from_the_ego_but_not_from_the_rsu():
     """A corner block between the ego's arm and the crossing arm blocks every ray to the car."""
-    opt = S.SynthOptions()
-    j = S.build_junction("cross", np.random.default_rng(0), opt, "t")
+    opt = synth.SynthOptions()
+    j = world.build_junction("cross", np.random.default_rng(0), opt, "t")
     j.rsu_xy, j.rsu_yaw = np.array([8.5, 8.5]), -0.75 * math.pi          # north-east corner, facing the centre
     car = _car(30.0, 1.75, math.pi)                                      # east arm, driving west
     block = [25.0, -25.0, 6.0, 28.0, 28.0, 12.0, 0.0]                    # x 11..39, y -39..-11, 12 m tall
-    ego = S.ego_lidar_pose(1.75, -30.0, math.pi / 2, opt)               # south arm, 30 m out, heading north
+    ego = rig.ego_lidar_pose(1.75, -30.0, math.pi / 2, opt)               # south arm, 30 m out, heading north
     # every sight line from the ego LiDAR to the car crosses x = 11 at y in -20..-18: inside the block
-    rsu = S.rsu_lidar_pose(j)
+    rsu = rig.rsu_lidar_pose(j)
     intens = np.array([80.0, 70.0])
 
     def hits_on_car(pose, dirs, boxes):
-        _, hit = S.lidar_scan(pose.t, pose.yaw, dirs, np.array(boxes), intens[:len(boxes)], j,
-                              np.random.default_rng(1), 120.0)
+        _, hit = lidar.lidar_scan(pose.t, pose.yaw, dirs, np.array(boxes), intens[:len(boxes)], j,
+                                  np.random.default_rng(1), 120.0)
         return int((hit == 0).sum())
-    assert hits_on_car(ego, S.ego_beam_dirs(opt), [car, block]) == 0
-    assert hits_on_car(ego, S.ego_beam_dirs(opt), [car]) > 2             # the block is what hides it
-    assert hits_on_car(rsu, S.rsu_beam_dirs(opt), [car, block]) > 10
+    assert hits_on_car(ego, lidar.ego_beam_dirs(opt), [car, block]) == 0
+    assert hits_on_car(ego, lidar.ego_beam_dirs(opt), [car]) > 2             # the block is what hides it
+    assert hits_on_car(rsu, lidar.rsu_beam_dirs(opt), [car, block]) > 10
 
 
 def test_ray_box_distances_closed_form():
     origin = np.zeros(3)
     dirs = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], dtype=np.float32)
     boxes = np.array([[5.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0], [5.0, 0.0, 0.0, 1.0, 1.0, 1.0, math.pi / 4]])
-    t = S.ray_box_distances(origin, dirs, boxes)
+    t = lidar.ray_box_distances(origin, dirs, boxes)
     assert t[0, 0] == pytest.approx(4.5, abs=1e-5)
     assert t[1, 0] == pytest.approx(5.0 - math.sqrt(0.5), abs=1e-5)  # the rotated box's corner
     assert np.isinf(t[:, 1]).all()
 
 
 def test_ground_material_and_intensity_by_material():
-    j = S.build_junction("cross", np.random.default_rng(0), S.SynthOptions(), "t")
+    j = world.build_junction("cross", np.random.default_rng(0), synth.SynthOptions(), "t")
     stripe_q = -j.opt.half_road + 0.3                   # inside the first zebra stripe
     xy = np.array([[50.0, 1.75], [50.0, 9.0], [11.5, stripe_q]])      # lane, sidewalk, crosswalk stripe
     assert list(j.ground_material(xy)) == [0, 1, 2]
-    pts, hit = S.lidar_scan(np.array([1.75, -40.0, 1.8]), math.pi / 2, S.ego_beam_dirs(j.opt), np.zeros((0, 7)),
-                            np.zeros(0), j, np.random.default_rng(0), 90.0)
+    pts, hit = lidar.lidar_scan(np.array([1.75, -40.0, 1.8]), math.pi / 2, lidar.ego_beam_dirs(j.opt),
+                                np.zeros((0, 7)), np.zeros(0), j, np.random.default_rng(0), 90.0)
     assert (hit == -1).all() and 0 <= pts[:, 3].min() and pts[:, 3].max() <= 255
     assert np.allclose(pts[:, 2], -1.8, atol=0.1)        # every return is on the ground 1.8 m below
 
@@ -222,44 +225,44 @@ def test_ground_material_and_intensity_by_material():
 # --------------------------------------------------------------------------- traffic and time
 def test_ego_waits_for_hidden_cross_traffic():
     """The privileged expert yields to a car it cannot see; without the car it goes earlier."""
-    opt = S.SynthOptions()
-    j = S.build_junction("cross", np.random.default_rng(0), opt, "t")
+    opt = synth.SynthOptions()
+    j = world.build_junction("cross", np.random.default_rng(0), opt, "t")
 
     def enter_time(with_car: bool) -> float:
         rng = np.random.default_rng(5)
-        ego = S._new_actor(rng, 0, "Car", "drive", is_ego=True, arm_in=3, path=j.route(3, 1))
-        ego.size, ego.driver = S.EGO_SIZE, (10.0, 1.8, 2.0, 1.4, 2.0, 2.0)
+        ego = traffic._new_actor(rng, 0, "Car", "drive", is_ego=True, arm_in=3, path=j.route(3, 1))
+        ego.size, ego.driver = options.EGO_SIZE, (10.0, 1.8, 2.0, 1.4, 2.0, 2.0)
         ego.s, ego.v = opt.arm_length - opt.stop_r - 35.0, 8.0
         actors = [ego]
         if with_car:
-            car = S._new_actor(rng, 1, "Car", "drive", arm_in=0, path=j.route(0, 2))
+            car = traffic._new_actor(rng, 1, "Car", "drive", arm_in=0, path=j.route(0, 2))
             car.driver = (11.0, 2.0, 2.0, 1.3, 2.0, 2.2)
             car.s, car.v = opt.arm_length - opt.stop_r - 42.0, 11.0
             actors.append(car)
-        S._prepare(j, actors)
-        scene = S.Scene(0, j, "follow", "follow", 3, actors, 12.0)
-        return S.ego_timing(scene, S.simulate(scene, 12.0))["enter_s"]
+        traffic._prepare(j, actors)
+        sim = traffic.Scene(0, j, "follow", "follow", 3, actors, 12.0)
+        return expert.ego_timing(sim, expert.simulate(sim, 12.0))["enter_s"]
     alone, yielding = enter_time(False), enter_time(True)
     assert alone < 5.0 and yielding > alone + 1.0
 
 
 def test_infra_time_offsets_distribution():
-    dt = S.infra_time_offsets(np.random.default_rng(0), 20000, 0.15)
+    dt = rig.infra_time_offsets(np.random.default_rng(0), 20000, 0.15)
     stale = np.abs(dt) >= 0.15
     assert 0.08 < stale.mean() < 0.22 and np.abs(dt).max() <= 0.6 + 1e-9
     assert np.median(np.abs(dt[~stale])) < 0.09
-    t_inf = np.arange(len(dt)) * S.FRAME_DT + dt
+    t_inf = np.arange(len(dt)) * synth.FRAME_DT + dt
     assert np.diff(t_inf).min() >= 0.05 - 1e-9           # infra timestamps keep increasing
 
 
 def test_scene_plan_and_splits_cover_kinds_and_commands():
-    plans = [S.scene_plan(i) for i in range(8)]
+    plans = [scene.scene_plan(i) for i in range(8)]
     assert len(set(plans)) == 8                          # all 2 x 4 (junction, command) pairs
-    split = S.assign_splits(plans, 0.25, seed=0)
+    split = scene.assign_splits(plans, 0.25, seed=0)
     assert len(split["val"]) == 2 and sorted(split["train"] + split["val"]) == list(range(8))
     for name in ("train", "val"):
         assert {plans[i][0] for i in split[name]} == {"cross", "tee"}
-    assert {plans[i][1] for i in split["train"]} == set(S.COMMANDS)
+    assert {plans[i][1] for i in split["train"]} == set(synth.COMMANDS)
     assert len({plans[i][1] for i in split["val"]}) == 2
 
 
@@ -267,7 +270,7 @@ def test_scene_plan_and_splits_cover_kinds_and_commands():
 def test_same_seed_gives_the_same_bytes(synth_dir, tmp_path):
     root = synth_dir[0]
     again = tmp_path / "again"
-    S.synthesize(again, scenes=1, seed=3, duration_s=8.0, progress=False, **FAST)
+    synth.synthesize(again, scenes=1, seed=3, duration_s=8.0, progress=False, **FAST)
     for rel in ("vehicle-side/velodyne/000035.pcd", "infrastructure-side/label/virtuallidar/000038.json",
                 "cooperative/label/000035.json", "vehicle-side/image/000035.jpg"):
         assert (again / rel).read_bytes() == (root / rel).read_bytes(), rel
@@ -276,14 +279,14 @@ def test_same_seed_gives_the_same_bytes(synth_dir, tmp_path):
 
 
 def _other_seed(tmp_path):
-    S.synthesize(tmp_path / "seed4", scenes=1, seed=4, duration_s=1.0, progress=False, **FAST)
+    synth.synthesize(tmp_path / "seed4", scenes=1, seed=4, duration_s=1.0, progress=False, **FAST)
     return (tmp_path / "seed4" / "vehicle-side/velodyne/000000.pcd").read_bytes()
 
 
 def test_keyframe_files_equal_those_of_the_full_rate_run(tmp_path):
     key, full = tmp_path / "key", tmp_path / "full"
-    S.synthesize(key, scenes=1, seed=2, duration_s=2.0, progress=False, **FAST)
-    S.synthesize(full, scenes=1, seed=2, duration_s=2.0, keyframes_only=False, progress=False, **FAST)
+    synth.synthesize(key, scenes=1, seed=2, duration_s=2.0, progress=False, **FAST)
+    synth.synthesize(full, scenes=1, seed=2, duration_s=2.0, keyframes_only=False, progress=False, **FAST)
     assert sorted(SPDLayout(full).vehicle) == [f"{k:06d}" for k in range(20)]
     assert sorted(SPDLayout(key).vehicle) == ["000000", "000005", "000010", "000015"]
     for rel in ("vehicle-side/velodyne/000010.pcd", "infrastructure-side/velodyne/000013.pcd",
@@ -294,13 +297,67 @@ def test_keyframe_files_equal_those_of_the_full_rate_run(tmp_path):
 def test_refuses_a_non_empty_folder_unless_overwrite(tmp_path):
     (tmp_path / "keep.txt").write_text("x")
     with pytest.raises(FileExistsError):
-        S.synthesize(tmp_path, scenes=1, duration_s=1.0, progress=False, **FAST)
-    summary = S.synthesize(tmp_path, scenes=1, duration_s=1.0, overwrite=True, progress=False, **FAST)
+        synth.synthesize(tmp_path, scenes=1, duration_s=1.0, progress=False, **FAST)
+    summary = synth.synthesize(tmp_path, scenes=1, duration_s=1.0, overwrite=True, progress=False, **FAST)
     assert summary["vehicle_frames"] == 2 and len(SPDLayout(tmp_path).pairs) == 2
 
 
 def test_bad_options_raise_naming_the_key(tmp_path):
     with pytest.raises(ValueError, match="ego_bems"):
-        S.synthesize(tmp_path / "a", scenes=1, ego_bems=8)
+        synth.synthesize(tmp_path / "a", scenes=1, ego_bems=8)
     with pytest.raises(ValueError, match="dropout"):
-        S.synthesize(tmp_path / "b", scenes=1, dropout=1.5)
+        synth.synthesize(tmp_path / "b", scenes=1, dropout=1.5)
+    with pytest.raises(ValueError, match="'pcd_precision' was removed.*pcd_crop"):
+        synth.synthesize(tmp_path / "c", scenes=1, pcd_precision="half")
+    with pytest.raises(ValueError, match="pcd_crop_margin"):
+        synth.synthesize(tmp_path / "d", scenes=1, pcd_crop=True, pcd_crop_margin=-1.0)
+
+
+# --------------------------------------------------------------------------- crop
+def test_crop_windows_cover_the_builder_tolerances():
+    assert crop.VEHICLE_TOL > MATCH_TOL and crop.INFRA_TOL > INFRA_MATCH_TOL
+    assert (crop.HISTORY_S, crop.PAST_S, crop.FUTURE_S) == (1.5, 1.5, 5.0)
+
+
+def test_crop_keeps_the_union_of_the_grid_boxes_of_the_samples_using_a_cloud():
+    """Ego driving along +x at 10 m/s, 10 Hz frames 0 .. 10.9 s: closed-form crop of frame 1.0 s.
+
+    Samples exist at 1.5 .. 5.9 s (1.5 s of past, 5 s of future), 1.4 .. 6.0 s with the 0.1 s window;
+    the cloud of t = 1.0 s is history of those at 1.5 .. 2.5 s, 1.4 .. 2.6 s with the window, whose
+    grid boxes x in [-50, 100] m reach x in [-46, 116] m of frame 1.0 s (ego 4 .. 16 m further on);
+    y in [-50, 50] m, z in [-4, 4] m; margin 0.5 m.
+    """
+    t = np.arange(110) * 0.1
+    poses = [Transform3D.from_pose2d(10.0 * tk, 0.0, 0.0, 1.8) for tk in t]
+    plan = crop.CropPlan(poses, t, t + 0.05, [(0.0, 0.0)] * len(t), Transform3D.identity(), margin=0.5)
+    assert np.flatnonzero(plan.sample_frames(t)).tolist() == list(range(14, 61))
+    pts = np.array([[-46.4, 0, 0], [-46.6, 0, 0], [116.4, 0, 0], [116.6, 0, 0], [0, 50.4, 0], [0, -50.6, 0],
+                    [0, 0, 4.4], [0, 0, -4.6], [30.0, 20.0, -1.8]], dtype=np.float32)
+    kept = plan.vehicle_points(10, pts)
+    assert kept.tolist() == pts[[0, 2, 4, 6, 8]].tolist()
+    assert len(plan.vehicle_points(61, pts)) == 0                          # no sample holds frame 6.1 s
+    # the infra cloud of frame 10, with the LiDAR at the local origin and a 1 m offset along +y
+    offsets = [(0.0, 1.0)] * len(t)
+    plan = crop.CropPlan(poses, t, t + 0.05, offsets, Transform3D.identity(), margin=0.5)
+    world_pts = np.array([[35.0, -51.4, 1.8], [35.0, -51.6, 1.8]], dtype=np.float32)
+    assert plan.infra_points(10, world_pts, Transform3D.identity()).tolist() == world_pts[:1].tolist()
+
+
+def test_crop_leaves_every_bev_raster_of_the_samples_unchanged(synth_dir, tmp_path):
+    """pcd_crop writes fewer points, but the sample builder's BEV inputs are the same, bit for bit."""
+    whole, cropped = synth_dir[0], tmp_path / "cropped"
+    synth.synthesize(cropped, scenes=1, seed=3, duration_s=8.0, progress=False, pcd_crop=True,
+                     pcd_crop_margin=0.5, **FAST)
+    a, b = SPDDataset(whole, split="all", verbose=False), SPDDataset(cropped, split="all", verbose=False)
+    assert [s.frame for s in a.specs] == [s.frame for s in b.specs] == ["000015", "000020", "000025"]
+    for spec_a, spec_b in zip(a.specs, b.specs):
+        assert spec_a.infra_history == spec_b.infra_history and spec_a.infra is not None
+        inputs_a, inputs_b = a.build_inputs(spec_a), b.build_inputs(spec_b)
+        for key in ("bev_ego", "bev_inf"):
+            assert inputs_a[key].any() and torch.equal(inputs_a[key], inputs_b[key]), (spec_a.frame, key)
+    for side in ("vehicle", "infrastructure"):
+        frames = sorted(a.layout.vehicle if side == "vehicle" else a.layout.infra)
+        n_whole = [len(a.layout.points(side, f)) for f in frames]
+        n_crop = [len(b.layout.points(side, f)) for f in frames]
+        assert all(c <= w for c, w in zip(n_crop, n_whole)) and sum(n_crop) < 0.5 * sum(n_whole), side
+        assert n_crop[-1] == 0 and n_crop[0] < n_whole[0], side           # unused, and cropped

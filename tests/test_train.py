@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import math
 import os
+import platform
 import socket
 
 import pytest
@@ -13,10 +14,12 @@ from torch.utils.data import Dataset
 from utils import random_batch
 
 from v2xwam_lite import AugmentConfig, ModelConfig, TrainConfig
+from v2xwam_lite.checkpoint import atomic_torch_save, export_weights, load_checkpoint
 from v2xwam_lite.data import collate
+from v2xwam_lite.evaluate import joint_criterion, model_from_checkpoint
 from v2xwam_lite.model.wam import V2XWAM
-from v2xwam_lite.train import (EMA, ResumableSampler, Trainer, WarmupCosine, atomic_torch_save,
-                               build_optimizer, build_scheduler, joint_criterion, load_checkpoint)
+from v2xwam_lite.runtime import ResumableSampler, retain_freed_memory
+from v2xwam_lite.train import EMA, Trainer, WarmupCosine, build_optimizer, build_scheduler
 
 CFG = ModelConfig.tiny()
 
@@ -223,10 +226,7 @@ def test_two_process_ddp_matches_one_process_over_the_same_global_batch(tmp_path
 
 
 def test_exported_half_precision_weights_load_like_the_full_checkpoint(tmp_path):
-    from v2xwam_lite.evaluate import model_from_checkpoint
-    from v2xwam_lite.train import export_weights
-
-    t = _fit(tmp_path / "run", batch_size=4)
+    _fit(tmp_path / "run", batch_size=4)
     full, _ = model_from_checkpoint(tmp_path / "run" / "last.pt")
     slim_path = export_weights(tmp_path / "run" / "last.pt", tmp_path / "slim.pt")
     slim, cfg = model_from_checkpoint(slim_path)
@@ -236,10 +236,6 @@ def test_exported_half_precision_weights_load_like_the_full_checkpoint(tmp_path)
 
 
 def test_retain_freed_memory_takes_effect_under_glibc():
-    import platform
-
-    from v2xwam_lite.train import retain_freed_memory
-
     result = retain_freed_memory()
     if platform.system() == "Linux" and platform.libc_ver()[0] == "glibc":
         assert result is True

@@ -1,74 +1,52 @@
-"""Teaching quantizer (reduces to quantize_int8 at 8 bits), byte counts, and widgets run headless."""
+"""Widgets run headless and redraw on control changes; widgets.py builds controls and never plots."""
+import ast
 import math
+from pathlib import Path
 
 import matplotlib
 
 matplotlib.use("Agg")
 
 import numpy as np  # noqa: E402
-import pytest  # noqa: E402
 import torch  # noqa: E402
-from hypothesis import given, settings  # noqa: E402
-from hypothesis import strategies as st  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
+import v2xwam_lite  # noqa: E402
 from v2xwam_lite import widgets  # noqa: E402
 from v2xwam_lite.config import GridConfig  # noqa: E402
 from v2xwam_lite.geometry import BEVGrid  # noqa: E402
-from v2xwam_lite.model.comm import dequantize_int8, message_nbytes, quantize_int8  # noqa: E402
+from v2xwam_lite.model.comm import packed_message_nbytes  # noqa: E402
 
 GRID = BEVGrid(GridConfig(nx=16, ny=16))
+PACKAGE = Path(v2xwam_lite.__file__).parent
 
 
-@settings(max_examples=25, deadline=None)
-@given(seed=st.integers(0, 10_000), log_scale=st.floats(-4.0, 3.0))
-def test_eight_bit_quantizer_is_quantize_int8(seed, log_scale):
-    gen = torch.Generator().manual_seed(seed)
-    x = torch.randn(2, 4, 5, 3, generator=gen) * 10 ** log_scale
-    x[0, 1] = 0.0  # an all-zero channel takes the scale floor in both
-    q, s = widgets.quantize_symmetric(x, bits=8)
-    q8, s8 = quantize_int8(x)
-    assert torch.equal(q, q8.to(torch.int32)) and torch.equal(s, s8)
-    assert torch.equal(widgets.dequantize_symmetric(q, s), dequantize_int8(q8, s8))
+def _type_checking_block(node) -> bool:
+    return isinstance(node, ast.If) and isinstance(node.test, ast.Name) and node.test.id == "TYPE_CHECKING"
 
 
-@pytest.mark.parametrize("bits", [2, 3, 4, 6, 8, 12])
-def test_b_bit_codes_and_error_bound(bits):
-    x = torch.randn(1, 3, 6, 6, generator=torch.Generator().manual_seed(bits))
-    q, s = widgets.quantize_symmetric(x, bits)
-    q_max = 2 ** (bits - 1) - 1
-    assert int(q.abs().max()) == q_max  # the channel maximum maps to +-q_max
-    assert torch.allclose(s, x.abs().flatten(2).amax(2) / q_max)
-    err = (widgets.dequantize_symmetric(q, s) - x).abs()
-    assert torch.all(err <= s[..., None, None] / 2 * (1 + 1e-5))
+def _runtime_imports(tree: ast.Module) -> list[str]:
+    """Modules imported by a source tree, outside ``if TYPE_CHECKING:`` blocks."""
+    skip = {id(n) for block in ast.walk(tree) if _type_checking_block(block) for n in ast.walk(block)}
+    names = []
+    for node in ast.walk(tree):
+        if id(node) in skip:
+            continue
+        if isinstance(node, ast.Import):
+            names += [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.level == 0:
+            names.append(node.module)
+    return names
 
 
-def test_quantizer_rejects_bad_bit_widths_and_shapes():
-    with pytest.raises(ValueError, match="bits"):
-        widgets.quantize_symmetric(torch.zeros(1, 2, 3), bits=1)
-    with pytest.raises(ValueError, match="B, C"):
-        widgets.quantize_symmetric(torch.zeros(3), bits=8)
-
-
-def test_packed_bytes():
-    assert widgets.packed_message_nbytes(12, 64, 64, 8) == message_nbytes(12, 64, 64) == 49_200
-    assert widgets.packed_message_nbytes(12, 64, 64, 4) == 12 * 64 * 64 // 2 + 48
-    assert widgets.packed_message_nbytes(1, 1, 3, 3) == math.ceil(9 / 8) + 4
-
-
-def test_rate_distortion_of_dropped_channels_and_fine_bits():
-    m = torch.zeros(2, 4, 4)
-    m[0], m[1] = 1.0, -1.0  # two channels of equal energy
-    half = widgets.rate_distortion(m, bits=8, channels=1)
-    assert half["rel_error"] == pytest.approx(math.sqrt(0.5)) and half["bytes"] == 16 + 4
-    full = widgets.rate_distortion(torch.randn(3, 8, 8), bits=16, channels=None, hz=2.0)
-    assert full["rel_error"] < 1e-4 and full["bytes_per_s"] == 2.0 * full["bytes"]
-    errs = [widgets.rate_distortion(torch.randn(1, 3, 8, 8, generator=torch.Generator().manual_seed(0)), b)["rel_error"]
-            for b in (2, 4, 8)]
-    assert errs[0] > errs[1] > errs[2]
-    with pytest.raises(ValueError, match="channels"):
-        widgets.rate_distortion(m, bits=8, channels=3)
-    assert len(widgets.rate_distortion_table(m, bits=(4, 8))) == 4
+def test_widgets_never_import_matplotlib_and_no_library_module_sets_its_backend():
+    tree = ast.parse((PACKAGE / "widgets.py").read_text())
+    assert not [m for m in _runtime_imports(tree) if m.split(".")[0] == "matplotlib"]
+    for path in sorted(PACKAGE.rglob("*.py")):
+        calls = [n for n in ast.walk(ast.parse(path.read_text())) if isinstance(n, ast.Call)
+                 and isinstance(n.func, ast.Attribute) and n.func.attr == "use"
+                 and isinstance(n.func.value, ast.Name) and n.func.value.id == "matplotlib"]
+        assert not calls, f"{path.relative_to(PACKAGE)} calls matplotlib.use"
 
 
 def test_quantization_explorer_redraws_when_the_bit_width_changes():
@@ -79,7 +57,7 @@ def test_quantization_explorer_redraws_when_the_bit_width_changes():
     w.controls["bits"].value = 4
     assert w.readout.value != first_text and "4 bit" in w.readout.value and w.figure is not first_fig
     w.controls["channels"].value = 1
-    assert f"{widgets.packed_message_nbytes(1, 8, 8, 4):,} B per message" in w.readout.value
+    assert f"{packed_message_nbytes(1, 8, 8, 4):,} B per message" in w.readout.value
 
 
 def test_reliability_explorer_reports_kappa():

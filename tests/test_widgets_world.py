@@ -10,6 +10,7 @@ from utils import random_batch  # noqa: E402
 
 from v2xwam_lite import ModelConfig, V2XWAM, viz, widgets  # noqa: E402
 from v2xwam_lite.geometry import BEVGrid  # noqa: E402
+from v2xwam_lite.model.planner import action_sequence  # noqa: E402
 
 TINY = ModelConfig.tiny()
 GRID = BEVGrid(TINY.grid)  # 32 x 32: 4.6875 m along x, 3.125 m along y
@@ -46,6 +47,18 @@ def test_world_under_plan_reproduces_the_forward_pass(run):
         w = widgets.world_under_plan(model, scene, out["traj_prelim"])
     for key in ("occ", "occ_direct", "flow", "world_tokens"):
         assert torch.allclose(w[key], out[key], atol=1e-5), key
+
+
+def test_world_features_are_the_world_models_own_features(run):
+    model, _, out, scene, _ = run
+    traj = out["traj_prelim"]
+    with torch.no_grad():
+        f = widgets.world_features(model.world, scene, traj)
+        args = (scene["F_w"], scene["F_h"], scene["Z"].mean(dim=1), traj, action_sequence(traj))
+        g, again = model.world.features(*args), model.world(*args)
+    assert set(f) == set(g) == {"U", "e_a", "gamma", "beta", "scale", "shift", "H_o", "H_v"}
+    assert all(torch.equal(f[k], g[k]) for k in f)
+    assert torch.equal(model.world.decode_occupancy(f["H_o"], 1)[1], again["occ_direct"])
 
 
 def test_world_features_decode_to_the_direct_occupancy(run):

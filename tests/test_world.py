@@ -3,9 +3,8 @@ import pytest
 import torch
 
 from v2xwam_lite import BEVGrid, GridConfig, ModelConfig
-from v2xwam_lite.model.encoder import upsample_bilinear
-from v2xwam_lite.model.world import (WorldModel, adaptive_deadzone, flow_shrinkage, flow_ste,
-                                     planes_linear, warp_bev)
+from v2xwam_lite.model.world import (ModulatedState, WorldModel, adaptive_deadzone, flow_shrinkage, flow_ste,
+                                     warp_bev)
 
 CFG = ModelConfig.tiny()
 B = 2
@@ -121,39 +120,6 @@ def test_warp_rejects_wrong_shapes():
 
 
 # --------------------------------------------------------------------------- world model
-@pytest.mark.parametrize("channels_last", [False, True])
-def test_upsample_x2_forward_is_interpolate_and_every_cell_gets_total_weight_four(channels_last):
-    x = torch.randn(3, 2, 5, 7, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
-    if channels_last:
-        x = x.contiguous(memory_format=torch.channels_last)
-    x.requires_grad_()
-    up = upsample_bilinear(x, (10, 14))
-    ref = torch.nn.functional.interpolate(x, size=(10, 14), mode="bilinear", align_corners=False)
-    assert torch.equal(up, ref)
-    up.sum().backward()  # each input cell's bilinear weights over the output sum to 2 x 2
-    assert torch.allclose(x.grad, torch.full_like(x, 4.0), rtol=0, atol=1e-12)
-    g = torch.randn(3, 2, 10, 14, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
-    ours, = torch.autograd.grad(upsample_bilinear(x, (10, 14)), x, g)
-    theirs, = torch.autograd.grad(ref, x, g)
-    assert torch.allclose(ours, theirs, rtol=0, atol=1e-12)
-
-
-@pytest.mark.parametrize("channels_last", [False, True])
-def test_planes_linear_is_a_per_cell_channel_map(channels_last):
-    x = torch.zeros(2, 2, 3, 4)
-    x[:, 0], x[:, 1] = 1.0, 10.0
-    x[1, :, 2, 3] = torch.tensor([2.0, 3.0])
-    if channels_last:
-        x = x.contiguous(memory_format=torch.channels_last)
-    w, b = torch.tensor([[1.0, 2.0], [0.0, -1.0], [1.0, 1.0]]), torch.tensor([0.5, 0.0, -1.0])
-    out = planes_linear(x, w, b)
-    assert out.shape == (2, 3, 3, 4)
-    assert torch.equal(out[0, :, 0, 0], torch.tensor([21.5, -10.0, 10.0]))
-    assert torch.equal(out[1, :, 2, 3], torch.tensor([8.5, -3.0, 4.0]))
-    conv = torch.nn.Conv2d(2, 3, 1)
-    assert torch.allclose(planes_linear(x, conv.weight, conv.bias), conv(x), atol=1e-6)
-
-
 def test_output_shapes_and_ranges():
     out = make_world()(*world_inputs())
     T, X, Y, d = CFG.horizon, CFG.grid.nx, CFG.grid.ny, CFG.d_model
@@ -209,7 +175,7 @@ def test_modulation_vanishes_when_alpha_a_goes_to_zero():
     U = torch.randn(B, CFG.world_channels, 6, 5)
     gamma, beta = 3 * torch.randn(2, B, CFG.horizon, CFG.world_channels)
     expected = U[:, None].expand(-1, CFG.horizon, -1, -1, -1)
-    torch.testing.assert_close(world.modulate(U, gamma, beta), expected)
+    torch.testing.assert_close(world.modulate(U, gamma, beta).dense(), expected)
 
 
 def test_modulation_scale_is_bounded_by_lambda_gamma():
@@ -218,7 +184,7 @@ def test_modulation_scale_is_bounded_by_lambda_gamma():
         world.eta_a.fill_(1e4)  # alpha_a = 1
     U = torch.ones(1, CFG.world_channels, 2, 2)
     big = torch.full((1, CFG.horizon, CFG.world_channels), 50.0)
-    out = world.modulate(U, big, torch.zeros_like(big))
+    out = world.modulate(U, big, torch.zeros_like(big)).dense()
     torch.testing.assert_close(out, torch.full_like(out, 1 + CFG.lambda_gamma))
 
 
@@ -226,9 +192,42 @@ def test_folded_projection_equals_projection_of_modulated_state():
     world = make_world()
     U = torch.randn(B, CFG.world_channels, 6, 5)
     gamma, beta = torch.randn(2, B, CFG.horizon, CFG.world_channels)
-    direct = world.occ_core.proj.proj(world.modulate(U, gamma, beta).flatten(0, 1))
+    direct = world.occ_core.proj.proj(world.modulate(U, gamma, beta).dense().flatten(0, 1))
     folded = world.occ_core.proj(U, *world.modulation(gamma, beta))
     torch.testing.assert_close(folded, direct, atol=1e-5, rtol=1e-5)
+
+
+def test_modulate_holds_the_modulated_state_factored():
+    world = make_world()
+    U = torch.randn(B, CFG.world_channels, 6, 5)
+    gamma, beta = torch.randn(2, B, CFG.horizon, CFG.world_channels)
+    state = world.modulate(U, gamma, beta)
+    scale, shift = world.modulation(gamma, beta)
+    assert isinstance(state, ModulatedState) and state.U is U
+    assert torch.equal(state.scale, scale) and torch.equal(state.shift, shift)
+    tau = CFG.horizon - 1  # U_tau = U (1 + lambda_gamma alpha_a tanh gamma_tau) + alpha_a beta_tau, by hand
+    alpha_a = torch.sigmoid(world.eta_a)
+    by_hand = U * (1 + CFG.lambda_gamma * alpha_a * torch.tanh(gamma[:, tau]))[..., None, None] \
+        + (alpha_a * beta[:, tau])[..., None, None]
+    torch.testing.assert_close(state.dense()[:, tau], by_hand)
+
+
+def test_forward_runs_features_and_modulate(monkeypatch):
+    world = make_world()
+    inputs = world_inputs()
+    calls = []
+    modulate = world.modulate
+    monkeypatch.setattr(world, "modulate", lambda *a: calls.append(len(a)) or modulate(*a))
+    out = world(*inputs)
+    assert calls == [3]  # forward modulates U once, through features
+    f = world.features(*inputs)
+    assert set(f) == {"U", "e_a", "gamma", "beta", "scale", "shift", "H_o", "H_v"}
+    assert f["H_o"].shape == f["H_v"].shape == (B * CFG.horizon, CFG.decoder_channels or CFG.hr_channels,
+                                                CFG.grid.nx, CFG.grid.ny)
+    assert torch.equal(world.decode_occupancy(f["H_o"], B)[1], out["occ_direct"])
+    assert torch.equal(world.world_tokens(f["H_o"], f["H_v"], B), out["world_tokens"])
+    flow = world.decode_flow(f["H_o"], f["H_v"])["flow"].unflatten(0, (B, CFG.horizon))
+    assert torch.equal(flow, out["flow"])
 
 
 @pytest.mark.parametrize("switch", ["action_conditioning", "coupling"])

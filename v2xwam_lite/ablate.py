@@ -7,7 +7,7 @@ Several seeds per variant give a spread, so that a difference smaller than the s
 read as an effect.
 
 The budget (:data:`DEFAULT_STEPS` steps of batch 8 per run, two seeds, seven variants) is
-chosen so that the suite finishes in about 90 minutes on a 2-core CPU: 14 runs of ~6 minutes.
+chosen so that the whole suite fits a CPU (its run time is in benchmarks/README.md).
 It is far shorter than the paper's 40 epochs; the table is a teaching measurement on our
 benchmark, not a reproduction of Table 4. The runs are resumable: a finished run (its
 ``metrics.json`` exists) is not repeated, so an interrupted suite continues where it stopped.
@@ -20,7 +20,10 @@ import json
 import math
 from pathlib import Path
 
+from .checkpoint import export_weights
 from .config import AugmentConfig, ModelConfig, TrainConfig
+from .evaluate import evaluate_model, model_from_checkpoint, split_loader
+from .train import train
 
 FULL = "V2X-WAM (full)"
 # Table 4 row -> the switches that remove what the paper's ablation removes (config.py)
@@ -64,16 +67,21 @@ def variant_config(variant: str, base: ModelConfig | None = None) -> ModelConfig
 
 
 def train_config(steps: int = DEFAULT_STEPS, seed: int = 0, lr: float = DEFAULT_LR) -> TrainConfig:
-    """The shared recipe: Sec. 4.1.2's optimizer and schedule over ``steps`` steps, no early stop."""
+    """The shared recipe: Sec. 4.1.2's optimizer and schedule over ``steps`` steps, no early stop.
+
+    It is :meth:`TrainConfig.lite` (with the EMA warm-up of short runs) at learning rate ``lr``.
+    """
     if steps < 1:
         raise ValueError(f"ablation steps must be >= 1, got {steps}")
-    return TrainConfig(lr=lr, max_steps=steps, epochs=10 ** 6, patience=10 ** 6, seed=seed)
+    return TrainConfig.lite().replace(lr=lr, max_steps=steps, epochs=10 ** 6, patience=10 ** 6, seed=seed)
 
 
 def run_variant(variant: str, seed: int, data_root, out_dir, *, base: ModelConfig | None = None,
                 steps: int = DEFAULT_STEPS, lr: float = DEFAULT_LR, val_split: str = "val", cache_dir=None,
-                device=None, progress: bool | None = False) -> dict:
+                device=None, progress: bool | None = False, split_file=None) -> dict:
     """Train one variant for one seed and score its final EMA weights on ``val_split``.
+
+    ``split_file``: the cooperative split JSON, when not inside ``data_root``.
 
     Writes ``out_dir/<slug>_s<seed>/`` (the Trainer's run folder, ``metrics.json``) and a
     float16 inference checkpoint ``out_dir/checkpoints/<slug>_s<seed>.pt``. A run whose
@@ -83,9 +91,6 @@ def run_variant(variant: str, seed: int, data_root, out_dir, *, base: ModelConfi
         {"variant", "seed", "metrics": flat metric dict (evaluate.evaluate_model's "model"),
          "checkpoint": the file name in out_dir/checkpoints}.
     """
-    from .evaluate import evaluate_model, model_from_checkpoint, split_loader
-    from .train import export_weights, train
-
     run = Path(out_dir) / f"{slug(variant)}_s{seed}"
     done = run / "metrics.json"
     if done.is_file():
@@ -94,11 +99,11 @@ def run_variant(variant: str, seed: int, data_root, out_dir, *, base: ModelConfi
     resume = run / "last.pt" if (run / "last.pt").is_file() else None
     summary = train(data_root, run, cfg, train_config(steps, seed, lr), AugmentConfig(), device=device,
                     resume=resume, checkpoint_every=50, progress=progress, val_split=None,
-                    cache_dir=cache_dir)
+                    cache_dir=cache_dir, split_file=split_file)
     summary.pop("trainer")
     ckpt = export_weights(run / "last.pt", Path(out_dir) / "checkpoints" / f"{slug(variant)}_s{seed}.pt")
     model, cfg = model_from_checkpoint(ckpt, device=device)
-    loader = split_loader(data_root, cfg, val_split, cache_dir=cache_dir)
+    loader = split_loader(data_root, cfg, val_split, cache_dir=cache_dir, split_file=split_file)
     metrics = evaluate_model(model, loader, cfg, baselines=False)["metrics"]["model"]
     result = {"variant": variant, "seed": seed, "steps": summary["step"], "metrics": metrics,
               "checkpoint": ckpt.name}  # in out_dir/checkpoints
@@ -147,8 +152,10 @@ def table_markdown(table: dict, title: str) -> str:
 
 def run_ablations(data_root, out_dir, *, seeds=(0, 1), variants=None, base: ModelConfig | None = None,
                   steps: int = DEFAULT_STEPS, lr: float = DEFAULT_LR, val_split: str = "val", cache_dir=None,
-                  device=None, progress: bool | None = False, log=print) -> dict:
+                  device=None, progress: bool | None = False, log=print, split_file=None) -> dict:
     """Retrain and score every variant for every seed; write ``ablation.json`` and ``ablation.md``.
+
+    ``split_file``: the cooperative split JSON, when not inside ``data_root``.
 
     Returns:
         {"runs": [run_variant results], "table": summarize(runs), "budget": {...}, "files": [...]}.
@@ -161,7 +168,8 @@ def run_ablations(data_root, out_dir, *, seeds=(0, 1), variants=None, base: Mode
         for variant in variants:
             log(f"ablation {variant!r}, seed {seed}: {steps} steps")
             runs.append(run_variant(variant, seed, data_root, out, base=base, steps=steps, lr=lr,
-                                    val_split=val_split, cache_dir=cache_dir, device=device, progress=progress))
+                                    val_split=val_split, cache_dir=cache_dir, device=device, progress=progress,
+                                    split_file=split_file))
     table = summarize(runs)
     budget = {"steps": steps, "batch_size": TrainConfig().batch_size, "lr": lr, "seeds": list(seeds),
               "data": Path(data_root).name, "val_split": val_split}
@@ -214,15 +222,16 @@ def directions(table: dict) -> dict:
     return out
 
 
-def evaluate_checkpoints(folder, data_root, split: str = "val", seed: int = 0, device=None) -> dict:
+def evaluate_checkpoints(folder, data_root, split: str = "val", seed: int = 0, device=None,
+                         split_file=None) -> dict:
     """Re-score the exported ablation checkpoints ``<slug>_s<seed>.pt`` of ``folder`` on a split.
+
+    ``split_file``: the cooperative split JSON, when not inside ``data_root``.
 
     Returns:
         {variant: flat metric dict (evaluate.evaluate_model's "model")} in :data:`ABLATIONS` order;
         a missing checkpoint raises FileNotFoundError naming it.
     """
-    from .evaluate import evaluate_model, model_from_checkpoint, split_loader
-
     out, batches = {}, None
     for variant in ABLATIONS:
         path = Path(folder) / f"{slug(variant)}_s{seed}.pt"
@@ -230,6 +239,7 @@ def evaluate_checkpoints(folder, data_root, split: str = "val", seed: int = 0, d
             raise FileNotFoundError(f"ablation checkpoint {path} of {variant!r} does not exist "
                                     f"(run `python -m v2xwam_lite ablate`)")
         model, cfg = model_from_checkpoint(path, device=device)
-        batches = batches or list(split_loader(data_root, cfg, split))  # the same samples for every variant
+        # the same samples for every variant
+        batches = batches or list(split_loader(data_root, cfg, split, split_file=split_file))
         out[variant] = evaluate_model(model, batches, cfg, baselines=False)["metrics"]["model"]
     return out

@@ -18,6 +18,26 @@ import tempfile
 import time
 from pathlib import Path
 
+from torch.utils.flop_counter import FlopCounterMode
+
+from .ablate import ABLATIONS, DEFAULT_LR, DEFAULT_STEPS, run_ablations
+from .checkpoint import (CheckpointMismatchError, configs_from_checkpoint, load_checkpoint, mismatch_message,
+                         state_mismatches)
+from .config import AugmentConfig, ModelConfig, TrainConfig
+from .contract import random_batch
+from .data import EmptySplitError, SPDLayout
+from .evaluate import evaluate_checkpoint, model_from_checkpoint, qualitative_panels, split_loader
+from .geometry import BEVGrid
+from .losses import total_loss
+from .model.comm import config_message_nbytes
+from .model.wam import V2XWAM
+from .runtime import move_batch, resolve_device
+from .train import train
+
+# The subcommand modules that load matplotlib, the simulator or the Jupyter packages (faults, viz,
+# data.synth, notebooks) are imported inside the commands that use them, so that --help and the
+# other commands start without them.
+
 EXIT_USER_ERROR = 2
 PRESETS = ("paper", "lite", "tiny")
 
@@ -43,8 +63,6 @@ class _Parser(argparse.ArgumentParser):
 # --------------------------------------------------------------------------- input checks
 def _preset(name: str | None, overrides: list[str] | None = None, base=None):
     """ModelConfig of a preset name (else ``base``) with ``--set`` overrides; None if neither is given."""
-    from .config import ModelConfig
-
     if name is not None:
         try:
             base = ModelConfig.preset(name)
@@ -96,16 +114,20 @@ def _writable_dir(path) -> Path:
     return p
 
 
-def _check_data(root, split: str | None = None) -> Path:
-    """Fail early, in one line, when ``root`` is not an SPD-layout folder (or a split is empty)."""
-    from .data.spd import SPDLayout
+def _check_data(root, split: str | None = None, split_file=None) -> Path:
+    """Fail early, in one line, when ``root`` is not an SPD-layout folder (or a split is empty).
 
+    ``split_file``: the ``--split-file`` given (the split JSON when it is not inside ``root``).
+    """
+    if split_file is not None and not Path(split_file).is_file():
+        raise UserError(f"--split-file {split_file} does not exist; pass the cooperative split JSON "
+                        "(cooperative-split-data-spd.json, shipped with the DAIR-V2X / UniV2X code)")
     p = Path(root)
     if not p.is_dir():
         raise UserError(f"data folder {p} does not exist; pass --data DIR with a V2X-Seq-SPD layout "
                         "folder (make one with: v2xwam-lite synth --out DIR)")
     try:
-        layout = SPDLayout(p)
+        layout = SPDLayout(p, split_file=split_file)
     except (FileNotFoundError, ValueError, KeyError) as e:
         raise UserError(f"{_first_line(e)} (pass --data with a V2X-Seq-SPD layout folder; make one with: "
                         "v2xwam-lite synth --out DIR)") from None
@@ -126,8 +148,6 @@ def _first_line(e: BaseException) -> str:
 
 
 def _load_ckpt(path):
-    from .train import load_checkpoint
-
     try:
         return load_checkpoint(path)
     except (FileNotFoundError, ValueError) as e:
@@ -135,16 +155,11 @@ def _load_ckpt(path):
 
 
 def _stored_model_config(ckpt: Path):
-    from .train import configs_from_checkpoint
-
     return configs_from_checkpoint(_load_ckpt(ckpt))[0]
 
 
 def _check_fits(ckpt: Path, cfg) -> None:
     """The checkpoint exists, is ours, and its weights fit ``cfg`` (default: its stored config)."""
-    from .model.wam import V2XWAM
-    from .train import configs_from_checkpoint, mismatch_message, state_mismatches
-
     ck = _load_ckpt(ckpt)
     cfg = cfg or configs_from_checkpoint(ck)[0]
     bad = state_mismatches(V2XWAM(cfg), ck["model"])
@@ -154,8 +169,6 @@ def _check_fits(ckpt: Path, cfg) -> None:
 
 
 def _device(name):
-    from .train import resolve_device
-
     try:
         return resolve_device(name)
     except (ValueError, RuntimeError) as e:
@@ -164,24 +177,23 @@ def _device(name):
 
 # --------------------------------------------------------------------------- subcommands
 def cmd_train(args) -> int:
-    from .config import AugmentConfig, TrainConfig
-    from .train import configs_from_checkpoint, train
-
-    data = _check_data(args.data, args.train_split)
+    data = _check_data(args.data, args.train_split, args.split_file)
     out = _writable_dir(args.out)
     resume = _resume_path(args.resume, out)
     stored = configs_from_checkpoint(_load_ckpt(resume)) if resume else None
-    model_cfg = _preset(args.preset if (args.preset or stored) else "lite", args.set,
-                        base=stored[0] if stored else None)
-    base = stored[1] if stored else TrainConfig()
+    preset = args.preset if (args.preset or stored) else "lite"
+    model_cfg = _preset(preset, args.set, base=stored[0] if stored else None)
+    # the recipe of the preset: Sec. 4.1.2 exactly for paper, with the EMA warm-up for lite and tiny
+    base = stored[1] if stored else TrainConfig.preset(preset)
     train_cfg = base.replace(**{k: v for k, v in _train_overrides(args).items() if v is not None})
     aug = None if args.no_augment else (stored[2] if stored else AugmentConfig())
     _device(args.device)
     if args.val_split:
-        _check_data(data, args.val_split)
+        _check_data(data, args.val_split, args.split_file)
     summary = _guarded(train, data, out, model_cfg, train_cfg, aug, device=args.device, bf16=args.bf16,
                        resume=resume, checkpoint_every=args.checkpoint_every, progress=_progress(args),
-                       train_split=args.train_split, val_split=args.val_split or None, cache_dir=args.cache_dir)
+                       train_split=args.train_split, val_split=args.val_split or None, cache_dir=args.cache_dir,
+                       split_file=args.split_file, strict=args.strict)
     trainer = summary.pop("trainer")
     if trainer.dist.is_main:
         print(f"trained {summary['step']} steps ({summary['epoch']} epochs); best criterion "
@@ -192,14 +204,14 @@ def cmd_train(args) -> int:
 
 def _guarded(fn, *args, **kw):
     """Run ``fn``; a config mismatch or an empty split found on the way becomes a UserError."""
-    from .train import CheckpointMismatchError, EmptySplitError
-
     try:
         return fn(*args, **kw)
     except CheckpointMismatchError as e:
         raise UserError(f"{e}; drop --preset/--set to use the checkpoint's own config") from None
     except EmptySplitError as e:
         raise UserError(f"{e}; choose another split or a folder with longer sequences") from None
+    except FileNotFoundError as e:  # a missing file under --strict
+        raise UserError(_first_line(e)) from None
 
 
 def _progress(args):
@@ -225,7 +237,6 @@ def _train_overrides(args) -> dict:
 
 
 def cmd_evaluate(args) -> int:
-    from .evaluate import evaluate_checkpoint
     from .notebooks import data_root
 
     ckpt = Path(args.ckpt)
@@ -234,16 +245,17 @@ def cmd_evaluate(args) -> int:
     _check_fits(ckpt, cfg)
     if args.dense_ckpt:
         _check_fits(Path(args.dense_ckpt), None)
-    data = _check_data(args.data or data_root(), args.split)
+    data = _check_data(args.data or data_root(), args.split, args.split_file)
     out = _writable_dir(args.out or ckpt.parent)
     if getattr(args, "faults", False):
         return _evaluate_faults(args, ckpt, cfg, data, out)
     res = _guarded(evaluate_checkpoint, ckpt, data, args.split, cfg=cfg, dense_ckpt=args.dense_ckpt,
                    device=_device(args.device), batch_size=args.batch_size, max_batches=args.max_batches,
-                   out_dir=out, cache_dir=args.cache_dir, data_label=args.data_label)
+                   out_dir=out, cache_dir=args.cache_dir, data_label=args.data_label,
+                   split_file=args.split_file, strict=args.strict)
     print(f"tables: {res['files']['markdown']}, {res['files']['json']}")
     if not args.no_figures:
-        _figure(ckpt, cfg, data, args.split, out, args.cache_dir, args.figure_fallback)
+        _figure(ckpt, cfg, data, args.split, out, args.cache_dir, args.figure_fallback, args.split_file)
     return 0
 
 
@@ -252,7 +264,8 @@ def _evaluate_faults(args, ckpt, cfg, data, out: Path) -> int:
     from .faults import evaluate_faults
 
     res = _guarded(evaluate_faults, ckpt, data, args.split, cfg=cfg, device=_device(args.device),
-                   batch_size=args.batch_size, max_batches=args.max_batches, out_dir=out)
+                   batch_size=args.batch_size, max_batches=args.max_batches, out_dir=out,
+                   split_file=args.split_file)
     files = res["files"]
     print(f"fault tables: {files['markdown']}, {files['json']}\nplot: {files['plot']}")
     bad = res["summary"]["nonfinite"]
@@ -262,41 +275,45 @@ def _evaluate_faults(args, ckpt, cfg, data, out: Path) -> int:
     return 0
 
 
-def _figure(ckpt, cfg, data, split, out: Path, cache_dir, fallback_split=None) -> None:
-    from .evaluate import model_from_checkpoint, save_qualitative_figure, split_loader
-    from .train import EmptySplitError
+def _figure(ckpt, cfg, data, split, out: Path, cache_dir, fallback_split=None, split_file=None) -> None:
+    """Left-turn, straight and right-turn samples with their plans and occupancy: ``out/qualitative.png``."""
+    from .viz import save_qualitative_figure
 
     model, cfg = model_from_checkpoint(ckpt, cfg)
-    dataset = split_loader(data, cfg, split, cache_dir=cache_dir).dataset
+    dataset = split_loader(data, cfg, split, cache_dir=cache_dir, split_file=split_file).dataset
     try:
-        fallback = split_loader(data, cfg, fallback_split, cache_dir=cache_dir).dataset if fallback_split else None
+        fallback = None if not fallback_split else split_loader(
+            data, cfg, fallback_split, cache_dir=cache_dir, split_file=split_file).dataset
     except (EmptySplitError, FileNotFoundError, KeyError, ValueError):
         fallback = None
-    path = save_qualitative_figure(model, dataset, cfg, out / "qualitative.png", fallback=fallback)
+    panels = qualitative_panels(model, dataset, fallback=fallback)
+    path = save_qualitative_figure(panels, BEVGrid(cfg.grid), out / "qualitative.png",
+                                   step=cfg.report_steps[-1], dt=cfg.step_dt)
     print(f"figure: {path}" if path else "figure: no left/straight/right sample in this split")
 
 
 def cmd_demo(args) -> int:
-    from .config import TrainConfig
     from .notebooks import data_root
 
-    data = _check_data(_check_data(args.data or data_root(), "train"), "val")
+    data = _check_data(args.data or data_root(), "train", args.split_file)
+    _check_data(data, "val", args.split_file)
     out = _writable_dir(args.out or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S"))
     cfg = _preset(args.preset, args.set)
-    train_cfg = TrainConfig(batch_size=args.batch_size, max_steps=args.steps, log_every=5, seed=args.seed)
+    # a short run: the recipe with the EMA warm-up, whatever the preset
+    train_cfg = TrainConfig.lite().replace(batch_size=args.batch_size, max_steps=args.steps, log_every=5,
+                                           seed=args.seed)
     t0 = time.perf_counter()
-    from .train import train
-
     _device(args.device)
     with tempfile.TemporaryDirectory(prefix="v2xwam-demo-cache-") as cache:  # ~5 MB per sample, removed after
         summary = _guarded(train, data, out, cfg, train_cfg, device=args.device, progress=_progress(args),
-                           cache_dir=cache)
+                           cache_dir=cache, split_file=args.split_file)
         summary.pop("trainer")
         print(f"trained {summary['step']} steps in {time.perf_counter() - t0:.0f} s")
         ev = argparse.Namespace(ckpt=str(out / "best.pt"), data=str(data), split="val", out=str(out),
                                 preset=None, set=[], dense_ckpt=None, device=args.device,
                                 batch_size=args.batch_size, max_batches=None, cache_dir=cache,
-                                no_figures=False, data_label=None, figure_fallback="train")
+                                no_figures=False, data_label=None, figure_fallback="train",
+                                split_file=args.split_file, strict=False)
         cmd_evaluate(ev)
     print(f"run folder: {out}\n  checkpoints: best.pt, last.pt\n  logs: train_log.csv/.jsonl, val_log.csv/.jsonl\n"
           f"  tables: eval_tables.md, eval_tables.json\n  figure: qualitative.png\n"
@@ -317,7 +334,7 @@ def cmd_synth(args) -> int:
         summary = synthesize(out, scenes=args.scenes, seed=args.seed, duration_s=args.duration,
                              keyframes_only=not args.all_frames, overwrite=args.overwrite,
                              progress=_progress(args) is not False, val_fraction=args.val_fraction,
-                             pcd_precision=args.pcd_precision)
+                             pcd_crop=args.pcd_crop, pcd_crop_margin=args.pcd_crop_margin)
     except (FileExistsError, PermissionError, ValueError) as e:
         raise UserError(f"{_first_line(e)}") from None
     print(f"wrote {summary.get('scenes', args.scenes)} synthetic scenes (seed {args.seed}) in the V2X-Seq-SPD "
@@ -339,9 +356,6 @@ def cmd_info(args) -> int:
 
 def preset_info(name: str, cfg, batch_size: int = 8, flops: bool = True, exact: bool = False) -> dict:
     """Parameter counts and forward+backward FLOPs of one training step of a preset."""
-    from .model.comm import config_message_nbytes
-    from .model.wam import V2XWAM
-
     model = V2XWAM(cfg)
     world = sum(p.numel() for p in model.world_parameters())
     row = {"preset": name, "params": sum(p.numel() for p in model.parameters()), "world_params": world,
@@ -355,13 +369,8 @@ def preset_info(name: str, cfg, batch_size: int = 8, flops: bool = True, exact: 
 
 def step_flops(model, cfg, batch_size: int) -> float:
     """FLOPs of forward + loss + backward at ``batch_size`` (torch.utils.flop_counter, real tensors)."""
-    from torch.utils.flop_counter import FlopCounterMode
-
-    from .geometry import BEVGrid
-    from .losses import total_loss
-    from .train import example_batch, move_batch
-
-    batch = move_batch(example_batch(cfg, batch_size), next(model.parameters()).device)
+    batch = random_batch(cfg, batch_size, agents=4, valid_fraction=1.0)
+    batch = move_batch(batch, next(model.parameters()).device)
     with FlopCounterMode(display=False) as counter:
         loss, _ = total_loss(model(batch), batch, grid=BEVGrid(cfg.grid))
         loss.backward()
@@ -383,6 +392,10 @@ def format_info(rows: list[dict], batch_size: int) -> str:
 # --------------------------------------------------------------------------- parser
 def _common(p, data_required=False, data_help="V2X-Seq-SPD layout folder (real or synthetic)"):
     p.add_argument("--data", required=data_required, default=None, help=data_help)
+    p.add_argument("--split-file", default=None, metavar="PATH",
+                   help="cooperative split JSON to read the splits from (default: "
+                        "cooperative-split-data-spd.json in --data; the real V2X-Seq-SPD ships without it, "
+                        "it comes with the DAIR-V2X / UniV2X code)")
     p.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: CUDA when present, else CPU)")
     p.add_argument("--cache-dir", default=None, help="folder for cached preprocessed samples (default: none)")
 
@@ -398,7 +411,10 @@ def _model_opts(p, default_help="lite"):
 def _add_train(sub):
     p = sub.add_parser("train", help="train V2X-WAM on an SPD-layout folder",
                        description="Train with the Sec. 4.1.2 recipe (AdamW groups, warm-up + cosine, clipping, "
-                                   "EMA, early stopping). Runs under torchrun for DistributedDataParallel.")
+                                   "EMA, early stopping). --preset paper follows Sec. 4.1.2 exactly (EMA 0.999 "
+                                   "from the first step); the lite and tiny presets warm the EMA decay up "
+                                   "(min(0.999, (1+n)/(10+n))) for short CPU runs. Runs under torchrun for "
+                                   "DistributedDataParallel.")
     _common(p, data_required=True)
     _model_opts(p, "lite, or the checkpoint's when resuming")
     p.add_argument("--out", default="runs/train", help="run folder for checkpoints and logs (default: runs/train)")
@@ -417,6 +433,9 @@ def _add_train(sub):
     p.add_argument("--val-split", default="val", help="split used for validation; '' for none (default: val)")
     p.add_argument("--no-augment", action="store_true", help="train without the Sec. 4.1.2 augmentations")
     p.add_argument("--bf16", action="store_true", help="bfloat16 autocast (CUDA only)")
+    p.add_argument("--strict", action="store_true",
+                   help="fail on the first missing calibration, cloud, image or label file, naming it "
+                        "(default: skip its sample and name the first few in the dataset summary)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (also: TQDM_DISABLE=1)")
     p.set_defaults(func=cmd_train)
 
@@ -433,6 +452,9 @@ def _add_evaluate(sub):
     p.add_argument("--dense-ckpt", default=None, help="checkpoint of a dense_fusion=true model for the dense row")
     p.add_argument("--batch-size", type=int, default=8, help="evaluation batch size (default 8)")
     p.add_argument("--max-batches", type=int, default=None, help="evaluate only the first N batches")
+    p.add_argument("--strict", action="store_true",
+                   help="fail on the first missing calibration, cloud, image or label file, naming it "
+                        "(default: skip its sample and name the first few in the dataset summary)")
     p.add_argument("--no-figures", action="store_true", help="skip the qualitative figure")
     p.add_argument("--figure-fallback", default=None, metavar="SPLIT",
                    help="take turn directions missing from --split from this split for the figure (e.g. train)")
@@ -476,9 +498,12 @@ def _add_synth(sub):
     p.add_argument("--duration", type=float, default=20.0, help="seconds simulated per scene (default 20)")
     p.add_argument("--val-fraction", type=float, default=0.25,
                    help="share of scenes in the 'val' split; the rest are 'train' (default 0.25)")
-    p.add_argument("--pcd-precision", choices=("float32", "half"), default="float32",
-                   help="point storage: float32 fields, or float16 coordinates + uint8 intensity "
-                        "(7 instead of 16 bytes a point, for small shipped subsets) (default float32)")
+    p.add_argument("--pcd-crop", action="store_true",
+                   help="write only the points the default sample builder can put in a BEV raster "
+                        "(clouds of the last 5 s of a scene empty), for small shipped subsets")
+    p.add_argument("--pcd-crop-margin", type=float, default=15.0,
+                   help="metres kept around the BEV grid with --pcd-crop (default 15: enough for the "
+                        "default calibration and delay faults)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (also: TQDM_DISABLE=1)")
     p.set_defaults(func=cmd_synth)
 
@@ -518,9 +543,7 @@ def _add_notebooks(sub):
 
 
 def cmd_ablate(args) -> int:
-    from .ablate import ABLATIONS, run_ablations
-
-    data = _check_data(_check_data(args.data, "train"), args.split)
+    data = _check_data(_check_data(args.data, "train", args.split_file), args.split, args.split_file)
     out = _writable_dir(args.out)
     unknown = [v for v in args.variant if v not in ABLATIONS]
     if unknown:
@@ -531,7 +554,8 @@ def cmd_ablate(args) -> int:
     t0 = time.perf_counter()
     result = _guarded(run_ablations, data, out, seeds=args.seeds, variants=args.variant or None,
                       base=_preset(args.preset, args.set), steps=args.steps, lr=args.lr, val_split=args.split,
-                      cache_dir=args.cache_dir, device=args.device, progress=_progress(args))
+                      cache_dir=args.cache_dir, device=args.device, progress=_progress(args),
+                      split_file=args.split_file)
     print((out / "ablation.md").read_text())
     print(f"tables: {', '.join(result['files'])}\ncheckpoints: {out / 'checkpoints'}\n"
           f"total time {time.perf_counter() - t0:.0f} s")
@@ -539,8 +563,6 @@ def cmd_ablate(args) -> int:
 
 
 def _add_ablate(sub):
-    from .ablate import ABLATIONS, DEFAULT_LR, DEFAULT_STEPS
-
     p = sub.add_parser("ablate", help="retrain the Table 4 ablations and write their table",
                        description="Retrain the full model and the six Table 4 variants (paper Sec. 4.4) "
                                    "with identical data, seeds, step budget and optimizer, score each on the "

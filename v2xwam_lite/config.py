@@ -140,11 +140,10 @@ class ModelConfig(_Replace):
     def lite() -> "ModelConfig":
         """Paper grid, horizons and message; widths shrunk for CPU training.
 
-        One training step at batch 8 (forward, loss, backward, AdamW) takes ~0.47 s on 2 CPU
-        cores (``python benchmarks/train_throughput.py``).
+        Its step time is measured by ``benchmarks/train_throughput.py`` (see benchmarks/README.md).
         """
-        # bev_channels 24 (< world_channels): the scene encoders, run for both agents at 64 x 64,
-        # fit ~0.2 s forward + backward at batch 8 on 2 CPU cores; F^c reaches F^w by a 1 x 1 conv
+        # bev_channels 24 (< world_channels) keeps the scene encoders, run for both agents at 64 x 64,
+        # cheap on a CPU (benchmarks/README.md); F^c reaches F^w by a 1 x 1 conv
         return ModelConfig(d_model=64, heads=4, n_latents=32, world_channels=32, bev_channels=24,
                            img_channels=16, hr_channels=8, resampler_layers=1, planner_layers=1,
                            token_patch=8, core_channels=8, decoder_channels=4)
@@ -255,23 +254,43 @@ class AugmentConfig(_Replace):
 
 @dataclass(frozen=True)
 class TrainConfig(_Replace):
-    """Sec. 4.1.2 optimisation recipe."""
+    """Optimisation recipe. ``TrainConfig()`` (= ``paper()``) is Sec. 4.1.2; ``lite()`` for short CPU runs."""
 
-    batch_size: int = 8
-    lr: float = 2e-4
-    world_lr_mult: float = 1.25
-    weight_decay: float = 1e-2
-    world_weight_decay: float = 5e-4
-    warmup_frac: float = 0.06
-    grad_clip: float = 2.0
-    ema_decay: float = 0.999
-    ema_warmup: bool = True     # decay min(0.999, (1+n)/(10+n)); not given in the paper; chosen because short CPU runs would otherwise evaluate near-initial weights
-    epochs: int = 40
-    patience: int = 8
+    batch_size: int = 8         # Sec. 4.1.2
+    lr: float = 2e-4            # base learning rate, Sec. 4.1.2
+    world_lr_mult: float = 1.25  # world-model parameters, Sec. 4.1.2
+    weight_decay: float = 1e-2  # Sec. 4.1.2
+    world_weight_decay: float = 5e-4  # world-model parameters, Sec. 4.1.2
+    warmup_frac: float = 0.06   # linear warm-up over the first 6 % of the steps, then cosine, Sec. 4.1.2
+    grad_clip: float = 2.0      # gradient-norm clip, Sec. 4.1.2
+    ema_decay: float = 0.999    # Sec. 4.1.2
+    # opt-in EMA warm-up, decay min(ema_decay, (1+n)/(10+n)) at update n; not given in the paper; chosen
+    # because a short CPU run would otherwise evaluate weights close to their random initialization
+    ema_warmup: bool = False
+    epochs: int = 40            # at most, Sec. 4.1.2
+    patience: int = 8           # early stop after 8 epochs without improvement, Sec. 4.1.2
     seed: int = 0
     num_workers: int = 0
     log_every: int = 10
     max_steps: int = 0          # 0: no cap; > 0 stops after that many optimizer steps (short budgets)
+
+    @staticmethod
+    def paper() -> "TrainConfig":
+        """Sec. 4.1.2 exactly: AdamW, batch 8, lr 2e-4 (world x1.25), 6 % warm-up + cosine, EMA 0.999."""
+        return TrainConfig()
+
+    @staticmethod
+    def lite() -> "TrainConfig":
+        """The paper recipe with the EMA warm-up, for the short CPU runs of the lite and tiny models."""
+        return TrainConfig(ema_warmup=True)
+
+    @staticmethod
+    def preset(name: str) -> "TrainConfig":
+        """The recipe of a model preset: ``paper()`` for "paper", ``lite()`` for "lite" and "tiny"."""
+        presets = {"paper": TrainConfig.paper, "lite": TrainConfig.lite, "tiny": TrainConfig.lite}
+        if name not in presets:
+            raise ValueError(f"unknown preset {name!r}; choose one of {sorted(presets)}")
+        return presets[name]()
 
     @staticmethod
     def from_dict(d: dict) -> "TrainConfig":

@@ -33,6 +33,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from .data.raster import _world_to_ego_xy
+from .data.samples import DYNAMIC_CLASSES, boxes_to_ego, collate, ego_box
 from .geometry import BEVGrid, points_in_boxes_2d
 
 CORRIDOR_WIDTH = 6.0        # metres, Sec. 4.5.2
@@ -275,8 +277,6 @@ def sample_lanes(dataset, index: int, include_intersection: bool = True) -> dict
     Returns:
         dict in map order (empty when the sample has no map).
     """
-    from .data.raster import _world_to_ego_xy
-
     spec = dataset.specs[index]
     if not spec.map_name:
         return {}
@@ -313,8 +313,6 @@ def rsu_only_boxes(dataset, index: int) -> np.ndarray:
 
     A frame without a cooperative label file has none (0 rows).
     """
-    from .data.samples import DYNAMIC_CLASSES, boxes_to_ego, ego_box
-
     spec = dataset.specs[index]
     to_ego = dataset.to_ego(spec, spec.frame)
     try:
@@ -414,8 +412,6 @@ def muted_message_outputs(model, dataset, indices=None, steps=None, batch_size: 
         traj_muted (N, T, 2) metres; infra_valid (N,) bool; and ``steps``, the 1-based steps a
         summary should use (default :func:`horizon_steps`, 0.5-3.0 s).
     """
-    from .data import collate
-
     indices = list(range(len(dataset))) if indices is None else list(indices)
     steps = tuple(steps) if steps is not None else horizon_steps(model.cfg.step_dt)
     device = next(model.parameters()).device

@@ -9,10 +9,13 @@
 
 Every table carries two row groups: our rows, measured on the data the caller passes
 (the synthetic benchmark unless pointed at real V2X-Seq-SPD), and the numbers the paper's
-authors report on real V2X-Seq-SPD, which are never measured here.
+authors report on real V2X-Seq-SPD, which are never measured here. With ``univ2x=True`` (the
+``evaluate`` command) a third group between them scores the same methods under the UniV2X
+evaluation code; :class:`~v2xwam_lite.metrics.UniV2XMetricAccumulator` lists how it differs.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -22,7 +25,12 @@ from torch import nn
 from torch.utils.data import DataLoader
 
 from . import baselines as B
+from .checkpoint import configs_from_checkpoint, load_checkpoint, load_model_state
 from .config import ModelConfig
+from .data import EmptySplitError, SPDDataset, collate
+from .metrics import MetricAccumulator, UniV2XMetricAccumulator
+from .model.wam import V2XWAM
+from .runtime import move_batch, resolve_device
 
 HORIZONS = ("1s", "2s", "3s", "Avg")
 OCC_THRESHOLD = 0.30  # occupancy decision threshold, Sec. 4.1.2
@@ -31,19 +39,29 @@ PAPER_PLANNING = {"method": "V2X-WAM (paper, Table 2)", "l2": [0.53, 0.92, 1.45,
                   "collision": [0.00, 0.00, 0.04, 0.01], "bytes_per_s": 98400.0}
 PAPER_WORLD = {"method": "V2X-WAM (paper, Table 3)", "iou": [27.90, 21.69, 19.63, 23.07],
                "epe": [1.01, 1.09, 1.16, 1.08]}
+# the UniV2X protocol (metrics.UniV2XMetricAccumulator) in the titles, and in more detail in its group names
+UNIV2X_PLANNING = "per-step L2, 0.5 m axis-aligned raster collisions"
+UNIV2X_PLANNING_DETAIL = f"UniV2X protocol: {UNIV2X_PLANNING}, cyclists as obstacles, track gaps interpolated"
+UNIV2X_WORLD = "IoU on their 0.5 m raster over [-50, 50] m"
+UNIV2X_WORLD_DETAIL = (f"UniV2X protocol: {UNIV2X_WORLD} of vehicles and cyclists, track gaps interpolated, "
+                       "Avg pooled over the horizons; no flow EPE")
 
 
 # --------------------------------------------------------------------------- metrics
 def _new_accumulator(cfg: ModelConfig):
-    from .metrics import MetricAccumulator
     return MetricAccumulator(cfg.report_steps, cfg.step_dt, threshold=OCC_THRESHOLD, hz=cfg.comm_hz)
+
+
+def _new_univ2x_accumulator(cfg: ModelConfig):
+    return UniV2XMetricAccumulator(cfg.report_steps, cfg.step_dt, threshold=OCC_THRESHOLD, hz=cfg.comm_hz,
+                                   grid=cfg.grid)
 
 
 @torch.no_grad()
 def evaluate_model(model: nn.Module | None, loader: DataLoader, cfg: ModelConfig, *, device=None,
                    baselines: bool = True, dense_model: nn.Module | None = None,
                    max_batches: int | None = None, label: str = "V2X-WAM-lite (ours, EMA)",
-                   data_label: str = "synthetic benchmark") -> dict:
+                   data_label: str = "synthetic benchmark", univ2x: bool = False) -> dict:
     """Score ``model`` (and the baselines) over ``loader`` and build the report tables.
 
     Args:
@@ -54,19 +72,24 @@ def evaluate_model(model: nn.Module | None, loader: DataLoader, cfg: ModelConfig
         dense_model: optional trained ``ModelConfig(dense_fusion=True)`` model.
         max_batches: stop after this many batches.
         label: row name of ``model``; data_label: what the data is, written in the titles.
+        univ2x: also score every method under the UniV2X evaluation code (a second measured
+            row group in both tables; the batches must carry ``agents_univ2x``).
     Returns:
         {"metrics": {name: metric dict}, "planning": table, "world": table, "samples": int}
         where a metric dict is :meth:`MetricAccumulator.compute`'s flat table (l2_1s .. l2_avg
         in m, collision_* in %, iou_* in %, epe_* in m, bytes_per_s) and a table is a dict
-        (see :func:`planning_table`). Method names: model, dense, cv, hold, extrapolate.
+        (see :func:`planning_table`). Method names: model, dense, cv, hold, extrapolate. With
+        ``univ2x``, metrics["univ2x"] holds {name: :meth:`UniV2XMetricAccumulator.compute`}.
     """
     device = _device_of(model, device)
-    scored = _score_loader(model, dense_model, loader, cfg, device, baselines, max_batches)
+    scored = _score_loader(model, dense_model, loader, cfg, device, baselines, max_batches, univ2x)
     metrics = {name: acc.compute() for name, acc in scored["acc"].items()}
     if "dense" not in metrics:
         metrics["dense_bytes_only"] = {"bytes_per_s": B.dense_fusion_bytes_per_s(cfg)}
+    if univ2x:
+        metrics["univ2x"] = {name: acc.compute() for name, acc in scored["univ2x"].items()}
     names = {"model": label}
-    titles = _titles(data_label, scored["samples"])
+    titles = _titles(data_label, scored["samples"], univ2x)
     return {"metrics": metrics, "samples": scored["samples"],
             "planning": planning_table(metrics, names, titles["planning"]),
             "world": world_table(metrics, names, titles["world"])}
@@ -79,6 +102,26 @@ def validation_metrics(model: nn.Module, loader: DataLoader, cfg: ModelConfig, d
     return {"model": out["model"], "cv": out.get("cv"), "extrapolate": out.get("extrapolate")}
 
 
+def joint_criterion(model_metrics: dict, cv_metrics: dict, extrap_metrics: dict, eps: float = 1e-6) -> float:
+    """Joint validation criterion for model selection (lower is better).
+
+    ``C = L2_avg / L2_avg(constant velocity) + (1 - IoU_avg) / (1 - IoU_avg(velocity extrapolation))``
+
+    The paper says only that the criterion "accounts for both planning and future-world
+    prediction quality". Each term is the model's error divided by the same error of a
+    training-free baseline on the same split, so the sum is scale-free (metres and IoU
+    fractions never meet) and both tasks weigh equally: each term is 1 at baseline parity
+    and 0 for a perfect model. IoU enters as its complement, an error. Metrics are flat
+    tables of :class:`v2xwam_lite.metrics.MetricAccumulator` (``l2_avg`` in m, ``iou_avg``
+    in %). A term that is undefined (nan: e.g. no occupied cell in the split) is left out;
+    with both undefined the result is +inf.
+    """
+    plan = model_metrics["l2_avg"] / max(cv_metrics["l2_avg"], eps)
+    world = (1.0 - model_metrics["iou_avg"] / 100.0) / max(1.0 - extrap_metrics["iou_avg"] / 100.0, eps)
+    terms = [t for t in (plan, world) if not math.isnan(t)]
+    return float(sum(terms)) if terms else math.inf
+
+
 def _device_of(model, device):
     if device is not None:
         return torch.device(device)
@@ -89,13 +132,12 @@ def _device_of(model, device):
     return torch.device("cpu")
 
 
-def _score_loader(model, dense_model, loader, cfg, device, baselines, max_batches) -> dict:
-    """Run every scored method over the loader, feeding one accumulator per method."""
-    from .train import move_batch
-
+def _score_loader(model, dense_model, loader, cfg, device, baselines, max_batches, univ2x=False) -> dict:
+    """Run every scored method over the loader, feeding one accumulator per method (and protocol)."""
     names = ([] if model is None else ["model"]) + (["dense"] if dense_model is not None else [])
     names += ["cv", "hold", "extrapolate"] if baselines else []
     acc = {n: _new_accumulator(cfg) for n in names}
+    acc_univ2x = {n: _new_univ2x_accumulator(cfg) for n in names} if univ2x else {}
     for m in (model, dense_model):
         if m is not None:
             m.eval()
@@ -106,8 +148,10 @@ def _score_loader(model, dense_model, loader, cfg, device, baselines, max_batche
         batch = move_batch(batch, device)
         for name, out in _method_outputs(model, dense_model, batch, cfg, baselines):
             acc[name].update(out, batch)
+            if univ2x:
+                acc_univ2x[name].update(out, batch)
         samples += batch["traj"].shape[0]
-    return {"acc": acc, "samples": samples}
+    return {"acc": acc, "univ2x": acc_univ2x, "samples": samples}
 
 
 def _method_outputs(model, dense_model, batch, cfg, baselines):
@@ -126,10 +170,12 @@ def _method_outputs(model, dense_model, batch, cfg, baselines):
         yield "extrapolate", {**cv, **B.extrapolate_present_occupancy(batch, cfg), "message_bytes": 0}
 
 
-def _titles(data_label: str, samples: int) -> dict:
+def _titles(data_label: str, samples: int, univ2x: bool = False) -> dict:
     where = f"our rows measured on the {data_label} ({samples} samples)"
-    return {"planning": f"Table 2 -- End-to-end planning and transmission cost; {where}",
-            "world": f"Table 3 -- Future-world prediction; {where}"}
+    plan, world = (f", by our protocol and by the UniV2X protocol ({p})" if univ2x else ""
+                   for p in (UNIV2X_PLANNING, UNIV2X_WORLD))
+    return {"planning": f"Table 2 -- End-to-end planning and transmission cost; {where}{plan}",
+            "world": f"Table 3 -- Future-world prediction; {where}{world}"}
 
 
 # --------------------------------------------------------------------------- tables
@@ -141,12 +187,26 @@ def _four(m: dict, prefix: str) -> list:
 def planning_table(metrics: dict, names: dict, title: str) -> dict:
     """Table 2: L2 (m) and collision (%) at 1/2/3 s + Avg, transmission cost (B/s).
 
+    ``metrics["univ2x"]`` (when present) adds the same rows under the UniV2X protocol as a second
+    measured group, before the paper's group.
+
     Returns:
         {"title", "columns", "groups": [{"name", "rows": [{"method", "values"}]}]}; a value
         is a float or None (not applicable).
     """
     cols = ["Method"] + [f"L2 {h} (m)" for h in HORIZONS] + [f"Col. {h} (%)" for h in HORIZONS] + [
         "Trans. cost (B/s)"]
+    groups = [{"name": _measured_group(title), "rows": _planning_rows(metrics, names)}]
+    if "univ2x" in metrics:
+        groups.append({"name": f"{_measured_group(title)}, {UNIV2X_PLANNING_DETAIL}",
+                       "rows": _planning_rows(metrics["univ2x"], names)})
+    p = PAPER_PLANNING
+    paper = [{"method": p["method"], "values": p["l2"] + p["collision"] + [p["bytes_per_s"]]}]
+    return {"title": title, "columns": cols, "groups": groups + [{"name": PAPER_GROUP, "rows": paper}]}
+
+
+def _planning_rows(metrics: dict, names: dict) -> list:
+    """Measured rows of Table 2 from {method: flat metric table}."""
     rows = []
     for key, label in _measured_rows(metrics, names, world=False):
         m = metrics[key]
@@ -155,21 +215,30 @@ def planning_table(metrics: dict, names: dict, title: str) -> dict:
             continue
         cost = m["bytes_per_s"] if key in ("model", "dense") else None
         rows.append({"method": label, "values": _four(m, "l2") + _four(m, "collision") + [cost]})
-    p = PAPER_PLANNING
-    paper = [{"method": p["method"], "values": p["l2"] + p["collision"] + [p["bytes_per_s"]]}]
-    return {"title": title, "columns": cols,
-            "groups": [{"name": _measured_group(title), "rows": rows}, {"name": PAPER_GROUP, "rows": paper}]}
+    return rows
 
 
 def world_table(metrics: dict, names: dict, title: str) -> dict:
-    """Table 3: occupied IoU (%) and dynamic-flow EPE (m) at 1/2/3 s + Avg."""
+    """Table 3: occupied IoU (%) and dynamic-flow EPE (m) at 1/2/3 s + Avg.
+
+    ``metrics["univ2x"]`` (when present) adds the same rows under the UniV2X protocol as a second
+    measured group, before the paper's group (no EPE: their evaluation has none).
+    """
     cols = ["Method"] + [f"IoU {h} (%)" for h in HORIZONS] + [f"EPE {h} (m)" for h in HORIZONS]
-    rows = [{"method": label, "values": _four(metrics[k], "iou") + _four(metrics[k], "epe")}
-            for k, label in _measured_rows(metrics, names, world=True)]
+    groups = [{"name": _measured_group(title), "rows": _world_rows(metrics, names)}]
+    if "univ2x" in metrics:
+        groups.append({"name": f"{_measured_group(title)}, {UNIV2X_WORLD_DETAIL}",
+                       "rows": _world_rows(metrics["univ2x"], names)})
     p = PAPER_WORLD
     paper = [{"method": p["method"], "values": p["iou"] + p["epe"]}]
-    return {"title": title, "columns": cols,
-            "groups": [{"name": _measured_group(title), "rows": rows}, {"name": PAPER_GROUP, "rows": paper}]}
+    return {"title": title, "columns": cols, "groups": groups + [{"name": PAPER_GROUP, "rows": paper}]}
+
+
+def _world_rows(metrics: dict, names: dict) -> list:
+    """Measured rows of Table 3 from {method: flat metric table}; EPE None where not measured."""
+    return [{"method": label, "values": _four(metrics[k], "iou")
+             + (_four(metrics[k], "epe") if "epe_avg" in metrics[k] else [None] * len(HORIZONS))}
+            for k, label in _measured_rows(metrics, names, world=True)]
 
 
 ROW_LABELS = {"dense": "Dense float32 fusion (trained, no INT8)",
@@ -247,14 +316,11 @@ def model_from_checkpoint(ckpt, cfg: ModelConfig | None = None, device=None, wei
     Args:
         ckpt: path of a Trainer checkpoint (``best.pt``/``last.pt``) or its loaded dict.
         cfg: the config to build instead of the stored one; any tensor that does not fit
-            raises :class:`~v2xwam_lite.train.CheckpointMismatchError` listing them.
+            raises :class:`~v2xwam_lite.checkpoint.CheckpointMismatchError` listing them.
         weights: "ema" (what evaluation uses) or "model" (the raw training weights).
     Returns:
         (model in eval mode, its ModelConfig).
     """
-    from .model.wam import V2XWAM
-    from .train import configs_from_checkpoint, load_checkpoint, load_model_state
-
     name = str(ckpt) if not isinstance(ckpt, dict) else "checkpoint"
     ck = ckpt if isinstance(ckpt, dict) else load_checkpoint(ckpt)
     cfg = cfg or configs_from_checkpoint(ck)[0]
@@ -268,7 +334,8 @@ def model_from_checkpoint(ckpt, cfg: ModelConfig | None = None, device=None, wei
 def evaluate_checkpoint(ckpt, data_root, split: str = "val", *, cfg: ModelConfig | None = None,
                         dense_ckpt=None, device=None, batch_size: int = 8, num_workers: int = 0,
                         max_batches: int | None = None, out_dir=None, cache_dir=None,
-                        data_label: str | None = None, verbose: bool = True) -> dict:
+                        data_label: str | None = None, verbose: bool = True, split_file=None,
+                        strict: bool = False) -> dict:
     """Evaluate a checkpoint's EMA weights on an SPD-layout folder and report Tables 2 and 3.
 
     Args:
@@ -277,18 +344,18 @@ def evaluate_checkpoint(ckpt, data_root, split: str = "val", *, cfg: ModelConfig
         dense_ckpt: optional checkpoint of a ``dense_fusion=True`` model for the dense row.
         out_dir: where to write ``eval_tables.json`` / ``.md`` (None: nothing written).
         data_label: what the data is, for the titles (default "synthetic benchmark (<folder>, <split>)").
+        split_file, strict: how the folder is read (see :func:`split_loader`).
     Returns:
         the :func:`evaluate_model` result, plus "files" when written.
     """
-    from .train import resolve_device
-
     dev = resolve_device(device)
     model, cfg = model_from_checkpoint(ckpt, cfg, dev)
     dense = model_from_checkpoint(dense_ckpt, None, dev)[0] if dense_ckpt is not None else None
-    loader = split_loader(data_root, cfg, split, batch_size, num_workers, cache_dir)
+    loader = split_loader(data_root, cfg, split, batch_size, num_workers, cache_dir, split_file, strict)
     label = data_label or f"synthetic benchmark ({Path(data_root).name}, split {split!r})"
     result = evaluate_model(model, loader, cfg, device=dev, dense_model=dense, max_batches=max_batches,
-                            data_label=label, label=f"V2X-WAM, {preset_name(cfg)} preset (ours, EMA)")
+                            data_label=label, label=f"V2X-WAM, {preset_name(cfg)} preset (ours, EMA)",
+                            univ2x=True)
     if verbose:
         print_report(result)
     if out_dir is not None:
@@ -298,8 +365,6 @@ def evaluate_checkpoint(ckpt, data_root, split: str = "val", *, cfg: ModelConfig
 
 def preset_name(cfg: ModelConfig) -> str:
     """The nearest preset and the fields that differ from it, e.g. ``"lite"`` or ``"lite, use_infra=False"``."""
-    import dataclasses
-
     def diff(name):
         ref = ModelConfig.preset(name)
         return [f"{f.name}={getattr(cfg, f.name)}" for f in dataclasses.fields(cfg)
@@ -310,58 +375,23 @@ def preset_name(cfg: ModelConfig) -> str:
 
 
 def split_loader(data_root, cfg: ModelConfig, split: str, batch_size: int = 8, num_workers: int = 0,
-                 cache_dir=None) -> DataLoader:
-    """An ordered DataLoader over one split of an SPD-layout folder (errors name the folder)."""
-    from .data import SPDDataset, collate
-    from .train import EmptySplitError
+                 cache_dir=None, split_file=None, strict: bool = False) -> DataLoader:
+    """An ordered DataLoader over one split of an SPD-layout folder (errors name the folder).
 
+    ``split_file``: the cooperative split JSON to read ``split`` from, when it is not
+    ``cooperative-split-data-spd.json`` inside ``data_root`` (the real V2X-Seq-SPD ships without it).
+    ``strict``: a missing calibration, cloud, image or label file raises instead of skipping its sample.
+    """
     ds = SPDDataset(data_root, split=split, grid=cfg.grid, history=cfg.history, horizon=cfg.horizon,
-                    img_size=cfg.img_size, tau_c=cfg.tau_c, cache_dir=cache_dir)
+                    img_size=cfg.img_size, tau_c=cfg.tau_c, cache_dir=cache_dir, split_file=split_file,
+                    strict=strict)
     if len(ds) == 0:
         raise EmptySplitError(f"split {split!r} of {data_root} has no samples (each needs {cfg.history} "
                               f"history and {cfg.horizon} future keyframes)")
     return DataLoader(ds, batch_size=batch_size, shuffle=False, num_workers=num_workers, collate_fn=collate)
 
 
-# --------------------------------------------------------------------------- figures
-COMMAND_NAMES = {0: "straight", 1: "left turn", 2: "right turn", 3: "stop"}
-
-
-def plot_plan_and_occupancy(ax, sample: dict, outputs: dict, grid, step: int = 6, dt: float = 0.5) -> None:
-    """BEV of one sample: drivable area, predicted and true occupancy at ``step``, planned vs true path.
-
-    Forward (+x) points up and +y (left) to the left, as a driver sees it.
-
-    Args:
-        ax: a matplotlib Axes.
-        sample: one sample of the batch contract (no batch dim): drivable (1, X, Y), occ (T, X, Y),
-            traj (T, 2), traj_valid (T,), command ().
-        outputs: the model outputs of that sample (no batch dim): occ (T, X, Y), traj (T, 2).
-        grid: the BEVGrid.
-        step: 1-based horizon step to show (default 6: 3 s at dt = 0.5 s). dt: seconds per step.
-    """
-    ext = (grid.y_min, grid.y_max, grid.x_min, grid.x_max)
-    show = dict(origin="lower", extent=ext, aspect="equal", interpolation="nearest")
-    ax.imshow(sample["drivable"][0].cpu().numpy(), cmap="Greys", vmin=0, vmax=3, **show)
-    occ = outputs["occ"][step - 1].detach().float().cpu().numpy()  # (X, Y) probabilities
-    ax.imshow(occ, cmap="Reds", alpha=0.8 * occ.clip(0, 1), vmin=0, vmax=1, **show)  # faint where unlikely
-    gt_occ = sample["occ"][step - 1].cpu().numpy()
-    if gt_occ.max() > 0.5:  # true occupancy as an outline
-        cx, cy = grid.cell_centers_np()
-        ax.contour(cy, cx, gt_occ, levels=[0.5], colors="tab:blue", linewidths=0.8)
-    valid = sample["traj_valid"].bool().cpu().numpy()
-    gt, plan = sample["traj"].cpu().numpy()[valid], outputs["traj"].detach().float().cpu().numpy()
-    ax.plot(gt[:, 1], gt[:, 0], "o-", color="tab:green", ms=3, label="ground truth")
-    ax.plot(plan[:, 1], plan[:, 0], "o-", color="tab:red", ms=3, label="planned")
-    ax.plot([0], [0], "ks", ms=5)
-    ax.set_xlim(grid.y_max, grid.y_min)  # +y (left) on the left
-    ax.set_ylim(grid.x_min, grid.x_max)
-    ax.set_xlabel("y (m, left)")
-    ax.set_ylabel("x (m, forward)")
-    ax.set_title(f"{COMMAND_NAMES.get(int(sample['command']), '?')}: occupancy at {step * dt:g} s", fontsize=9)
-    ax.legend(loc="lower right", fontsize=7)
-
-
+# --------------------------------------------------------------------------- qualitative samples
 def pick_by_command(dataset, commands=(1, 0, 2), limit: int = 400) -> dict:
     """Index of the first sample of each route command (left, straight, right) found in ``dataset``."""
     found = {}
@@ -375,40 +405,31 @@ def pick_by_command(dataset, commands=(1, 0, 2), limit: int = 400) -> dict:
 
 
 @torch.no_grad()
-def save_qualitative_figure(model: nn.Module, dataset, cfg: ModelConfig, path, fallback=None) -> Path | None:
-    """Left-turn, straight and right-turn samples (those present) side by side, saved as a PNG.
+def qualitative_panels(model: nn.Module, dataset, fallback=None) -> list[tuple[dict, dict, str]]:
+    """Left-turn, straight and right-turn samples (those present) and the model's outputs on them.
 
     Args:
+        model: a V2XWAM in its evaluation weights.
         dataset: the evaluated split. fallback: another dataset (the training split) searched
-            for the commands ``dataset`` lacks; such panels say so in their title.
+            for the commands ``dataset`` lacks.
+    Returns:
+        [(sample, outputs, note)] in the order left, straight, right: one sample of the batch
+        contract and the model outputs of that sample (no batch dim); ``note`` is
+        " (training sample)" for a sample taken from ``fallback``, else "". Empty when no
+        sample has one of the three commands. :func:`v2xwam_lite.viz.save_qualitative_figure`
+        draws them.
     """
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
-    from .data import collate
-    from .geometry import BEVGrid
-    from .train import move_batch
-
     picks = [(dataset, i, "") for i in pick_by_command(dataset).values()]
     if fallback is not None and len(picks) < 3:
         have = {int(dataset[i]["command"]) for _, i, _ in picks}
         more = pick_by_command(fallback, tuple(c for c in (1, 0, 2) if c not in have))
         picks += [(fallback, i, " (training sample)") for i in more.values()]
     if not picks:
-        return None
+        return []
     order = (1, 0, 2)  # left, straight, right
     picks.sort(key=lambda p: order.index(int(p[0][p[1]]["command"])))
     samples = [ds[i] for ds, i, _ in picks]
     outputs = model.eval()(move_batch(collate(samples), _device_of(model, None)))
-    fig, axes = plt.subplots(1, len(samples), figsize=(4.2 * len(samples), 5.0), squeeze=False)
-    for k, (ax, s) in enumerate(zip(axes[0], samples)):
-        one = {key: v[k] for key, v in outputs.items() if isinstance(v, torch.Tensor) and v.dim() > 1}
-        plot_plan_and_occupancy(ax, s, one, BEVGrid(cfg.grid), step=cfg.report_steps[-1], dt=cfg.step_dt)
-        ax.set_title(ax.get_title() + picks[k][2], fontsize=9)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    per_sample = [{key: v[k] for key, v in outputs.items() if isinstance(v, torch.Tensor) and v.dim() > 1}
+                  for k in range(len(samples))]
+    return [(s, o, note) for s, o, (_, _, note) in zip(samples, per_sample, picks)]

@@ -56,10 +56,14 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from .data.samples import (INFRA_MATCH_TOL, SPDDataset, _NO_TRACK, collate, image_tensor, nearest_frame,
-                           pair_geometry)
-from .data.spd import SIDE_DIRS
+from .data.pair import pose_pair_geometry as pair_geometry
+from .data.samples import INFRA_MATCH_TOL, SPDDataset, _NO_TRACK, collate, image_tensor, nearest_frame
+from .data.spd_read import SIDE_DIRS
+from .evaluate import OCC_THRESHOLD, _json_safe, model_from_checkpoint, split_loader, table_markdown
 from .geometry import Transform3D, points_in_boxes_2d
+from .metrics import MetricAccumulator
+from .runtime import move_batch, resolve_device
+from .viz import fault_curves_figure
 
 FAULT_UNITS = {"none": "", "drop": "", "delay": "s", "delay_hidden": "s", "calib_m": "m", "calib_deg": "deg",
                "corrupt": "of cells", "points_half": "of points"}
@@ -114,7 +118,7 @@ class Fault:
 
 
 def default_faults(seed: int = 0) -> list[Fault]:
-    """The issue's suite: drop; delay and hidden delay 0.1/0.3/0.5/1.0 s; calibration 0.5/1/2 m and
+    """The default suite: drop; delay and hidden delay 0.1/0.3/0.5/1.0 s; calibration 0.5/1/2 m and
     2/5 deg; 1/5/20 % corrupted cells; half the current roadside points lost."""
     out = [Fault("drop", 0.0, seed)]
     out += [Fault(k, d, seed) for k in STALE_KINDS for d in (0.1, 0.3, 0.5, 1.0)]
@@ -373,10 +377,6 @@ def run_fault(model, cfg, dataset: SPDDataset, fault: Fault, *, device=None, bat
         (no such sample and every metric finite), unmatched_tracks (stale-frame actors held for
         want of a velocity), samples, seconds.
     """
-    from .evaluate import OCC_THRESHOLD
-    from .metrics import MetricAccumulator
-    from .train import move_batch
-
     device = torch.device(device) if device is not None else next(model.parameters()).device
     faulty = FaultyDataset.from_dataset(dataset, fault)
     loader = DataLoader(faulty, batch_size=batch_size, shuffle=False, collate_fn=collate)
@@ -439,23 +439,21 @@ def evaluate_model_faults(model, cfg, dataset: SPDDataset, faults=None, *, devic
 
 def evaluate_faults(ckpt, data_root, split: str = "val", *, faults=None, cfg=None, device=None,
                     batch_size: int = 8, max_batches: int | None = None, out_dir=None, seed: int = 0,
-                    verbose: bool = True) -> dict:
+                    verbose: bool = True, split_file=None) -> dict:
     """Fault-injection evaluation of a checkpoint's EMA weights on one split of an SPD folder.
 
     Args:
         ckpt: checkpoint path (or loaded dict). data_root: SPD-layout folder. split: its split name.
         faults: Fault list (default :func:`default_faults` with ``seed``). cfg: config to build
             instead of the stored one. out_dir: where to write ``faults_tables.json``/``.md`` and
-            ``fault_curves.png`` (None: nothing written).
+            ``fault_curves.png`` (None: nothing written). split_file: the cooperative split JSON,
+            when not inside ``data_root`` (see :func:`v2xwam_lite.evaluate.split_loader`).
     Returns:
         the :func:`evaluate_model_faults` result plus "checkpoint", "data" and, when written, "files".
     """
-    from .evaluate import model_from_checkpoint, split_loader
-    from .train import resolve_device
-
     dev = resolve_device(device)
     model, cfg = model_from_checkpoint(ckpt, cfg, dev)
-    dataset = split_loader(data_root, cfg, split, batch_size).dataset
+    dataset = split_loader(data_root, cfg, split, batch_size, split_file=split_file).dataset
     result = evaluate_model_faults(model, cfg, dataset, faults, device=dev, batch_size=batch_size,
                                    max_batches=max_batches, seed=seed, verbose=verbose)
     result["checkpoint"] = str(ckpt) if not isinstance(ckpt, dict) else "checkpoint"
@@ -520,8 +518,6 @@ def fault_table(result: dict) -> dict:
 
 def fault_markdown(result: dict) -> str:
     """The table and a summary paragraph (largest excess over ego-only, rows worse than it)."""
-    from .evaluate import table_markdown
-
     s = result["summary"]
     ex = s["max_excess_over_ego"]
     c = s["clean_vs_ego"]
@@ -540,8 +536,6 @@ def fault_markdown(result: dict) -> str:
 
 def write_fault_report(result: dict, out_dir, stem: str = "faults") -> dict:
     """Write ``{stem}_tables.json``, ``{stem}_tables.md`` and ``fault_curves.png``; returns their paths."""
-    from .evaluate import _json_safe
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     js, md, png = out / f"{stem}_tables.json", out / f"{stem}_tables.md", out / "fault_curves.png"
@@ -553,50 +547,45 @@ def write_fault_report(result: dict, out_dir, stem: str = "faults") -> dict:
     return {"json": js, "markdown": md, "plot": png}
 
 
-# --------------------------------------------------------------------------- plot
-def _curve(rows: list, kind: str, key: str) -> tuple[list, list]:
-    """(magnitudes, metric values) of one fault kind, the clean run at magnitude 0."""
+# --------------------------------------------------------------------------- curves
+CURVE_KINDS = ("delay", "delay_hidden", "calib_m", "calib_deg")
+CURVE_METRICS = ("l2_avg", "iou_avg")
+
+
+def fault_curve(rows: list, kind: str, key: str) -> tuple[list, list]:
+    """(magnitudes, metric values) of one fault kind, sorted by magnitude, the clean run at magnitude 0.
+
+    Args:
+        rows: :func:`evaluate_model_faults`'s rows (the clean run first).
+    """
     pts = [(0.0, rows[0]["metrics"][key])] + [(r["fault"]["magnitude"], r["metrics"][key])
                                               for r in rows if r["fault"]["kind"] == kind]
     pts.sort()
     return [p[0] for p in pts], [p[1] for p in pts]
 
 
-def plot_fault_curves(result: dict, path=None):
-    """L2 (avg, m) and occupied IoU (avg, %) against message delay and calibration error.
+def fault_curves(result: dict) -> dict:
+    """L2 and occupied IoU (averages) against the magnitude of each delay and calibration fault.
 
-    Panels: delay (flagged: kappa_t falls; hidden: it does not), translation error (m) and
-    rotation error (deg); the ego-only level is a dashed horizontal line in every panel.
+    Returns:
+        {"series": {key: {kind: (magnitudes, values)}}, "ego": {key: ego-only value},
+        "samples": int} for key in :data:`CURVE_METRICS` and kind in :data:`CURVE_KINDS`.
+    """
+    rows, ego = result["rows"], result["ego_only"]["metrics"]
+    series = {key: {kind: fault_curve(rows, kind, key) for kind in CURVE_KINDS} for key in CURVE_METRICS}
+    return {"series": series,
+            "ego": {key: ego[key] for key in CURVE_METRICS}, "samples": result["samples"]}
+
+
+def plot_fault_curves(result: dict, path=None):
+    """The figure of :func:`fault_curves` (drawn by :func:`v2xwam_lite.viz.fault_curves`).
 
     Args:
         result: :func:`evaluate_model_faults`'s result. path: PNG to write (None: not saved).
     Returns:
-        the matplotlib Figure.
+        the matplotlib Figure (built without pyplot: show it with ``display(fig)``).
     """
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
-    rows, ego = result["rows"], result["ego_only"]["metrics"]
-    panels = [("delay (s)", ("delay", "delay_hidden")), ("calibration error (m)", ("calib_m",)),
-              ("calibration error (deg)", ("calib_deg",))]
-    fig, axes = plt.subplots(2, 3, figsize=(12, 6.4), squeeze=False)
-    for row, (key, label) in enumerate((("l2_avg", "L2 avg (m)"), ("iou_avg", "occupied IoU avg (%)"))):
-        for col, (xlabel, kinds) in enumerate(panels):
-            ax = axes[row, col]
-            for kind, style in zip(kinds, ("o-", "s--")):
-                x, y = _curve(rows, kind, key)
-                ax.plot(x, y, style, label={"delay": "delay (kappa_t falls)",
-                                            "delay_hidden": "delay, hidden (kappa_t clean)"}.get(kind, "V2X-WAM"))
-            ax.axhline(ego[key], color="0.4", ls=":", label="ego-only (message dropped)")
-            ax.set_xlabel(xlabel)
-            ax.set_ylabel(label)
-            ax.grid(alpha=0.3)
-            ax.legend(fontsize=7)
-    fig.suptitle(f"Cooperative faults ({result['samples']} samples)", fontsize=10)
-    fig.tight_layout()
+    fig = fault_curves_figure(fault_curves(result))
     if path is not None:
         fig.savefig(path, dpi=110)
-        plt.close(fig)
     return fig

@@ -125,6 +125,28 @@ EGO_CENTER_AHEAD = 0.5    # metres: footprint centre ahead of the waypoint along
 HEADING_MIN_STEP = 0.05
 
 
+def points_in_polygon(px, py, polygon) -> np.ndarray:
+    """Whether each point lies inside a simple (possibly non-convex) polygon, by the even-odd rule.
+
+    A ray from each point towards +x crosses the polygon's edges; an odd number of crossings means
+    inside. Each edge is half-open in y, so a vertex on the ray is counted once.
+
+    Args:
+        px, py: (M,) point coordinates. polygon: (P, 2) vertices in order (closing edge implied).
+    Returns:
+        (M,) bool.
+    """
+    px, py = np.asarray(px, dtype=np.float64), np.asarray(py, dtype=np.float64)
+    v = np.asarray(polygon, dtype=np.float64)
+    x0, y0 = v[:, 0], v[:, 1]                                              # (P,) edge starts
+    x1, y1 = np.roll(x0, -1), np.roll(y0, -1)                              # (P,) edge ends
+    straddles = (y0[None] > py[:, None]) != (y1[None] > py[:, None])       # (M, P)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x_cross = x0 + (py[:, None] - y0) * (x1 - x0) / (y1 - y0)          # (M, P)
+    crossings = straddles & (px[:, None] < x_cross)
+    return crossings.sum(axis=1) % 2 == 1
+
+
 def trajectory_headings(traj: torch.Tensor, min_step: float = HEADING_MIN_STEP) -> torch.Tensor:
     """Yaw of each waypoint from consecutive waypoints, ``p_0 = 0`` (the current ego origin).
 

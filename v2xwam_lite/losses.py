@@ -27,12 +27,14 @@ import torch
 import torch.nn.functional as F
 
 from .config import LossWeights
+from .contract import validate_targets
 from .geometry import BEVGrid, box_overlap_depth, ego_boxes, trajectory_headings
+from .model.kernels import topk_mean
 
+# the model outputs the objective reads (a subset of contract.OUTPUT_KEYS)
 OUTPUT_KEYS = ("traj", "modes", "mode_logits", "mode_index", "actions_prelim", "occ", "occ_direct",
                "occ_present", "flow", "motion_logits")
-BATCH_KEYS = ("traj", "traj_valid", "agents", "agents_valid", "drivable", "occ", "world_valid",
-              "occ_present", "flow", "flow_valid")
+INPUT_KEYS = ("drivable",)  # the model input the safety loss reads besides the targets
 
 
 # --------------------------------------------------------------------------- helpers
@@ -373,45 +375,17 @@ def _valid_cells(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | 
     return pred[mask], target[mask]
 
 
-def kth_largest_index(values: torch.Tensor, k: int, stride: int = 131) -> torch.Tensor:
-    """Index of an entry of a flat vector that is its k-th largest value (a 0-d long tensor).
-
-    ``kthvalue`` over a million cells is the slowest single operation of a lite training step.
-    Every ``stride``-th value (a prime, so the sample covers every column of a grid) brackets
-    the k-th largest between two of its quantiles, ``lo <= v_k <= hi``. When the counts confirm
-    it (fewer than k entries above ``hi``, at least k from ``lo`` up), ``kthvalue`` runs only on
-    the few percent of entries inside the bracket; otherwise on the whole vector. Either way
-    the value is exactly the k-th largest.
-    """
-    values, n = values.detach(), values.numel()
-    m = -(-n // stride)
-    if m >= 256:
-        sub = values[::stride].sort().values                        # (m,) ascending
-        r = m - k * m / n                                           # where v_k falls in sub
-        d = max(32.0, 0.02 * m)                                     # bracket half-width in ranks
-        lo, hi = sub[max(0, int(r - d))], sub[min(m - 1, int(r + d))]
-        n_above, n_from_lo = int(torch.count_nonzero(values > hi)), int(torch.count_nonzero(values >= lo))
-        if n_above < k <= n_from_lo:
-            band = values[(values >= lo) & (values <= hi)]          # the k-th largest lies here
-            thr = band.kthvalue(band.numel() - (k - n_above) + 1).values
-            return (values == thr).nonzero()[0, 0]                  # first entry holding it
-    return values.kthvalue(n - k + 1).indices
-
-
 def _hard_mean(values: torch.Tensor, fraction: float) -> torch.Tensor | None:
-    """Mean of the largest ``ceil(fraction n)`` of the n values of a flat vector (None when n = 0).
+    """Mean of the largest k = ``ceil(fraction n)`` of the n values of a flat vector (None when n = 0).
 
-    Exactly the top-k mean, computed from the k-th largest value (:func:`kth_largest_index`) so
-    that no copy of the selected cells is made: sum of the values above it plus the ties that
-    complete k.
+    The top-k mean ``values.topk(k).values.mean()``, computed by
+    :func:`~v2xwam_lite.model.kernels.topk_mean` from the k-th largest value (``torch.kthvalue``):
+    equal to it in value, and in gradient unless the k-th largest value is tied.
     """
     n = values.numel()
     if n == 0:
         return None
-    k = max(1, math.ceil(fraction * n))
-    thr = values[kth_largest_index(values, k)]                                # k-th largest
-    above = values > thr
-    return (torch.where(above, values, torch.zeros_like(values)).sum() + (k - above.sum()) * thr) / k
+    return topk_mean(values, max(1, math.ceil(fraction * n)))
 
 
 def hbce(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None,
@@ -556,19 +530,22 @@ def world_loss(outputs: dict, batch: dict, weights: LossWeights = LossWeights())
 
 # --------------------------------------------------------------------------- total
 def check_inputs(outputs: dict, batch: dict) -> None:
-    """Raise ValueError naming a missing key or a shape that disagrees with the batch contract."""
-    for name, d, keys in (("outputs", outputs, OUTPUT_KEYS), ("batch", batch, BATCH_KEYS)):
-        missing = [k for k in keys if k not in d]
-        if missing:
-            raise ValueError(f"total_loss: {name} lacks key(s) {missing}")
+    """Raise ValueError naming a missing key, or a shape, dtype or value outside the batch contract.
+
+    The targets (and ``drivable``) are checked by :func:`~v2xwam_lite.contract.validate_targets`;
+    the outputs the objective reads must be present and agree with the targets' shapes.
+    """
+    missing = [k for k in OUTPUT_KEYS if k not in outputs]
+    if missing:
+        raise ValueError(f"total_loss: outputs lacks key(s) {missing}")
+    validate_targets(batch, inputs=INPUT_KEYS)
     B, T = batch["traj"].shape[:2]
-    expect = {("outputs", "traj"): (B, T, 2), ("outputs", "actions_prelim"): (B, T, 2),
-              ("batch", "traj_valid"): (B, T), ("batch", "world_valid"): (B, T),
-              ("outputs", "occ"): tuple(batch["occ"].shape), ("outputs", "flow"): tuple(batch["flow"].shape)}
-    for (name, key), shape in expect.items():
-        got = tuple((outputs if name == "outputs" else batch)[key].shape)
+    expect = {"traj": (B, T, 2), "actions_prelim": (B, T, 2), "occ": tuple(batch["occ"].shape),
+              "flow": tuple(batch["flow"].shape)}
+    for key, shape in expect.items():
+        got = tuple(outputs[key].shape)
         if got != shape:
-            raise ValueError(f"total_loss: {name}[{key!r}] has shape {got}, expected {shape}")
+            raise ValueError(f"total_loss: outputs[{key!r}] has shape {got}, expected {shape}")
     m = tuple(outputs["modes"].shape)
     if len(m) != 4 or m[0] != B or m[2] != T or m[3] != 2:
         raise ValueError(f"total_loss: outputs['modes'] has shape {tuple(outputs['modes'].shape)}, "
@@ -583,7 +560,8 @@ def total_loss(outputs: dict, batch: dict, weights: LossWeights = LossWeights(),
         outputs: the model's output dict (see INTERFACES: traj, modes, mode_logits, mode_index,
             actions_prelim, occ, occ_direct, occ_present, flow, motion_logits).
         batch: the collated batch (traj, traj_valid, agents, agents_valid, drivable, occ,
-            world_valid, occ_present, flow, flow_valid).
+            world_valid, occ_present, flow, flow_valid), checked against the target contract
+            before any loss runs (ValueError naming the key).
         weights: loss weights. grid: BEV bounds for the drivable-map lookup (default paper grid).
     Returns:
         (loss, parts): the scalar loss with its graph, and every named part detached

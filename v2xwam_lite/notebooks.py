@@ -7,11 +7,20 @@ so the stored outputs are exactly what nbval will compare against.
 """
 from __future__ import annotations
 
+import json
 import os
 import random
 from pathlib import Path
 
+import matplotlib
 import numpy as np
+import torch
+
+from .config import ModelConfig
+from .data import SPDDataset, collate
+from .data.raster import box_id_raster
+from .data.samples import route_command
+from .evaluate import model_from_checkpoint
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -30,9 +39,6 @@ def checkpoint_path(name: str = "lite_default.pt") -> Path:
 
 def setup(seed: int = 0, threads: int = 2) -> None:
     """Seed everything, fix threads, print options and figure defaults; prints nothing."""
-    import matplotlib
-    import torch
-
     random.seed(seed)
     np.random.seed(seed)
     torch.manual_seed(seed)
@@ -54,8 +60,6 @@ def load_default_model(name: str = "lite_default.pt", device=None):
     Returns:
         (V2XWAM in eval mode, ModelConfig).
     """
-    from .evaluate import model_from_checkpoint
-
     path = checkpoint_path(name)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {path} does not exist: the notebooks need the shipped "
@@ -69,9 +73,6 @@ def open_dataset(split: str = "val", cfg=None):
 
     Prints nothing (the dataset summary names a path).
     """
-    from .config import ModelConfig
-    from .data import SPDDataset
-
     cfg = cfg or ModelConfig.lite()
     return SPDDataset(data_root(), split=split, grid=cfg.grid, history=cfg.history, horizon=cfg.horizon,
                       step_dt=cfg.step_dt, img_size=cfg.img_size, tau_c=cfg.tau_c, verbose=False)
@@ -79,15 +80,11 @@ def open_dataset(split: str = "val", cfg=None):
 
 def batch_of(samples) -> dict:
     """Collate a list of samples (dataset items) into a batch."""
-    from .data import collate
-
     return collate(list(samples))
 
 
 def pick(outputs: dict, k: int = 0) -> dict:
     """Sample ``k`` of a batched output or batch dict: every tensor with a batch axis, indexed."""
-    import torch
-
     b = next(v.shape[0] for v in outputs.values() if isinstance(v, torch.Tensor) and v.dim() > 1)
     return {key: v[k] for key, v in outputs.items()
             if isinstance(v, torch.Tensor) and v.dim() >= 1 and v.shape[0] == b and key not in _UNBATCHED}
@@ -98,8 +95,6 @@ _UNBATCHED = ("mu_mix",)  # (T,) mixing weights shared by the whole batch
 
 def sample_commands(dataset) -> list[int]:
     """Route command of every sample of a dataset, from the poses only (no point cloud is read)."""
-    from .data.samples import route_command
-
     out = []
     for spec in dataset.specs:
         dest = dataset.to_ego(spec, spec.destination)
@@ -129,7 +124,6 @@ def samples_by_command(cfg=None, commands=(1, 0, 2), splits=("val", "train")) ->
     return {c: found[c] for c in commands if c in found}
 
 
-
 def clouds_in_ego(dataset, spec):
     """Raw LiDAR clouds of a sample in its current ego frame: (ego (N, 4), RSU (M, 4) or None).
 
@@ -151,14 +145,11 @@ def above_ground(points, ground: float, margin: float = 0.3):
 
 def ground_height(ego_points) -> float:
     """Ground height in the ego frame: the 5th percentile of the ego cloud's z (most returns hit the road)."""
-    import numpy as np
-
     return float(np.percentile(ego_points[:, 2], 5))
+
 
 def synth_meta() -> dict:
     """The simulator's ground-truth record ``synth_meta.json`` of ``data_root()``."""
-    import json
-
     path = data_root() / "synth_meta.json"
     if not path.is_file():
         raise FileNotFoundError(f"{path} does not exist: this folder was not written by v2xwam_lite.data.synth")
@@ -192,7 +183,7 @@ def _cells_from_source(text: str):
 
 def to_notebook(source: Path):
     """Build an nbformat notebook from a percent-format source file."""
-    import nbformat
+    import nbformat  # the Jupyter packages are needed only to build notebooks
 
     nb = nbformat.v4.new_notebook()
     nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
@@ -241,10 +232,6 @@ def moving_actor(sample: dict, step: int, grid) -> dict | None:
         box's cells with a valid target flow), speed (mean flow length on them, metres per step);
         None when no box of that step has a valid flow.
     """
-    import torch
-
-    from .data.raster import box_id_raster
-
     k, best = step - 1, None
     norm = sample["flow"][k].norm(dim=0)  # (X, Y) metres per step
     for n in torch.nonzero(sample["agents_valid"][k]).flatten().tolist():

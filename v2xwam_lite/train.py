@@ -1,45 +1,52 @@
 """The training recipe of Sec. 4.1.2: AdamW groups, warm-up + cosine, clipping, EMA, early stop.
 
 One :class:`Trainer` runs on CPU, on one GPU, or under ``torchrun --nproc_per_node=N``
-(DistributedDataParallel; gloo on CPU, nccl on GPU; detected from ``RANK``/``WORLD_SIZE``).
+(DistributedDataParallel; gloo on CPU, nccl on GPU; detected from ``RANK``/``WORLD_SIZE``,
+see :mod:`v2xwam_lite.runtime`).
 
 Reproducibility contract: on CPU, a run that is interrupted and resumed from ``last.pt``
 ends with bit-identical weights to an uninterrupted run. That holds because
 
 * the data order of epoch ``e`` is a permutation drawn from a generator seeded with
-  ``seed + e`` (``DistributedSampler``), so a mid-epoch resume skips the batches already
-  seen and replays the rest in the same order;
+  ``seed + e`` (:class:`~v2xwam_lite.runtime.ResumableSampler`), so a mid-epoch resume skips
+  the batches already seen and replays the rest in the same order;
 * the checkpoint holds every piece of mutable state: weights, EMA, AdamW moments, the
   scheduler, the step/epoch/position counters, the early-stop state, and the Python, NumPy,
   torch and augmentation RNG states of every rank.
 
 Model selection (the paper: "a joint validation criterion that accounts for both planning
-and future-world prediction quality") uses :func:`joint_criterion`.
+and future-world prediction quality") uses :func:`v2xwam_lite.evaluate.joint_criterion`.
 """
 from __future__ import annotations
 
 import contextlib
 import csv
-import ctypes
 import io
 import json
 import math
 import os
-import random
-import sys
 import time
-from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.distributed as dist
 from torch import nn
-from torch.utils.data import DataLoader, Dataset, DistributedSampler
+from torch.utils.data import DataLoader, Dataset
+from tqdm.auto import tqdm
 
+from .checkpoint import (CHECKPOINT_FORMAT, atomic_torch_save, configs_from_checkpoint, load_checkpoint,
+                         load_model_state)
 from .config import AugmentConfig, LossWeights, ModelConfig, TrainConfig
-
-CHECKPOINT_FORMAT = 1
+from .data import EmptySplitError, SPDDataset, collate
+from .data.augment import augment_batch
+from .evaluate import joint_criterion, validation_metrics
+from .geometry import BEVGrid
+from .losses import total_loss
+from .model.wam import V2XWAM
+from .runtime import (ResumableSampler, barrier, init_distributed, move_batch, resolve_device,
+                      retain_freed_memory, rng_state, seed_everything, set_rng_state)
 
 
 # --------------------------------------------------------------------------- lr schedule
@@ -95,13 +102,13 @@ class EMA:
     """Exponential moving average of the weights (decay 0.999, Sec. 4.1.2).
 
     After the ``n``-th update (n = 1, 2, ...) every floating-point tensor follows
-    ``shadow <- d_n * shadow + (1 - d_n) * param`` with ``d_n = decay``, or with
-    ``warmup``: ``d_n = min(decay, (1 + n) / (10 + n))``. The warm-up is not given in the
-    paper; chosen because with a fixed 0.999 a 200-step CPU run would evaluate weights
-    that are still 82% the random initialization. Integer buffers are copied.
+    ``shadow <- d_n * shadow + (1 - d_n) * param`` with ``d_n = decay`` (the paper), or,
+    with the opt-in ``warmup``, ``d_n = min(decay, (1 + n) / (10 + n))``. The warm-up is not
+    given in the paper; it serves short CPU runs: with a fixed 0.999 the weights of a
+    200-step run are still 0.999^200 = 82% the random initialization. Integer buffers are copied.
     """
 
-    def __init__(self, model: nn.Module, decay: float = 0.999, warmup: bool = True):
+    def __init__(self, model: nn.Module, decay: float = 0.999, warmup: bool = False):
         self.decay, self.warmup, self.updates = float(decay), bool(warmup), 0
         self.shadow = {k: v.detach().clone() for k, v in model.state_dict().items()}
 
@@ -141,224 +148,6 @@ class EMA:
         self.decay, self.warmup, self.updates = state["decay"], state["warmup"], state["updates"]
         for k, v in state["shadow"].items():
             self.shadow[k].copy_(v)
-
-
-# --------------------------------------------------------------------------- checkpoints
-class CheckpointMismatchError(ValueError):
-    """A checkpoint's tensors do not fit the model built from the requested config."""
-
-
-class EmptySplitError(ValueError):
-    """A data split that yields no sample."""
-
-
-def atomic_torch_save(obj, path) -> Path:
-    """``torch.save`` to a temporary file in the same folder, fsync, then ``os.replace``.
-
-    A crash at any point leaves either the old file or the new one at ``path``, never a
-    truncated file.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    with contextlib.suppress(OSError):  # make the rename itself durable (POSIX)
-        fd = os.open(path.parent, os.O_RDONLY)
-        os.fsync(fd)
-        os.close(fd)
-    return path
-
-
-def load_checkpoint(path, map_location="cpu") -> dict:
-    """Read a checkpoint written by :class:`Trainer`; errors name the file."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint {path} does not exist")
-    try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as e:  # a truncated or foreign file
-        raise ValueError(f"checkpoint {path} cannot be read as a torch checkpoint ({type(e).__name__})") from e
-    if not isinstance(ckpt, dict) or "model" not in ckpt or "configs" not in ckpt:
-        raise ValueError(f"checkpoint {path} is not a v2xwam_lite checkpoint (no 'model'/'configs' keys)")
-    return ckpt
-
-
-def export_weights(src, dst, half: bool = True) -> Path:
-    """Write a small inference checkpoint: the EMA weights (float16 if ``half``) and the configs.
-
-    The result loads with :func:`v2xwam_lite.evaluate.model_from_checkpoint` like a full one
-    (weights are cast back to float32 on load) but has no optimizer, scheduler or RNG state, so
-    it cannot be resumed. Written atomically.
-    """
-    ck = load_checkpoint(src)
-    weights = {k: (v.half() if half and v.is_floating_point() else v) for k, v in ck["ema"]["shadow"].items()}
-    slim = {"model": weights, "ema": {"shadow": weights}, "configs": ck["configs"],
-            "step": ck.get("step"), "epoch": ck.get("epoch"), "exported_from": Path(src).name}
-    dst = Path(dst)
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dst.with_name(dst.name + ".tmp")
-    torch.save(slim, tmp)
-    os.replace(tmp, dst)
-    return dst
-
-
-def configs_from_checkpoint(ckpt: dict):
-    """(ModelConfig, TrainConfig, AugmentConfig or None, LossWeights) stored in a checkpoint."""
-    c = ckpt["configs"]
-    aug = AugmentConfig.from_dict(c["augment"]) if c.get("augment") is not None else None
-    return (ModelConfig.from_dict(c["model"]), TrainConfig.from_dict(c["train"]), aug,
-            LossWeights.from_dict(c["loss"]))
-
-
-def state_mismatches(model: nn.Module, state: dict) -> list[str]:
-    """Compact descriptions of the tensors in which ``state`` and ``model`` disagree."""
-    own = model.state_dict()
-    out = [f"{k}: checkpoint {tuple(v.shape)} vs model {tuple(own[k].shape)}"
-           for k, v in state.items() if k in own and tuple(v.shape) != tuple(own[k].shape)]
-    out += [f"{k}: missing in checkpoint" for k in own if k not in state]
-    out += [f"{k}: not in model" for k in state if k not in own]
-    return out
-
-
-def mismatch_message(bad: list[str], source: str = "checkpoint", limit: int = 3) -> str:
-    """One line naming the first ``limit`` differing tensors and how many more there are."""
-    more = f"; ... and {len(bad) - limit} more" if len(bad) > limit else ""
-    return (f"{source} was trained with another model config ({len(bad)} tensors differ: "
-            + "; ".join(bad[:limit]) + more + ")")
-
-
-def load_model_state(model: nn.Module, state: dict, source="checkpoint") -> None:
-    """``load_state_dict`` that, on any mismatch, raises one error listing the differing tensors."""
-    bad = state_mismatches(model, state)
-    if bad:
-        raise CheckpointMismatchError(mismatch_message(bad, source))
-    model.load_state_dict(state)
-
-
-# --------------------------------------------------------------------------- distributed
-@dataclass(frozen=True)
-class DistInfo:
-    """Where this process sits in a (possibly single-process) job."""
-
-    rank: int = 0
-    world_size: int = 1
-    local_rank: int = 0
-
-    @property
-    def enabled(self) -> bool:
-        return self.world_size > 1
-
-    @property
-    def is_main(self) -> bool:
-        return self.rank == 0
-
-
-def init_distributed(device_type: str) -> DistInfo:
-    """Join the process group that ``torchrun`` describes in ``RANK``/``WORLD_SIZE`` (if any).
-
-    Args:
-        device_type: "cpu" (gloo backend) or "cuda" (nccl backend).
-    """
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world <= 1:
-        return DistInfo()
-    info = DistInfo(int(os.environ["RANK"]), world, int(os.environ.get("LOCAL_RANK", "0")))
-    if not dist.is_initialized():
-        if device_type == "cuda":
-            torch.cuda.set_device(info.local_rank)
-        dist.init_process_group("nccl" if device_type == "cuda" else "gloo")
-    return info
-
-
-def barrier(info: DistInfo) -> None:
-    if info.enabled:
-        dist.barrier()
-
-
-def resolve_device(name: str | None = None, info: DistInfo | None = None) -> torch.device:
-    """``None``/"auto": CUDA when present, else CPU; under DDP on CUDA, ``cuda:LOCAL_RANK``."""
-    if name is None or (isinstance(name, str) and name == "auto"):
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    try:
-        dev = torch.device(name)
-    except RuntimeError:
-        raise ValueError(f"device {name!r} is not a torch device (use cpu, cuda or cuda:N)") from None
-    if dev.type == "cuda":
-        if not torch.cuda.is_available():
-            raise ValueError(f"device {name!r} requested but CUDA is not available")
-        if info is not None and info.enabled:
-            dev = torch.device("cuda", info.local_rank)
-    return dev
-
-
-# --------------------------------------------------------------------------- data order
-class ResumableSampler(DistributedSampler):
-    """``DistributedSampler`` (seeded, ``set_epoch``) that can start part-way into an epoch.
-
-    The permutation of epoch ``e`` comes from ``torch.Generator().manual_seed(seed + e)``;
-    ``skip`` drops the first samples of this rank's share, so a resume replays exactly the
-    batches an uninterrupted run would still see. Works with ``num_replicas=1``.
-    """
-
-    def __init__(self, dataset, num_replicas=1, rank=0, shuffle=True, seed=0, drop_last=False):
-        super().__init__(dataset, num_replicas=num_replicas, rank=rank, shuffle=shuffle,
-                         seed=seed, drop_last=drop_last)
-        self.skip = 0
-
-    def set_epoch(self, epoch: int, skip: int = 0) -> None:
-        super().set_epoch(epoch)
-        self.skip = int(skip)
-
-    def __iter__(self):
-        return iter(list(super().__iter__())[self.skip:])
-
-    def __len__(self) -> int:
-        return max(0, self.num_samples - self.skip)
-
-
-# --------------------------------------------------------------------------- RNG
-def rng_state(aug_gen: torch.Generator | None) -> dict:
-    """Python, NumPy, torch (and CUDA) and augmentation RNG states of this process."""
-    kind, keys, pos, has_gauss, gauss = np.random.get_state()
-    state = {"python": random.getstate(),
-             "numpy": {"kind": kind, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": pos,
-                       "has_gauss": has_gauss, "gauss": gauss},
-             "torch": torch.get_rng_state(),
-             "augment": aug_gen.get_state() if aug_gen is not None else None}
-    if torch.cuda.is_available():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
-
-
-def set_rng_state(state: dict, aug_gen: torch.Generator | None) -> None:
-    """Inverse of :func:`rng_state`."""
-    random.setstate(_as_tuple(state["python"]))
-    n = state["numpy"]
-    np.random.set_state((n["kind"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"],
-                         n["gauss"]))
-    torch.set_rng_state(state["torch"])
-    if aug_gen is not None and state.get("augment") is not None:
-        aug_gen.set_state(state["augment"])
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
-
-
-def _as_tuple(x):
-    return tuple(_as_tuple(v) for v in x) if isinstance(x, (list, tuple)) else x
-
-
-def seed_everything(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed % 2**32)
-    torch.manual_seed(seed)
 
 
 # --------------------------------------------------------------------------- logs
@@ -424,74 +213,12 @@ def _plain(v):
     return v
 
 
-# --------------------------------------------------------------------------- criterion
-def joint_criterion(model_metrics: dict, cv_metrics: dict, extrap_metrics: dict, eps: float = 1e-6) -> float:
-    """Joint validation criterion for model selection (lower is better).
-
-    ``C = L2_avg / L2_avg(constant velocity) + (1 - IoU_avg) / (1 - IoU_avg(velocity extrapolation))``
-
-    The paper says only that the criterion "accounts for both planning and future-world
-    prediction quality". Each term is the model's error divided by the same error of a
-    training-free baseline on the same split, so the sum is scale-free (metres and IoU
-    fractions never meet) and both tasks weigh equally: each term is 1 at baseline parity
-    and 0 for a perfect model. IoU enters as its complement, an error. Metrics are flat
-    tables of :class:`v2xwam_lite.metrics.MetricAccumulator` (``l2_avg`` in m, ``iou_avg``
-    in %). A term that is undefined (nan: e.g. no occupied cell in the split) is left out;
-    with both undefined the result is +inf.
-    """
-    plan = model_metrics["l2_avg"] / max(cv_metrics["l2_avg"], eps)
-    world = (1.0 - model_metrics["iou_avg"] / 100.0) / max(1.0 - extrap_metrics["iou_avg"] / 100.0, eps)
-    terms = [t for t in (plan, world) if not math.isnan(t)]
-    return float(sum(terms)) if terms else math.inf
-
-
-# --------------------------------------------------------------------------- batches
-def move_batch(batch: dict, device: torch.device) -> dict:
-    """Tensors of a collated batch to ``device`` (``meta`` and other values untouched)."""
-    return {k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v)
-            for k, v in batch.items()}
-
-
-def _default_collate():
-    from .data import collate
-    return collate
-
-
 def _default_loss(cfg: ModelConfig):
-    from functools import partial
-
-    from .geometry import BEVGrid
-    from .losses import total_loss
-    return partial(total_loss, grid=BEVGrid(cfg.grid))  # the drivable lookup needs the config's grid
-
-
-def _default_augment():
-    from .data.augment import augment_batch
-    return augment_batch
+    """:func:`v2xwam_lite.losses.total_loss` on the config's grid (its drivable lookup needs the grid)."""
+    return partial(total_loss, grid=BEVGrid(cfg.grid))
 
 
 # --------------------------------------------------------------------------- trainer
-def retain_freed_memory() -> bool:
-    """Let glibc's malloc keep freed memory for reuse instead of handing it back to the OS.
-
-    By default glibc serves large blocks with fresh ``mmap`` pages and trims freed heap memory,
-    so every full-grid tensor of a training step (a few MB to tens of MB) is page-faulted in
-    again: 5,000-20,000 page faults per lite step, 3-9 % of its time on a 2-core CPU
-    (``benchmarks/train_throughput.py`` measures both). Raising the mmap and trim thresholds
-    (``mallopt``) keeps the process's peak memory mapped instead. Affects the whole process;
-    a no-op (returning False) where the C library is not glibc.
-    """
-    if not sys.platform.startswith("linux"):
-        return False
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):
-        return False
-    m_trim_threshold, m_mmap_threshold, limit = -1, -3, 2 ** 31 - 1  # malloc.h; mallopt takes an int
-    return bool(mallopt(m_mmap_threshold, limit)) and bool(mallopt(m_trim_threshold, limit))
-
-
 class Trainer:
     """Trains a :class:`V2XWAM` with the Sec. 4.1.2 recipe and writes ``out_dir``.
 
@@ -532,9 +259,9 @@ class Trainer:
         self.progress = (os.environ.get("TQDM_DISABLE", "0") in ("", "0")) if progress is None else progress
         self.progress = self.progress and self.dist.is_main
         self.loss_fn = loss_fn or _default_loss(model_cfg)
-        self.collate_fn = collate_fn or _default_collate()
-        self.augment_fn = augment_fn or (_default_augment() if aug_cfg is not None else None)
-        self.evaluate_fn = evaluate_fn
+        self.collate_fn = collate_fn or collate
+        self.augment_fn = augment_fn or (augment_batch if aug_cfg is not None else None)
+        self.evaluate_fn = evaluate_fn or validation_metrics
         self.train_set, self.val_set = train_set, val_set
         seed_everything(train_cfg.seed)  # the same initialization on every rank
         self._build_model(model)
@@ -553,7 +280,6 @@ class Trainer:
     # ----- construction
     def _build_model(self, model):
         if model is None:
-            from .model.wam import V2XWAM
             model = V2XWAM(self.model_cfg)
         self.module = model.to(self.device)
         self.model = self.module
@@ -674,13 +400,10 @@ class Trainer:
         return float(crit[0])
 
     def _validate_main(self) -> float:
-        evaluate_fn = self.evaluate_fn
-        if evaluate_fn is None:
-            from .evaluate import validation_metrics as evaluate_fn
         loader = DataLoader(self.val_set, batch_size=self.cfg.batch_size, shuffle=False,
                             num_workers=self.cfg.num_workers, collate_fn=self.collate_fn)
         with self.ema.applied(self.module):
-            m = evaluate_fn(self.module, loader, cfg=self.model_cfg, device=self.device,
+            m = self.evaluate_fn(self.module, loader, cfg=self.model_cfg, device=self.device,
                             baselines=self.baselines is None)
         if self.baselines is None:
             self.baselines = {"cv": m["cv"], "extrapolate": m["extrapolate"]}
@@ -710,7 +433,6 @@ class Trainer:
     def _bar(self):
         if not self.progress:
             return None
-        from tqdm.auto import tqdm
         return tqdm(total=self.total_steps, initial=self.step, desc="train", unit="step", dynamic_ncols=True)
 
     def _summary(self, stopped_early, interrupted=False) -> dict:
@@ -785,12 +507,17 @@ class Trainer:
 
 
 # --------------------------------------------------------------------------- entry point
-def build_datasets(data_root, model_cfg: ModelConfig, train_split="train", val_split="val", cache_dir=None):
-    """SPDDataset for training and validation over any SPD-layout folder."""
-    from .data import SPDDataset
+def build_datasets(data_root, model_cfg: ModelConfig, train_split="train", val_split="val", cache_dir=None,
+                   split_file=None, strict: bool = False):
+    """SPDDataset for training and validation over any SPD-layout folder.
 
+    ``split_file``: the cooperative split JSON to read the splits from, when it is not
+    ``cooperative-split-data-spd.json`` inside ``data_root`` (the real V2X-Seq-SPD ships without it).
+    ``strict``: a missing calibration, cloud, image or label file raises instead of skipping its sample.
+    """
     kw = dict(grid=model_cfg.grid, history=model_cfg.history, horizon=model_cfg.horizon,
-              img_size=model_cfg.img_size, tau_c=model_cfg.tau_c, cache_dir=cache_dir)
+              img_size=model_cfg.img_size, tau_c=model_cfg.tau_c, cache_dir=cache_dir, split_file=split_file,
+              strict=strict)
     train_set = SPDDataset(data_root, split=train_split, **kw)
     if len(train_set) == 0:
         raise EmptySplitError(f"split {train_split!r} of {data_root} has no samples (each needs "
@@ -803,19 +530,24 @@ def train(data_root, out_dir, model_cfg: ModelConfig | None = None, train_cfg: T
           aug_cfg: AugmentConfig | None = AugmentConfig(), loss_weights: LossWeights | None = None, *,
           device=None, bf16: bool = False, resume=None, checkpoint_every: int = 0,
           progress: bool | None = None, train_split: str = "train", val_split: str = "val",
-          cache_dir=None) -> dict:
+          cache_dir=None, split_file=None, strict: bool = False) -> dict:
     """Train V2X-WAM on an SPD-layout folder; see :class:`Trainer`. Returns its summary dict.
 
+    Without ``train_cfg``, the paper model trains with the paper recipe ``TrainConfig()`` and any
+    other model with ``TrainConfig.lite()`` (the same recipe with the EMA warm-up of short runs).
     With ``resume``, the configs stored in the checkpoint are used (the arguments must not
-    contradict them: a different model config raises :class:`CheckpointMismatchError`).
+    contradict them: a different model config raises
+    :class:`~v2xwam_lite.checkpoint.CheckpointMismatchError`). ``split_file``, ``strict``: see
+    :func:`build_datasets`.
     """
     if resume is not None:
         ck_model, ck_train, ck_aug, ck_loss = configs_from_checkpoint(load_checkpoint(resume))
         model_cfg = model_cfg or ck_model
         train_cfg, aug_cfg, loss_weights = train_cfg or ck_train, ck_aug, loss_weights or ck_loss
     model_cfg = model_cfg or ModelConfig.lite()
-    train_cfg = train_cfg or TrainConfig()
-    train_set, val_set = build_datasets(data_root, model_cfg, train_split, val_split, cache_dir)
+    train_cfg = train_cfg or (TrainConfig() if model_cfg == ModelConfig.paper() else TrainConfig.lite())
+    train_set, val_set = build_datasets(data_root, model_cfg, train_split, val_split, cache_dir, split_file,
+                                        strict)
     trainer = Trainer(model_cfg, train_cfg, train_set, val_set, out_dir, aug_cfg=aug_cfg,
                       loss_weights=loss_weights or LossWeights(), device=device, bf16=bf16,
                       checkpoint_every=checkpoint_every, progress=progress)
@@ -825,40 +557,3 @@ def train(data_root, out_dir, model_cfg: ModelConfig | None = None, train_cfg: T
         trainer.close()
     summary["trainer"] = trainer
     return summary
-
-
-def unwrap(model: nn.Module) -> nn.Module:
-    """The module inside a DistributedDataParallel wrapper (or the model itself)."""
-    return model.module if isinstance(model, nn.parallel.DistributedDataParallel) else model
-
-
-
-def example_batch(cfg: ModelConfig, batch_size: int = 8, seed: int = 0, agents: int = 4) -> dict:
-    """A random collated batch with the batch contract's shapes (for FLOP counts and timings).
-
-    Values are plausible in range (images in [0, 1], sparse occupancy, a forward-driving ego)
-    but carry no scene: use real samples for anything measured on quality.
-    """
-    g = torch.Generator().manual_seed(seed)
-    B, H, T, S, X, Y, N = batch_size, cfg.history, cfg.horizon, cfg.img_size, cfg.grid.nx, cfg.grid.ny, agents
-    rand = lambda *shape: torch.rand(shape, generator=g)  # noqa: E731
-    tau = torch.arange(1, T + 1, dtype=torch.float32) * cfg.step_dt  # (T,) seconds
-    speed = 2.0 + 8.0 * rand(B)  # (B,) m/s
-    hist = torch.stack([speed[:, None] * (torch.arange(H) - H + 1) * cfg.step_dt, torch.zeros(B, H)], -1)
-    boxes = torch.cat([60 * rand(B, T, N, 2) - 20, 4 + rand(B, T, N, 1), 1.8 + 0 * rand(B, T, N, 1),
-                       rand(B, T, N, 1)], -1)  # (B, T, N, 5)
-    return {"img_ego": rand(B, 3, S, S), "img_inf": rand(B, 3, S, S),
-            "bev_ego": rand(B, H, cfg.bev_in, X, Y) * (rand(B, H, 1, X, Y) < 0.1),
-            "bev_inf": rand(B, H, cfg.bev_in, X, Y) * (rand(B, H, 1, X, Y) < 0.1),
-            "ego_hist": hist, "ego_state": torch.cat([speed[:, None], torch.zeros(B, 4)], 1),
-            "command": torch.randint(0, 4, (B,), generator=g),
-            "pair_geometry": torch.tensor([[20.0, 5.0, 0.0, 1.0, 0.1, math.exp(-0.1 / cfg.tau_c)]]).repeat(B, 1),
-            "drivable": (rand(B, 1, X, Y) < 0.5).float(), "infra_valid": torch.ones(B, dtype=torch.bool),
-            "traj": torch.stack([speed[:, None] * tau, torch.zeros(B, T)], -1),
-            "traj_valid": torch.ones(B, T, dtype=torch.bool), "occ_present": (rand(B, X, Y) < 0.05).float(),
-            "occ": (rand(B, T, X, Y) < 0.05).float(), "world_valid": torch.ones(B, T, dtype=torch.bool),
-            "flow": rand(B, T, 2, X, Y) - 0.5, "flow_valid": rand(B, T, X, Y) < 0.05,
-            "agents": boxes, "agents_valid": torch.ones(B, T, N, dtype=torch.bool),
-            "agents_present": torch.cat([boxes[:, 0], rand(B, N, 2)], -1),
-            "agents_present_valid": torch.ones(B, N, dtype=torch.bool),
-            "meta": {"sequence": ["example"] * B}}

@@ -14,9 +14,12 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from matplotlib.figure import Figure
 from matplotlib.patches import Polygon
 
+from .data.pair import temporal_confidence
 from .geometry import EGO_LENGTH, EGO_WIDTH, BEVGrid, box_corners_2d
+from .model.world import adaptive_deadzone, flow_shrinkage
 
 COLORS = {"gt": "tab:green", "prelim": "tab:orange", "refined": "tab:red", "cv": "0.35",
           "modes": "tab:blue", "ego": "tab:blue", "infra": "tab:red"}
@@ -353,8 +356,6 @@ def reliability_map(ax, reliability, grid, infra_xy=None, title: str | None = "s
 
 def kappa_curve(ax, tau_c: float, dt_max: float = 1.5, dt_mark: float | None = None):
     """Temporal confidence kappa = exp(-|dt| / tau_c) against the timestamp offset (eq:temporal_confidence)."""
-    from .model.fusion import temporal_confidence
-
     dt = np.linspace(-dt_max, dt_max, 301)
     ax.plot(dt, temporal_confidence(dt, tau_c), color="tab:blue", label=f"tau_c = {tau_c:.2f} s")
     if dt_mark is not None:
@@ -533,8 +534,6 @@ def flow_operators(axes, v_max: float, d0: float, d_max: float, confidences=(0.0
     Args:
         axes: two Axes. v_max, d0, d_max: metres per step. confidences: values of m to draw.
     """
-    from .model.world import adaptive_deadzone, flow_shrinkage
-
     ax0, ax1 = list(np.asarray(axes, dtype=object).flat)[:2]
     x = torch.linspace(0.0, 3.0 * v_max, 301, dtype=torch.float64)
     ax0.plot(x, v_max * torch.tanh(x / v_max), color="tab:purple", label="v_max tanh(x / v_max)")
@@ -679,3 +678,332 @@ def training_curves(ax, rows, keys=("loss",), log: bool = False):
         ax.set_yscale("log")
     ax.legend(fontsize=7)
     return ax.figure
+
+
+# --------------------------------------------------------------------------- evaluation figures
+COMMAND_NAMES = {0: "straight", 1: "left turn", 2: "right turn", 3: "stop"}
+
+
+def plot_plan_and_occupancy(ax, sample: dict, outputs: dict, grid, step: int = 6, dt: float = 0.5):
+    """BEV of one sample: drivable area, predicted and true occupancy at ``step``, planned vs true path.
+
+    Forward (+x) points up and +y (left) to the left, as a driver sees it.
+
+    Args:
+        ax: a matplotlib Axes.
+        sample: one sample of the batch contract (no batch dim): drivable (1, X, Y), occ (T, X, Y),
+            traj (T, 2), traj_valid (T,), command ().
+        outputs: the model outputs of that sample (no batch dim): occ (T, X, Y), traj (T, 2).
+        grid: the BEVGrid.
+        step: 1-based horizon step to show (default 6: 3 s at dt = 0.5 s). dt: seconds per step.
+    """
+    ext = (grid.y_min, grid.y_max, grid.x_min, grid.x_max)
+    show = dict(origin="lower", extent=ext, aspect="equal", interpolation="nearest")
+    ax.imshow(sample["drivable"][0].cpu().numpy(), cmap="Greys", vmin=0, vmax=3, **show)
+    occ = outputs["occ"][step - 1].detach().float().cpu().numpy()  # (X, Y) probabilities
+    ax.imshow(occ, cmap="Reds", alpha=0.8 * occ.clip(0, 1), vmin=0, vmax=1, **show)  # faint where unlikely
+    gt_occ = sample["occ"][step - 1].cpu().numpy()
+    if gt_occ.max() > 0.5:  # true occupancy as an outline
+        cx, cy = grid.cell_centers_np()
+        ax.contour(cy, cx, gt_occ, levels=[0.5], colors="tab:blue", linewidths=0.8)
+    valid = sample["traj_valid"].bool().cpu().numpy()
+    gt, plan = sample["traj"].cpu().numpy()[valid], outputs["traj"].detach().float().cpu().numpy()
+    ax.plot(gt[:, 1], gt[:, 0], "o-", color="tab:green", ms=3, label="ground truth")
+    ax.plot(plan[:, 1], plan[:, 0], "o-", color="tab:red", ms=3, label="planned")
+    ax.plot([0], [0], "ks", ms=5)
+    ax.set_xlim(grid.y_max, grid.y_min)  # +y (left) on the left
+    ax.set_ylim(grid.x_min, grid.x_max)
+    ax.set_xlabel("y (m, left)")
+    ax.set_ylabel("x (m, forward)")
+    command = COMMAND_NAMES.get(int(sample["command"]), "?")
+    ax.set_title(f"{command}: occupancy at {step * dt:g} s", fontsize=9)
+    ax.legend(loc="lower right", fontsize=7)
+    return ax.figure
+
+
+def save_qualitative_figure(panels, grid, path, step: int = 6, dt: float = 0.5):
+    """The panels side by side, one :func:`plot_plan_and_occupancy` each, written as a PNG.
+
+    Args:
+        panels: [(sample, outputs, note)] of :func:`v2xwam_lite.evaluate.qualitative_panels`; the
+            note is appended to the panel's title.
+        grid: the BEVGrid. step, dt: as in :func:`plot_plan_and_occupancy`.
+        path: PNG file to write.
+    Returns:
+        ``path``, or None (nothing written) when ``panels`` is empty.
+    """
+    if not panels:
+        return None
+    fig = Figure(figsize=(4.2 * len(panels), 5.0))  # no pyplot state: nothing is shown or kept open
+    axes = fig.subplots(1, len(panels), squeeze=False)
+    for ax, (sample, outputs, note) in zip(axes[0], panels):
+        plot_plan_and_occupancy(ax, sample, outputs, grid, step=step, dt=dt)
+        ax.set_title(ax.get_title() + note, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    return path
+
+
+FAULT_PANELS = (("delay (s)", ("delay", "delay_hidden")), ("calibration error (m)", ("calib_m",)),
+                ("calibration error (deg)", ("calib_deg",)))
+FAULT_METRICS = (("l2_avg", "L2 avg (m)"), ("iou_avg", "occupied IoU avg (%)"))
+FAULT_LABELS = {"delay": "delay (kappa_t falls)", "delay_hidden": "delay, hidden (kappa_t clean)"}
+
+
+def fault_curves(axes, curves: dict):
+    """L2 (avg, m) and occupied IoU (avg, %) against message delay and calibration error.
+
+    Panels (columns): delay (flagged: kappa_t falls; hidden: it does not), translation error
+    (m) and rotation error (deg); rows: L2, IoU. The ego-only level is a dashed horizontal
+    line in every panel.
+
+    Args:
+        axes: (2, 3) array of Axes.
+        curves: :func:`v2xwam_lite.faults.fault_curves` of a fault evaluation: ``series[key][kind]``
+            = (magnitudes, values) and ``ego[key]`` for key l2_avg, iou_avg.
+    """
+    for row, (key, label) in enumerate(FAULT_METRICS):
+        for col, (xlabel, kinds) in enumerate(FAULT_PANELS):
+            ax = axes[row, col]
+            for kind, style in zip(kinds, ("o-", "s--")):
+                x, y = curves["series"][key][kind]
+                ax.plot(x, y, style, label=FAULT_LABELS.get(kind, "V2X-WAM"))
+            ax.axhline(curves["ego"][key], color="0.4", ls=":", label="ego-only (message dropped)")
+            ax.set_xlabel(xlabel)
+            ax.set_ylabel(label)
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
+    return _figure(axes)
+
+
+def fault_curves_figure(curves: dict):
+    """A new Figure (no pyplot state) holding :func:`fault_curves`, titled with the sample count."""
+    fig = Figure(figsize=(12, 6.4))
+    fault_curves(fig.subplots(2, 3, squeeze=False), curves)
+    fig.suptitle(f"Cooperative faults ({curves['samples']} samples)", fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+# --------------------------------------------------------------------------- widget figures
+# Each builds a fresh Figure (no pyplot state, so nothing leaks into later notebook cells) from
+# values :mod:`v2xwam_lite.widgets` computes, and returns it.
+def quantization_error_figure(channel, recon, grid, k: int, bits: int, table, point,
+                              dense_bytes=None) -> Figure:
+    """One message channel, its b-bit reconstruction and the error, beside the rate-distortion curves.
+
+    Args:
+        channel, recon: (H, W) channel k of C^i and of its reconstruction C_bar. grid: the message's grid.
+        k: the channel's index. bits: b. table, point, dense_bytes: as :func:`rate_distortion_plot`.
+    """
+    c, r = as_numpy(channel), as_numpy(recon)
+    fig = Figure(figsize=(11.0, 3.2))
+    ax = fig.subplots(1, 4, gridspec_kw={"width_ratios": [1, 1, 1, 1.6]})
+    lim = max(float(np.abs(c).max()), 1e-12)
+    bev_image(ax[0], c, grid, cmap="RdBu_r", vmin=-lim, vmax=lim, title=f"C^i channel {k}", labels=False)
+    bev_image(ax[1], r, grid, cmap="RdBu_r", vmin=-lim, vmax=lim, title=f"{bits}-bit C_bar", labels=False)
+    bev_image(ax[2], r - c, grid, cmap="RdBu_r", vmin=-lim / 8, vmax=lim / 8, title="error (x8 colour scale)",
+              labels=False)
+    rate_distortion_plot(ax[3], table, point, dense_bytes=dense_bytes)
+    fig.tight_layout()
+    return fig
+
+
+def reliability_kappa_figure(r_spa, reliability, grid, tau_c: float, dt: float, infra_xy=None) -> Figure:
+    """kappa(dt) with the offset marked, the learned R_spa and R = kappa R_spa (eq:temporal_confidence).
+
+    Args:
+        r_spa, reliability: (h, w) spatial reliability and R. tau_c, dt: seconds.
+        infra_xy: optional roadside LiDAR position (x, y) in the ego frame.
+    """
+    fig = Figure(figsize=(10.0, 3.6))
+    ax = fig.subplots(1, 3, gridspec_kw={"width_ratios": [1.3, 1, 1]})
+    kappa_curve(ax[0], tau_c, dt_mark=dt)
+    reliability_map(ax[1], r_spa, grid, infra_xy, title="R_spa (learned)", colorbar=False)
+    reliability_map(ax[2], reliability, grid, infra_xy, title="R = kappa R_spa")
+    fig.tight_layout()
+    return fig
+
+
+def correlation_slice_figure(values, grid, di: int, dj: int) -> Figure:
+    """One displacement slice K(x, delta) (h, w) of a correlation volume, delta = (di, dj) cells."""
+    fig = Figure(figsize=(4.2, 4.2))
+    ax = fig.subplots()
+    bev_image(ax, values, grid, cmap="RdBu_r", vmin=-1, vmax=1, colorbar=True, label="cosine",
+              title=f"K(x, delta = ({di}, {dj}) cells)")
+    fig.tight_layout()
+    return fig
+
+
+def mode_split_figure(modes, cv_prior, scaled_prior, rho_k: float, k: int,
+                      selected: int | None = None) -> Figure:
+    """All candidates, the prior part rho_k p^cv of candidate k and candidate k (eq:trajectory_candidate).
+
+    Args:
+        modes: (K, T, 2) candidates. cv_prior: (T, 2) p^cv. scaled_prior: (T, 2) rho_k p^cv.
+        rho_k: its factor.
+    """
+    fig = Figure(figsize=(4.6, 4.6))
+    ax = fig.subplots()
+    trajectories(ax, modes=modes, selected=selected, cv_prior=cv_prior, legend=False)
+    _line(ax, scaled_prior, ":", "k", f"rho_k p_cv (rho = {rho_k:.2f})", lw=1.5)
+    _line(ax, as_numpy(modes)[k], "o-", COLORS["refined"], f"candidate {k}", lw=1.8)
+    ax.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    return fig
+
+
+def corridor_bev(ax, lanes: dict, grid, corridor, gt, step: int, step_dt: float = 0.5, rsu_boxes=None):
+    """Lanes (grey, the corridor's lane darker), the corridor, true occupancy at ``step``, RSU-only actors.
+
+    Args:
+        lanes: lane id -> (N, 2) centreline. gt: (T, X, Y) true occupancy. step: 1-based.
+        rsu_boxes: (N, 5) actors only the roadside unit labels, drawn red.
+    """
+    g = _grid(grid)
+    for name, line in lanes.items():
+        strong = name == corridor.lane_id
+        ax.plot(line[:, 1], line[:, 0], "-", color="0.3" if strong else "0.75", lw=1.4 if strong else 0.7)
+    o = as_numpy(gt)[step - 1]
+    if o.max() > 0.5:
+        cx, cy = g.cell_centers_np()
+        ax.contour(cy, cx, o, levels=[0.5], colors="tab:blue", linewidths=0.8)
+    if rsu_boxes is not None and len(rsu_boxes):
+        boxes_bev(ax, rsu_boxes, color="tab:red", lw=1.0, label="seen by the RSU only (now)")
+    corridor_outline(ax, corridor)
+    lane = corridor.lane_id or corridor.lane
+    bev_axes(ax, g, f"lane {lane}; true occupancy at {step * step_dt:g} s (blue)")
+    ego_marker(ax)
+    ax.legend(loc="lower right", fontsize=6)
+    return ax.figure
+
+
+def corridor_row(axes, lanes: dict, grid, corridor, gt, step: int, view_muted, view_full, rsu_boxes=None,
+                 step_dt: float = 0.5):
+    """Three Axes: :func:`corridor_bev`, then the space-time slices with the message muted and full."""
+    corridor_bev(axes[0], lanes, grid, corridor, gt, step, step_dt, rsu_boxes)
+    spacetime_panel(axes[1], view_muted, title="roadside message muted in the world branch", colorbar=False)
+    spacetime_panel(axes[2], view_full, title="full cooperative message")
+    return _figure(axes)
+
+
+def corridor_row_figure(lanes: dict, grid, corridor, gt, step: int, view_muted, view_full, rsu_boxes=None,
+                        step_dt: float = 0.5) -> Figure:
+    """:func:`corridor_row` in a new 1 x 3 Figure."""
+    fig = Figure(figsize=(14.0, 4.2))
+    axes = fig.subplots(1, 3, gridspec_kw={"width_ratios": [1.0, 1.25, 1.45]})
+    corridor_row(axes, lanes, grid, corridor, gt, step, view_muted, view_full, rsu_boxes, step_dt)
+    fig.tight_layout()
+    return fig
+
+
+def ablation_compare_figure(ref: dict, var: dict, reference: str, variant: str, diff, sample: dict, grid,
+                            step: int, step_dt: float = 0.5) -> Figure:
+    """Occupancy at ``step`` of a reference and a variant, their difference ``diff`` (X, Y), and the plans.
+
+    Args:
+        ref, var: single-sample outputs (occ (T, X, Y), traj, traj_prelim (T, 2)). sample: the dataset item.
+    """
+    fig = Figure(figsize=(14.0, 4.0))
+    ax = fig.subplots(1, 4)
+    for a, name, out in ((ax[0], reference, ref), (ax[1], variant, var)):
+        occupancy_panel(a, out["occ"][step - 1], grid, gt=sample["occ"][step - 1],
+                        background=sample["drivable"][0], title=f"{name}: occupancy at {step * step_dt:g} s")
+    lim = max(float(np.abs(diff).max()), 1e-6)
+    bev_image(ax[2], diff, grid, cmap="RdBu_r", vmin=-lim, vmax=lim, colorbar=True,
+              title=f"{variant} minus {reference}")
+    trajectories(ax[3], gt=sample["traj"], prelim=ref["traj_prelim"], refined=ref["traj"], legend=False,
+                 title=f"plans: {reference} (red), {variant} (purple)")
+    _line(ax[3], var["traj"], "v-", "tab:purple", f"{variant} refined", lw=1.2)
+    ax[3].legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    return fig
+
+
+def action_edit_figure(occ_plan, occ_edit, diff, plan, edited, grid, gt=None, background=None,
+                       title_plan: str | None = None, title_edit: str | None = None) -> Figure:
+    """Occupancy under the planner's plan and under an edited plan, and their difference ``diff`` (X, Y).
+
+    Args:
+        occ_plan, occ_edit: (X, Y) probabilities. plan, edited: (T, 2) waypoints, metres.
+        gt, background: optional (X, Y) true occupancy (outlined) and drivable area.
+    """
+    fig = Figure(figsize=(12.0, 4.6))
+    ax = fig.subplots(1, 3)
+    occupancy_panel(ax[0], occ_plan, grid, gt=gt, background=background, title=title_plan)
+    occupancy_panel(ax[1], occ_edit, grid, gt=gt, background=background, title=title_edit)
+    lim = max(float(np.abs(diff).max()), 1e-3)
+    bev_image(ax[2], diff, grid, cmap="RdBu_r", vmin=-lim, vmax=lim, title="edited - planner's",
+              colorbar=True, label="dO")
+    for a in ax:
+        _line(a, plan, "s-", COLORS["prelim"], "planner's P(0)", lw=1.2)
+    for a in ax[1:]:
+        _line(a, edited, "^-", COLORS["refined"], "edited plan", lw=1.2)
+    ax[2].legend(loc="lower right", fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def deadzone_maps_figure(motion_conf, deadzone, raw_norm, shrunk_norm, grid, d_top: float) -> Figure:
+    """Motion confidence, dead-zone (colours 0..``d_top`` m), raw and shrunk flow lengths, (X, Y) each."""
+    vmax = max(float(as_numpy(raw_norm).max()), 1e-3)
+    fig = Figure(figsize=(13.0, 3.6))
+    ax = fig.subplots(1, 4)
+    bev_image(ax[0], motion_conf, grid, cmap="viridis", vmin=0, vmax=1, title="motion confidence m",
+              labels=False)
+    bev_image(ax[1], deadzone, grid, cmap="viridis", vmin=0, vmax=d_top, title="dead-zone d (m)",
+              colorbar=True, labels=False)
+    bev_image(ax[2], raw_norm, grid, cmap="magma", vmin=0, vmax=vmax, title="||V^r|| (m)", labels=False)
+    bev_image(ax[3], shrunk_norm, grid, cmap="magma", vmin=0, vmax=vmax, title="||V^s|| (m)", colorbar=True,
+              labels=False)
+    fig.tight_layout()
+    return fig
+
+
+def warp_compare_figure(field, warped, flow, mask, grid, title: str, center=(0.0, 0.0),
+                        radius: float = 15.0) -> Figure:
+    """A field (X, Y) before and after warping, the flow (2, X, Y) where ``mask``, zoomed on ``center``."""
+    fig = Figure(figsize=(8.4, 4.2))
+    ax = fig.subplots(1, 2)
+    bev_image(ax[0], field, grid, cmap="Reds", vmin=0, vmax=1, title="O_prev")
+    bev_image(ax[1], warped, grid, cmap="Reds", vmin=0, vmax=1, title=title)
+    flow_panel(ax[1], flow, grid, mask=mask, stride=2)
+    for a in ax:
+        zoom_bev(a, center[0], center[1], radius)
+    fig.tight_layout()
+    return fig
+
+
+def refinement_correction_figure(prelim, refined, occ, delta, bound, grid, title: str,
+                                 dt: float = 0.5) -> Figure:
+    """:func:`refinement_panel` of a plan over occupancy ``occ`` (X, Y), beside :func:`correction_profile`.
+
+    Args:
+        prelim, refined, delta: (T, 2) metres. bound: (T, 2) the correction bound, metres.
+    """
+    fig = Figure(figsize=(10.0, 4.6))
+    ax = fig.subplots(1, 2)
+    refinement_panel(ax[0], prelim, refined, grid, occ=occ, title=title)
+    correction_profile(ax[1], delta, bound, dt)
+    fig.tight_layout()
+    return fig
+
+
+def loss_share_figure(sums: dict, shares: dict, total: float, title: str) -> Figure:
+    """Each loss group's share of the total and its contribution, as two bar charts.
+
+    Args:
+        sums, shares: group (plan, safe, occ, flow) -> contribution and fraction of ``total``.
+    """
+    fig = Figure(figsize=(8.0, 3.2))
+    ax = fig.subplots(1, 2)
+    colors = [LOSS_COLORS[g] for g in sums]
+    ax[0].bar(list(sums), [shares[g] for g in sums], color=colors)
+    ax[0].set_ylabel("share of the total")
+    ax[0].set_ylim(0, 1)
+    ax[0].set_title(title, fontsize=9)
+    ax[1].bar(list(sums), list(sums.values()), color=colors)
+    ax[1].set_ylabel("contribution to the total")
+    ax[1].set_title(f"total {total:.3f}", fontsize=9)
+    fig.tight_layout()
+    return fig

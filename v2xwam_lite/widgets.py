@@ -1,95 +1,37 @@
 """ipywidgets builders for the notebooks, and the teaching computations they vary.
 
 A builder returns a widget (a ``VBox`` of controls, a one-line readout and the figure). Its
-callback redraws with a :mod:`v2xwam_lite.viz` function into a fresh Figure (no pyplot state,
-so nothing leaks into later cells) and writes the readout. The builder runs the callback
-once, so building the widget exercises it; tests set a control's value and check that the
-readout and the figure changed. Every returned box carries ``.figure``, ``.readout`` (an
-``HTML`` widget) and ``.refresh()``.
+callback computes with the library and draws with a :mod:`v2xwam_lite.viz` function into a fresh
+Figure (no pyplot state, so nothing leaks into later cells), and writes the readout. The builder
+runs the callback once, so building the widget exercises it; tests set a control's value and
+check that the readout and the figure changed. Every returned box carries ``.figure``,
+``.readout`` (an ``HTML`` widget) and ``.refresh()``. Each ``*_figure`` function is the static
+view of one widget: it returns the Figure, and most also return the numbers the readout prints.
 
-Teaching computations: :func:`quantize_symmetric` is the general symmetric b-bit version of the
-paper's channel-wise quantizer (eq:quantization); at 8 bits it is exactly
-:func:`v2xwam_lite.model.comm.quantize_int8`.
+Nothing here draws: plotting is :mod:`v2xwam_lite.viz`; the b-bit teaching quantizer and its
+rate-distortion counts are :mod:`v2xwam_lite.model.comm` (:func:`rate_distortion` is used here).
 """
 from __future__ import annotations
 
-import math
-from typing import Callable
+from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
-from matplotlib.figure import Figure
 
+from . import corridor as C
 from . import viz
-from .model.comm import dense_message_nbytes, symmetric_codes
+from .data.pair import temporal_confidence
+from .metrics import occupied_iou
+from .model.comm import (dense_message_nbytes, dequantize_symmetric, quantize_symmetric, rate_distortion,
+                         rate_distortion_table)
+from .model.planner import action_sequence, horizon_fraction
+from .model.world import adaptive_deadzone, flow_shrinkage, warp_bev
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 SLIDER_STYLE = {"description_width": "initial"}
-
-
-# --------------------------------------------------------------------------- teaching computations
-def quantize_symmetric(x: torch.Tensor, bits: int = 8) -> tuple[torch.Tensor, torch.Tensor]:
-    """Channel-wise symmetric b-bit quantization (eq:quantization with q_max = 2^(b-1) - 1).
-
-    s_c = max_{h,w} |C_c,h,w| / q_max (floored as in ``quantize_int8``) and
-    q = clip(round(C / s_c), -q_max, q_max). At ``bits = 8`` this is ``quantize_int8``.
-
-    Args:
-        x: (B, C, ...) float message.
-        bits: 2 .. 16.
-    Returns:
-        q: (B, C, ...) int32 codes in [-q_max, q_max]; scales: (B, C) float32.
-    """
-    if not 2 <= int(bits) <= 16:
-        raise ValueError(f"quantize_symmetric: bits must be in 2..16, got {bits}")
-    if x.dim() < 2:
-        raise ValueError(f"quantize_symmetric: expected (B, C, ...), got {tuple(x.shape)}")
-    q, scales = symmetric_codes(x, 2 ** (int(bits) - 1) - 1)  # (B, C, ...), (B, C)
-    return q.to(torch.int32), scales
-
-
-def dequantize_symmetric(q: torch.Tensor, scales: torch.Tensor) -> torch.Tensor:
-    """Reconstruction C_bar = s_c q for codes of any bit width: (B, C, ...) float32."""
-    return q.float() * scales.reshape(scales.shape + (1,) * (q.dim() - 2))
-
-
-def packed_message_nbytes(channels: int, height: int, width: int, bits: int = 8) -> int:
-    """Bytes of a b-bit message packed tightly: ceil(C H W b / 8) codes + C float32 scales."""
-    return math.ceil(channels * height * width * int(bits) / 8) + 4 * channels
-
-
-def rate_distortion(message: torch.Tensor, bits: int, channels: int | None = None, hz: float = 2.0) -> dict:
-    """Bytes and reconstruction error of sending the first ``channels`` channels at ``bits`` bits.
-
-    Channels not sent are reconstructed as zero, so their whole energy counts as error. This
-    shows how bytes scale with C_m and b for ONE trained message; a model trained with a
-    narrower message would spread its information differently.
-
-    Args:
-        message: (C, H, W) or (1, C, H, W) float message C^i.
-        bits: bit width b. channels: channels sent (default all). hz: messages per second.
-    Returns:
-        dict bits, channels, bytes (per message), bytes_per_s, rel_error (||C_bar - C|| / ||C||),
-        rmse.
-    """
-    m = message if message.dim() == 4 else message[None]  # (1, C, H, W)
-    c_all, h, w = m.shape[1:]
-    c = c_all if channels is None else int(channels)
-    if not 1 <= c <= c_all:
-        raise ValueError(f"rate_distortion: channels must be in 1..{c_all}, got {channels}")
-    recon = torch.zeros_like(m, dtype=torch.float32)
-    recon[:, :c] = dequantize_symmetric(*quantize_symmetric(m[:, :c], bits))  # (1, c, H, W)
-    err = (recon - m.float()).flatten()
-    nbytes = packed_message_nbytes(c, h, w, bits)
-    return {"bits": int(bits), "channels": c, "bytes": nbytes, "bytes_per_s": nbytes * hz,
-            "rel_error": float(err.norm() / m.float().norm().clamp_min(1e-12)),
-            "rmse": float(err.pow(2).mean().sqrt())}
-
-
-def rate_distortion_table(message: torch.Tensor, bits=(2, 3, 4, 6, 8), channels=None, hz: float = 2.0) -> list[dict]:
-    """:func:`rate_distortion` for every (bits, channels) pair; channels default 1..C."""
-    c_all = (message if message.dim() == 3 else message[0]).shape[0]
-    chans = channels if channels is not None else range(1, c_all + 1)
-    return [rate_distortion(message, b, c, hz) for b in bits for c in chans]
 
 
 # --------------------------------------------------------------------------- widget plumbing
@@ -151,19 +93,10 @@ def quantization_figure(message: torch.Tensor, grid, bits: int, channels: int, c
     m = message if message.dim() == 3 else message[0]  # (C, H, W)
     c_all, h, w = m.shape
     recon = dequantize_symmetric(*quantize_symmetric(m[None], bits))[0]  # (C, H, W)
-    fig = Figure(figsize=(11.0, 3.2))
-    ax = fig.subplots(1, 4, gridspec_kw={"width_ratios": [1, 1, 1, 1.6]})
     k = min(channel, c_all - 1)
-    lim = float(m[k].abs().max().clamp_min(1e-12))
-    viz.bev_image(ax[0], m[k], grid, cmap="RdBu_r", vmin=-lim, vmax=lim, title=f"C^i channel {k}", labels=False)
-    viz.bev_image(ax[1], recon[k], grid, cmap="RdBu_r", vmin=-lim, vmax=lim, title=f"{bits}-bit C_bar",
-                  labels=False)
-    viz.bev_image(ax[2], recon[k] - m[k], grid, cmap="RdBu_r", vmin=-lim / 8, vmax=lim / 8,
-                  title="error (x8 colour scale)", labels=False)
     point = rate_distortion(m, bits, channels, hz)
-    viz.rate_distortion_plot(ax[3], rate_distortion_table(m, hz=hz), point,
-                             dense_bytes=dense_message_nbytes(c_all, h, w) * hz)
-    fig.tight_layout()
+    fig = viz.quantization_error_figure(m[k], recon[k], grid, k, bits, rate_distortion_table(m, hz=hz), point,
+                                dense_bytes=dense_message_nbytes(c_all, h, w) * hz)
     return fig, point
 
 
@@ -191,15 +124,8 @@ def quantization_explorer(message: torch.Tensor, grid, hz: float = 2.0):
 
 def reliability_figure(r_spa, grid, dt: float, tau_c: float, infra_xy=None) -> tuple[Figure, float]:
     """Figure for :func:`reliability_explorer`: kappa(dt) and R = kappa R_spa. Returns (Figure, kappa)."""
-    from .model.fusion import temporal_confidence
-
     kappa = temporal_confidence(float(dt), float(tau_c))
-    fig = Figure(figsize=(10.0, 3.6))
-    ax = fig.subplots(1, 3, gridspec_kw={"width_ratios": [1.3, 1, 1]})
-    viz.kappa_curve(ax[0], tau_c, dt_mark=dt)
-    viz.reliability_map(ax[1], r_spa, grid, infra_xy, title="R_spa (learned)", colorbar=False)
-    viz.reliability_map(ax[2], kappa * viz.as_numpy(r_spa), grid, infra_xy, title="R = kappa R_spa")
-    fig.tight_layout()
+    fig = viz.reliability_kappa_figure(r_spa, kappa * viz.as_numpy(r_spa), grid, tau_c, dt, infra_xy)
     return fig, kappa
 
 
@@ -222,16 +148,14 @@ def reliability_explorer(r_spa, grid, dt: float = 0.1, tau_c: float = 0.5, infra
     return _live(controls, draw)
 
 
+def displacement_index(radius: int, di: int, dj: int) -> int:
+    """Index of the displacement (di, dj) in ``encoder.displacements(radius)`` (di outer, dj inner)."""
+    return (di + radius) * (2 * radius + 1) + (dj + radius)
+
+
 def correlation_figure(corr, radius: int, grid, di: int, dj: int) -> Figure:
     """One displacement slice K(x, delta) of a local correlation volume ((2r+1)^2, h, w)."""
-    c = viz.as_numpy(corr)
-    k = (di + radius) * (2 * radius + 1) + (dj + radius)  # index in displacements(radius)
-    fig = Figure(figsize=(4.2, 4.2))
-    ax = fig.subplots()
-    viz.bev_image(ax, c[k], grid, cmap="RdBu_r", vmin=-1, vmax=1, colorbar=True, label="cosine",
-                  title=f"K(x, delta = ({di}, {dj}) cells)")
-    fig.tight_layout()
-    return fig
+    return viz.correlation_slice_figure(viz.as_numpy(corr)[displacement_index(radius, di, dj)], grid, di, dj)
 
 
 def correlation_explorer(corr, radius: int, grid):
@@ -246,7 +170,7 @@ def correlation_explorer(corr, radius: int, grid):
     c = viz.as_numpy(corr)
 
     def draw(di, dj):
-        k = (di + radius) * (2 * radius + 1) + (dj + radius)
+        k = displacement_index(radius, di, dj)
         return correlation_figure(corr, radius, grid, di, dj), f"mean K = {c[k].mean():.3f}"
 
     return _live(controls, draw)
@@ -256,14 +180,7 @@ def mode_figure(modes, cv_prior, rho, k: int, selected: int | None = None) -> Fi
     """Candidate k split into its two parts: rho_k p^cv and the residual (eq:trajectory_candidate)."""
     m, cv = viz.as_numpy(modes), viz.as_numpy(cv_prior)
     r = float(viz.as_numpy(rho).reshape(-1)[k])
-    fig = Figure(figsize=(4.6, 4.6))
-    ax = fig.subplots()
-    viz.trajectories(ax, modes=m, selected=selected, cv_prior=cv, legend=False)
-    viz._line(ax, r * cv, ":", "k", f"rho_k p_cv (rho = {r:.2f})", lw=1.5)
-    viz._line(ax, m[k], "o-", viz.COLORS["refined"], f"candidate {k}", lw=1.8)
-    ax.legend(fontsize=7, loc="best")
-    fig.tight_layout()
-    return fig
+    return viz.mode_split_figure(m, cv, r * cv, r, k, selected)
 
 
 def mode_explorer(modes, cv_prior, rho, selected: int | None = None):
@@ -291,6 +208,27 @@ def _dropdown(description: str, options, value):
     return W.Dropdown(options=options, value=value, description=description, style=SLIDER_STYLE)
 
 
+def corridor_comparison(corridor, grid, occ_full, occ_muted, gt, steps=None, world_valid=None, rsu_boxes=None,
+                         step_dt: float = 0.5) -> dict:
+    """One sample's corridor views and IoUs with the full and the muted message.
+
+    Args: as :func:`draw_corridor_row`.
+    Returns:
+        dict view_full, view_muted, iou_full, iou_muted (percent, this sample), rsu_in_corridor, and
+        steps (the 1-based steps used).
+    """
+    steps = tuple(steps) if steps is not None else C.horizon_steps(step_dt)
+    full = C.corridor_slice(corridor, grid, occ_full, gt, steps, step_dt=step_dt)
+    muted = C.corridor_slice(corridor, grid, occ_muted, gt, steps, step_dt=step_dt)
+    mask, idx = C.corridor_bins(corridor, grid) >= 0, [s - 1 for s in steps]
+    valid = None if world_valid is None else viz.as_numpy(world_valid)[idx] > 0.5
+    iou = {name: C.pooled_iou(*C.iou_counts(viz.as_numpy(o)[idx], viz.as_numpy(gt)[idx] > 0.5, mask, valid))
+           for name, o in (("full", occ_full), ("muted", occ_muted))}
+    inside = int(C.boxes_in_corridor(corridor, rsu_boxes, grid).sum()) if rsu_boxes is not None else 0
+    return {"view_full": full, "view_muted": muted, "iou_full": iou["full"], "iou_muted": iou["muted"],
+            "rsu_in_corridor": inside, "steps": steps}
+
+
 def draw_corridor_row(axes, corridor, lanes: dict, grid, occ_full, occ_muted, gt, steps=None, world_valid=None,
                       rsu_boxes=None, step_dt: float = 0.5) -> dict:
     """One sample in three Axes: the corridor on the BEV, then the space-time slices muted and full.
@@ -304,47 +242,22 @@ def draw_corridor_row(axes, corridor, lanes: dict, grid, occ_full, occ_muted, gt
     Returns:
         dict view_full, view_muted, iou_full, iou_muted (percent, this sample), rsu_in_corridor.
     """
-    from . import corridor as C
-
-    steps = tuple(steps) if steps is not None else C.horizon_steps(step_dt)
-    full = C.corridor_slice(corridor, grid, occ_full, gt, steps, step_dt=step_dt)
-    muted = C.corridor_slice(corridor, grid, occ_muted, gt, steps, step_dt=step_dt)
-    mask, idx = C.corridor_bins(corridor, grid) >= 0, [s - 1 for s in steps]
-    valid = None if world_valid is None else viz.as_numpy(world_valid)[idx] > 0.5
-    iou = {name: C.pooled_iou(*C.iou_counts(viz.as_numpy(o)[idx], viz.as_numpy(gt)[idx] > 0.5, mask, valid))
-           for name, o in (("full", occ_full), ("muted", occ_muted))}
-    _corridor_bev(axes[0], lanes, grid, corridor, gt, steps[-1], step_dt, rsu_boxes)
-    viz.spacetime_panel(axes[1], muted, title="roadside message muted in the world branch", colorbar=False)
-    viz.spacetime_panel(axes[2], full, title="full cooperative message")
-    inside = int(C.boxes_in_corridor(corridor, rsu_boxes, grid).sum()) if rsu_boxes is not None else 0
-    return {"view_full": full, "view_muted": muted, "iou_full": iou["full"], "iou_muted": iou["muted"],
-            "rsu_in_corridor": inside}
+    info = corridor_comparison(corridor, grid, occ_full, occ_muted, gt, steps, world_valid, rsu_boxes,
+                               step_dt)
+    last = info.pop("steps")[-1]
+    viz.corridor_row(axes, lanes, grid, corridor, gt, last, info["view_muted"], info["view_full"], rsu_boxes,
+                     step_dt)
+    return info
 
 
-def _corridor_bev(ax, lanes: dict, grid, cor, gt, step: int, step_dt: float, rsu_boxes=None) -> None:
-    """Lanes (grey, the corridor's lane darker), the corridor, true occupancy at ``step``, RSU-only actors."""
-    g = viz._grid(grid)
-    for name, line in lanes.items():
-        strong = name == cor.lane_id
-        ax.plot(line[:, 1], line[:, 0], "-", color="0.3" if strong else "0.75", lw=1.4 if strong else 0.7)
-    o = viz.as_numpy(gt)[step - 1]
-    if o.max() > 0.5:
-        cx, cy = g.cell_centers_np()
-        ax.contour(cy, cx, o, levels=[0.5], colors="tab:blue", linewidths=0.8)
-    if rsu_boxes is not None and len(rsu_boxes):
-        viz.boxes_bev(ax, rsu_boxes, color="tab:red", lw=1.0, label="seen by the RSU only (now)")
-    viz.corridor_outline(ax, cor)
-    viz.bev_axes(ax, g, f"lane {cor.lane_id or cor.lane}; true occupancy at {step * step_dt:g} s (blue)")
-    viz.ego_marker(ax)
-    ax.legend(loc="lower right", fontsize=6)
-
-
-def corridor_figure(corridor, lanes: dict, grid, occ_full, occ_muted, gt, **kw) -> tuple[Figure, dict]:
+def corridor_figure(corridor, lanes: dict, grid, occ_full, occ_muted, gt, steps=None, world_valid=None,
+                    rsu_boxes=None, step_dt: float = 0.5) -> tuple[Figure, dict]:
     """:func:`draw_corridor_row` in a fresh 1 x 3 Figure. Returns (Figure, its info dict)."""
-    fig = Figure(figsize=(14.0, 4.2))
-    axes = fig.subplots(1, 3, gridspec_kw={"width_ratios": [1.0, 1.25, 1.45]})
-    info = draw_corridor_row(axes, corridor, lanes, grid, occ_full, occ_muted, gt, **kw)
-    fig.tight_layout()
+    info = corridor_comparison(corridor, grid, occ_full, occ_muted, gt, steps, world_valid, rsu_boxes,
+                               step_dt)
+    last = info.pop("steps")[-1]
+    fig = viz.corridor_row_figure(lanes, grid, corridor, gt, last, info["view_muted"], info["view_full"],
+                                  rsu_boxes, step_dt)
     return fig, info
 
 
@@ -359,8 +272,6 @@ def corridor_explorer(dataset, runs: dict, grid, sample: int | None = None, lane
     Returns:
         ipywidgets VBox (attributes figure, readout, refresh, controls).
     """
-    from . import corridor as C
-
     order = [int(i) for i in runs["indices"]]
     first = order[0] if sample is None else int(sample)
 
@@ -403,23 +314,9 @@ def ablation_figure(outputs: dict, variant: str, sample: dict, grid, step: int =
     Returns:
         (Figure, dict max_abs_occ_diff, traj_shift_m (at the last step), iou_reference, iou_variant).
     """
-    from .metrics import occupied_iou
-
     ref, var = outputs[reference], outputs[variant]
-    fig = Figure(figsize=(14.0, 4.0))
-    ax = fig.subplots(1, 4)
-    for a, name, out in ((ax[0], reference, ref), (ax[1], variant, var)):
-        viz.occupancy_panel(a, out["occ"][step - 1], grid, gt=sample["occ"][step - 1],
-                            background=sample["drivable"][0], title=f"{name}: occupancy at {step * step_dt:g} s")
-    diff = viz.as_numpy(var["occ"][step - 1]) - viz.as_numpy(ref["occ"][step - 1])
-    lim = max(float(np.abs(diff).max()), 1e-6)
-    viz.bev_image(ax[2], diff, grid, cmap="RdBu_r", vmin=-lim, vmax=lim, colorbar=True,
-                  title=f"{variant} minus {reference}")
-    viz.trajectories(ax[3], gt=sample["traj"], prelim=ref["traj_prelim"], refined=ref["traj"], legend=False,
-                     title=f"plans: {reference} (red), {variant} (purple)")
-    viz._line(ax[3], var["traj"], "v-", "tab:purple", f"{variant} refined", lw=1.2)
-    ax[3].legend(fontsize=7, loc="best")
-    fig.tight_layout()
+    diff = viz.as_numpy(var["occ"][step - 1]) - viz.as_numpy(ref["occ"][step - 1])  # (X, Y)
+    fig = viz.ablation_compare_figure(ref, var, reference, variant, diff, sample, grid, step, step_dt)
     valid = torch.ones(1, ref["occ"].shape[0], dtype=torch.bool)
     iou = {name: occupied_iou(o["occ"][None], sample["occ"][None], valid, threshold, steps=(step,))["avg"]
            for name, o in (("ref", ref), ("var", var))}
@@ -463,8 +360,6 @@ def edit_plan(traj: torch.Tensor, speed_scale: float = 1.0, lateral_offset: floa
     Returns:
         (..., T, 2) edited waypoints, metres.
     """
-    from .model.planner import horizon_fraction
-
     h = horizon_fraction(traj.shape[-2], traj.device, traj.dtype)  # (T,)
     return speed_scale * traj + torch.stack([torch.zeros_like(h), lateral_offset * h], dim=-1)  # (..., T, 2)
 
@@ -479,13 +374,12 @@ def world_under_plan(model, scene: dict, traj: torch.Tensor) -> dict:
     Returns:
         the world model's output dict (occ, flow, motion_conf, world_tokens, ...).
     """
-    from .model.planner import action_sequence
-
     return model.world(scene["F_w"], scene["F_h"], scene["Z"].mean(dim=1), traj, action_sequence(traj))
 
 
 def world_features(world, scene: dict, traj: torch.Tensor) -> dict:
-    """The world model's intermediate maps for a plan, as ``WorldModel.forward`` computes them.
+    """The world model's intermediate maps for a plan: ``WorldModel.features``, with the inputs of
+    :func:`world_under_plan`.
 
     U (eq:world_base), e^a (eq:action_embedding; None without action conditioning), gamma and beta
     (eq:affine_parameters), the FiLM scale and shift (eq:action_time_modulation), and the decoded
@@ -494,16 +388,7 @@ def world_features(world, scene: dict, traj: torch.Tensor) -> dict:
     Args:
         world: a WorldModel. scene: ``model.scene(batch)``. traj: (B, T, 2) metres.
     """
-    from .model.planner import action_sequence
-
-    F_w, F_h, z_bar = scene["F_w"], scene["F_h"], scene["Z"].mean(dim=1)
-    U = world.world_base(F_w, z_bar)  # (B, C, h, w)
-    e_a = world.action_embedding(traj, action_sequence(traj)) if world.uses_action else None  # (B, T, d)
-    gamma, beta = world.affine_parameters(e_a, F_w.shape[0])  # (B, T, C) each
-    scale, shift = world.modulation(gamma, beta)  # (B, T, C) each
-    H_o = world.occ_fuse(world.occ_core(U, scale, shift), F_h)  # (B*T, Cd, X, Y)
-    H_v = world.flow_fuse(world.flow_core(U, scale, shift), F_h)  # (B*T, Cd, X, Y)
-    return dict(U=U, e_a=e_a, gamma=gamma, beta=beta, scale=scale, shift=shift, H_o=H_o, H_v=H_v)
+    return world.features(scene["F_w"], scene["F_h"], scene["Z"].mean(dim=1), traj, action_sequence(traj))
 
 
 def occupancy_change(base: torch.Tensor, edited: torch.Tensor, threshold: float = 0.30) -> dict:
@@ -530,21 +415,9 @@ def action_world_figure(model, scene: dict, traj: torch.Tensor, grid, speed_scal
     base = base if base is not None else world_under_plan(model, scene, traj)
     edited = edit_plan(traj, speed_scale, lateral_offset)  # (1, T, 2)
     o0, o1 = base["occ"][0, step - 1], world_under_plan(model, scene, edited)["occ"][0, step - 1]  # (X, Y)
-    fig = Figure(figsize=(12.0, 4.6))
-    ax = fig.subplots(1, 3)
-    viz.occupancy_panel(ax[0], o0, grid, gt=gt, background=background, title=f"planner's plan, {step * dt:g} s")
-    viz.occupancy_panel(ax[1], o1, grid, gt=gt, background=background,
-                        title=f"speed x{speed_scale:.2f}, lateral {lateral_offset:+.1f} m")
-    diff = viz.as_numpy(o1 - o0)
-    lim = max(float(np.abs(diff).max()), 1e-3)
-    viz.bev_image(ax[2], diff, grid, cmap="RdBu_r", vmin=-lim, vmax=lim, title="edited - planner's", colorbar=True,
-                  label="dO")
-    for a in ax:
-        viz._line(a, traj[0], "s-", viz.COLORS["prelim"], "planner's P(0)", lw=1.2)
-    for a in ax[1:]:
-        viz._line(a, edited[0], "^-", viz.COLORS["refined"], "edited plan", lw=1.2)
-    ax[2].legend(loc="lower right", fontsize=7)
-    fig.tight_layout()
+    fig = viz.action_edit_figure(o0, o1, viz.as_numpy(o1 - o0), traj[0], edited[0], grid, gt, background,
+                                f"planner's plan, {step * dt:g} s",
+                                f"speed x{speed_scale:.2f}, lateral {lateral_offset:+.1f} m")
     stats = occupancy_change(o0, o1)
     stats["end"] = tuple(float(v) for v in edited[0, -1])
     return fig, stats
@@ -586,22 +459,11 @@ def deadzone_figure(flow_raw, motion_conf, grid, d0: float, d_max: float, eps: f
         (Figure, stats): kept (fraction of moving raw cells whose flow survives), mean_raw and
         mean_shrunk (mean lengths over the grid, metres).
     """
-    from .model.world import adaptive_deadzone, flow_shrinkage
-
     raw, m = torch.as_tensor(flow_raw).float(), torch.as_tensor(motion_conf).float()
     dead = adaptive_deadzone(m, d0, d_max)  # (X, Y)
     shrunk = flow_shrinkage(raw, dead, eps)  # (2, X, Y)
     n_raw, n_s = raw.norm(dim=0), shrunk.norm(dim=0)  # (X, Y)
-    vmax = max(float(n_raw.max()), 1e-3)
-    fig = Figure(figsize=(13.0, 3.6))
-    ax = fig.subplots(1, 4)
-    viz.bev_image(ax[0], m, grid, cmap="viridis", vmin=0, vmax=1, title="motion confidence m", labels=False)
-    viz.bev_image(ax[1], dead, grid, cmap="viridis", vmin=0, vmax=d0 + d_max, title="dead-zone d (m)",
-                  colorbar=True, labels=False)
-    viz.bev_image(ax[2], n_raw, grid, cmap="magma", vmin=0, vmax=vmax, title="||V^r|| (m)", labels=False)
-    viz.bev_image(ax[3], n_s, grid, cmap="magma", vmin=0, vmax=vmax, title="||V^s|| (m)", colorbar=True,
-                  labels=False)
-    fig.tight_layout()
+    fig = viz.deadzone_maps_figure(m, dead, n_raw, n_s, grid, d0 + d_max)
     moving = n_raw > 0
     kept = float((n_s[moving] > 0).float().mean()) if bool(moving.any()) else 0.0
     return fig, {"kept": kept, "mean_raw": float(n_raw.mean()), "mean_shrunk": float(n_s.mean())}
@@ -645,18 +507,10 @@ def warp_figure(field: torch.Tensor, grid, dx: float, dy: float, center=(0.0, 0.
     Returns:
         (Figure, stats): mass_before, mass_after (cell sums), shift (dx, dy) of the centroid, metres.
     """
-    from .model.world import warp_bev
-
     f = torch.as_tensor(field).float()
     out = warp_bev(f[None], constant_flow(grid, dx, dy), grid)[0]  # (X, Y)
-    fig = Figure(figsize=(8.4, 4.2))
-    ax = fig.subplots(1, 2)
-    viz.bev_image(ax[0], f, grid, cmap="Reds", vmin=0, vmax=1, title="O_prev")
-    viz.bev_image(ax[1], out, grid, cmap="Reds", vmin=0, vmax=1, title=f"W(O_prev, V), V = ({dx:+.2f}, {dy:+.2f}) m")
-    viz.flow_panel(ax[1], constant_flow(grid, dx, dy)[0], grid, mask=f > 0.5, stride=2)
-    for a in ax:
-        viz.zoom_bev(a, center[0], center[1], radius)
-    fig.tight_layout()
+    fig = viz.warp_compare_figure(f, out, constant_flow(grid, dx, dy)[0], f > 0.5, grid,
+                        f"W(O_prev, V), V = ({dx:+.2f}, {dy:+.2f}) m", center, radius)
     (x0, y0), (x1, y1) = field_centroid(f, grid), field_centroid(out, grid)
     return fig, {"mass_before": float(f.sum()), "mass_after": float(out.sum()), "shift": (x1 - x0, y1 - y0)}
 
@@ -677,8 +531,6 @@ def warp_explorer(field: torch.Tensor, grid, center=(0.0, 0.0), radius: float = 
 
 def refinement_bound(refiner, T: int) -> torch.Tensor:
     """The correction bound s_ref h_tau^gamma_r per axis (eq:trajectory_correction): (T, 2) metres."""
-    from .model.planner import horizon_fraction
-
     h = horizon_fraction(T, refiner.s_ref.device, refiner.s_ref.dtype)  # (T,)
     return refiner.s_ref * h[:, None] ** refiner.cfg.gamma_r
 
@@ -700,13 +552,10 @@ def refinement_figure(model, scene: dict, plan: dict, grid, speed_scale: float =
     prelim = edit_plan(plan["traj_prelim"], speed_scale, lateral_offset)  # (1, T, 2)
     world = world_under_plan(model, scene, prelim)
     ref = model.refiner(prelim, plan["q_selected"], world["world_tokens"])
-    fig = Figure(figsize=(10.0, 4.6))
-    ax = fig.subplots(1, 2)
-    viz.refinement_panel(ax[0], prelim[0], ref["traj"][0], grid, occ=world["occ"][0, step - 1],
-                         title=f"occupancy at {step * dt:g} s under the edited P(0)")
-    viz.correction_profile(ax[1], ref["traj_delta"][0], refinement_bound(model.refiner, prelim.shape[1]), dt)
-    fig.tight_layout()
-    delta = ref["traj_delta"][0]
+    delta = ref["traj_delta"][0]  # (T, 2)
+    fig = viz.refinement_correction_figure(prelim[0], ref["traj"][0], world["occ"][0, step - 1], delta,
+                              refinement_bound(model.refiner, prelim.shape[1]), grid,
+                              f"occupancy at {step * dt:g} s under the edited P(0)", dt)
     return fig, {"max_correction": float(delta.abs().max()), "final": tuple(float(v) for v in delta[-1])}
 
 
@@ -736,18 +585,9 @@ def loss_balance_figure(parts: dict, world: float = 1.0, flow: float = 2.0) -> t
     contrib = viz.loss_contributions(parts, world, flow)
     sums = {g: sum(contrib[k] for k in keys) for g, keys in viz.LOSS_GROUPS.items()}
     total = sum(sums.values())
-    fig = Figure(figsize=(8.0, 3.2))
-    ax = fig.subplots(1, 2)
-    colors = [viz.LOSS_COLORS[g] for g in sums]
-    ax[0].bar(list(sums), [v / max(total, 1e-12) for v in sums.values()], color=colors)
-    ax[0].set_ylabel("share of the total")
-    ax[0].set_ylim(0, 1)
-    ax[0].set_title(f"lambda_world = {world:.2f}, lambda_flow = {flow:.2f}", fontsize=9)
-    ax[1].bar(list(sums), list(sums.values()), color=colors)
-    ax[1].set_ylabel("contribution to the total")
-    ax[1].set_title(f"total {total:.3f}", fontsize=9)
-    fig.tight_layout()
-    return fig, {"total": total, **{g: v / max(total, 1e-12) for g, v in sums.items()}}
+    shares = {g: v / max(total, 1e-12) for g, v in sums.items()}
+    fig = viz.loss_share_figure(sums, shares, total, f"lambda_world = {world:.2f}, lambda_flow = {flow:.2f}")
+    return fig, {"total": total, **shares}
 
 
 def loss_balance_explorer(parts: dict, world: float = 1.0, flow: float = 2.0):

@@ -35,8 +35,9 @@ from IPython.display import display
 
 from v2xwam_lite import viz
 from v2xwam_lite.data import points_to_bev
+from v2xwam_lite.data.pair import pair_geometry, temporal_confidence
 from v2xwam_lite.geometry import BEVGrid
-from v2xwam_lite.model.fusion import effective_message, pair_geometry, temporal_confidence
+from v2xwam_lite.model.fusion import effective_message
 from v2xwam_lite.notebooks import (above_ground, batch_of, calibration_errors, clouds_in_ego, ground_height,
                                    load_default_model, open_dataset)
 from v2xwam_lite.widgets import reliability_explorer, reliability_figure

@@ -116,7 +116,7 @@ for step in cfg.report_steps:
 with torch.no_grad():
     gamma, beta = world.affine_parameters(e_a, 1)  # (1, T, C) each
     scale, shift = world.modulation(gamma, beta)  # (1, T, C) each
-    U_tau = world.modulate(U, gamma, beta)  # (1, T, C, h, w)
+    U_tau = world.modulate(U, gamma, beta).dense()  # (1, T, C, h, w)
     proj = world.occ_core.proj
     folded = proj(U, scale, shift)  # (T, C_core, h, w)
     unfolded = F.conv2d(U_tau.flatten(0, 1), proj.proj.weight, proj.proj.bias)

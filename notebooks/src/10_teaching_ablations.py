@@ -38,7 +38,7 @@ from v2xwam_lite.metrics import occupied_iou
 from v2xwam_lite.model.comm import config_message_nbytes
 from v2xwam_lite.model.wam import V2XWAM
 from v2xwam_lite.notebooks import batch_of, load_default_model, open_dataset, pick, sample_commands
-from v2xwam_lite.train import load_model_state
+from v2xwam_lite.checkpoint import load_model_state
 from v2xwam_lite.widgets import ablation_explorer, ablation_figure, edit_plan, world_under_plan
 
 # %% [markdown]
@@ -279,7 +279,7 @@ assert out_ego["message_bytes"] == 0 and out_ego["message_q"] is None
 # seven and writes the table (`v2xwam_lite/ablate.py`):
 #
 # ```bash
-# python -m v2xwam_lite synth --out train48 --scenes 48 --seed 1 --duration 20 --pcd-precision half
+# python -m v2xwam_lite synth --out train48 --scenes 48 --seed 1 --duration 20
 # python -m v2xwam_lite ablate --data train48 --cache-dir cache48 --out runs/ablate --seeds 0 1
 # ```
 #

@@ -1,9 +1,10 @@
 """PCD v0.7 point clouds: read and write ``ascii``, ``binary`` and ``binary_compressed``.
 
 The V2X-Seq-SPD point clouds are PCD files with fields ``x y z intensity``
-(V2X_SEQ_SPD_FORMAT.md section 6). This module reads any field order, extra fields,
-``F``/``U``/``I`` types of size 1, 2, 4 or 8 and drops rows holding NaN. It writes
-``x y z intensity`` as float32.
+(V2X_SEQ_SPD_FORMAT.md section 6). This module reads any field order, extra fields and the
+types the PCD format defines (``F`` of size 4 or 8, ``U``/``I`` of size 1, 2, 4 or 8), and
+drops rows holding NaN. It writes ``x y z intensity`` as ``F`` size 4 (float32), intensity on
+the 0-255 scale of the real dataset, as PCL, Open3D and pypcd4 read them.
 
 LZF (the ``binary_compressed`` codec) is implemented here in NumPy and plain Python so
 that the library needs no compiled extension. ``binary_compressed`` stores the fields
@@ -19,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 ENCODINGS = ("ascii", "binary", "binary_compressed")
-_TYPES = {("F", 2): "<f2", ("F", 4): "<f4", ("F", 8): "<f8",
+_TYPES = {("F", 4): "<f4", ("F", 8): "<f8",
           ("U", 1): "<u1", ("U", 2): "<u2", ("U", 4): "<u4", ("U", 8): "<u8",
           ("I", 1): "<i1", ("I", 2): "<i2", ("I", 4): "<i4", ("I", 8): "<i8"}
 
@@ -279,6 +280,9 @@ def _parse_fields(header: dict, path) -> tuple[list[str], np.dtype, list[int], i
                          f"{len(names)}, {len(sizes)}, {len(types)}, {len(counts)})")
     formats = []
     for name, t, s, c in zip(names, types, sizes, counts):
+        if (t, s) == ("F", 2):
+            raise ValueError(f"{path}: PCD field {name!r} has TYPE F SIZE 2, which the PCD format does not "
+                             "define (floats are 4 or 8 bytes); write the cloud again with float32 fields")
         if (t, s) not in _TYPES:
             raise ValueError(f"{path}: unsupported PCD field {name!r}: TYPE {t} SIZE {s}")
         if c < 1:
@@ -318,7 +322,7 @@ def _decode_binary(body: bytes, dtype: np.dtype, npts: int, path) -> dict[int, n
     if len(body) < need:
         raise ValueError(f"{path}: truncated PCD: {len(body)} data bytes, {need} needed for {npts} points")
     rec = np.frombuffer(body, dtype=dtype, count=npts)
-    return {k: rec[f"f{k}"].reshape(npts, -1) for k in range(len(dtype))}
+    return {k: rec[f"f{k}"].reshape(npts, int(np.prod(dtype[k].shape or (1,)))) for k in range(len(dtype))}
 
 
 def _decode_compressed(body: bytes, dtype: np.dtype, npts: int, path) -> dict[int, np.ndarray]:
@@ -385,56 +389,36 @@ def read_pcd(path) -> np.ndarray:
     return out[~np.isnan(out).any(axis=1)]
 
 
-PRECISIONS = {
-    # name: (SIZE, TYPE, numpy dtypes of x, y, z, intensity)
-    "float32": ("4 4 4 4", "F F F F", ("<f4", "<f4", "<f4", "<f4")),
-    # coordinates as float16 (6 cm steps at 100 m, far below a 0.78 m BEV cell) and 0-255 intensity as
-    # uint8: 7 bytes a point instead of 16, for shipping small subsets
-    "half": ("2 2 2 1", "F F F U", ("<f2", "<f2", "<f2", "u1")),
-}
+_HEADER = ("# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z intensity\n"
+           "SIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 1\nWIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\n"
+           "POINTS {n}\nDATA {data}\n")
 
 
-def _header_text(n: int, data: str, precision: str = "float32") -> str:
-    size, types, _ = PRECISIONS[precision]
-    return ("# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z intensity\n"
-            f"SIZE {size}\nTYPE {types}\nCOUNT 1 1 1 1\n"
-            f"WIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA {data}\n")
-
-
-def write_pcd(path, points, data: str = "binary", precision: str = "float32") -> None:
-    """Write points as a PCD v0.7 file with fields ``x y z intensity``.
+def write_pcd(path, points, data: str = "binary") -> None:
+    """Write points as a PCD v0.7 file with float32 fields ``x y z intensity`` (SIZE 4, TYPE F).
 
     Args:
         path: output file.
-        points: (N, 3) or (N, 4) array x, y, z[, intensity]; intensity 0 when absent.
+        points: (N, 3) or (N, 4) array x, y, z (metres)[, intensity (0-255)]; intensity 0
+            when absent. Values are stored as float32.
         data: ``"ascii"``, ``"binary"`` or ``"binary_compressed"``.
-        precision: ``"float32"`` (four float32 fields) or ``"half"`` (float16 x, y, z and
-            uint8 intensity, clipped to 0-255).
     """
     if data not in ENCODINGS:
         raise ValueError(f"{path}: unknown PCD DATA encoding {data!r} (expected one of {ENCODINGS})")
-    if precision not in PRECISIONS:
-        raise ValueError(f"{path}: unknown PCD precision {precision!r} (expected one of {tuple(PRECISIONS)})")
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] not in (3, 4):
         raise ValueError(f"{path}: points must be (N, 3) or (N, 4), got shape {pts.shape}")
-    dtypes = PRECISIONS[precision][2]
-    cols = [pts[:, k] if k < pts.shape[1] else np.zeros(len(pts)) for k in range(4)]
-    if precision == "half":
-        cols[3] = np.clip(np.rint(cols[3]), 0, 255)
-    table = np.empty(len(pts), dtype=[(n, t) for n, t in zip("xyzi", dtypes)])  # (N,) records
-    for name, col in zip("xyzi", cols):
-        table[name] = col
-    head = _header_text(len(pts), data, precision).encode("ascii")
+    table = np.zeros((len(pts), 4), dtype="<f4")  # (N, 4) x, y, z, intensity
+    table[:, :pts.shape[1]] = pts
+    head = _HEADER.format(n=len(pts), data=data).encode("ascii")
     if data == "ascii":
         buf = io.BytesIO()
-        fmt = ["%.9g"] * 3 + (["%d"] if precision == "half" else ["%.9g"])  # float32 round trip is exact
-        np.savetxt(buf, np.stack([table[n].astype(np.float64) for n in "xyzi"], 1), fmt=fmt)
+        np.savetxt(buf, table.astype(np.float64), fmt="%.9g")  # 9 digits: float32 round trip is exact
         body = buf.getvalue()
     elif data == "binary":
-        body = table.tobytes()
+        body = table.tobytes()  # row-major records x y z intensity
     else:
-        block = b"".join(np.ascontiguousarray(table[n]).tobytes() for n in "xyzi")  # all x, then all y, ...
+        block = np.ascontiguousarray(table.T).tobytes()  # column-wise: all x, then all y, ...
         packed = lzf_compress(block)
         body = struct.pack("<II", len(packed), len(block)) + packed
     Path(path).write_bytes(head + body)

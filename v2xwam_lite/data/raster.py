@@ -18,10 +18,9 @@ import math
 
 import cv2
 import numpy as np
-from matplotlib.path import Path
 
 from ..config import GridConfig
-from ..geometry import BEVGrid, Transform3D, box_corners_2d, points_in_boxes_2d
+from ..geometry import BEVGrid, Transform3D, box_corners_2d, points_in_boxes_2d, points_in_polygon
 
 _SHIFT = 8                # fillPoly fixed-point fraction bits: 1/256 of a cell
 _SCALE = float(1 << _SHIFT)
@@ -123,7 +122,7 @@ def _polygon_cells(g: BEVGrid, poly_ego: np.ndarray) -> tuple[np.ndarray, np.nda
     """Cells (i, j) whose centre lies inside a (possibly non-convex) ego-frame polygon (P, 2)."""
     ii, jj = _proposed_cells(g, _pixel_coords(g, poly_ego[:, 0], poly_ego[:, 1]))
     cx, cy = g.cell_to_metric(ii + 0.5, jj + 0.5)
-    inside = Path(poly_ego).contains_points(np.column_stack([cx, cy]))
+    inside = points_in_polygon(cx, cy, poly_ego)
     return ii[inside], jj[inside]
 
 

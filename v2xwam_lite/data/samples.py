@@ -50,12 +50,14 @@ from torch.utils.data import Dataset
 
 from ..config import GridConfig
 from ..geometry import BEVGrid, Transform3D, points_in_boxes_2d, wrap_angle
-from ..model.fusion import temporal_confidence  # eq:temporal_confidence, shared with the model
+from .pair import pose_pair_geometry
 from .raster import box_id_raster, drivable_raster, flow_targets, points_to_bev, rasterize_boxes
-from .spd import SIDE_DIRS, Box3D, SPDLayout
+from .spd_read import DATA_INFO, SIDE_DIRS, Box3D, SPDLayout
 
 VEHICLE_CLASSES = ("Car", "Truck", "Van", "Bus")
 DYNAMIC_CLASSES = VEHICLE_CLASSES + ("Pedestrian", "Cyclist", "Tricyclist", "Motorcyclist", "Barrowlist")
+# the obstacles of the UniV2X evaluation: their converter maps the four cyclist classes to "bicycle"
+UNIV2X_CLASSES = VEHICLE_CLASSES + ("Cyclist", "Tricyclist", "Motorcyclist", "Barrowlist")
 EGO_LENGTH, EGO_WIDTH = 4.084, 1.85     # ego footprint, metres (format doc section 4.2)
 MATCH_TOL = 0.06                        # seconds: a frame within this of the wanted time is taken
 # Roadside frames arrive with their own latency, which drifts from frame to frame (tens to hundreds
@@ -65,27 +67,15 @@ INFRA_MATCH_TOL = 0.25
 FOLLOW, LEFT, RIGHT, STOP = 0, 1, 2, 3
 TURN_DEG = 35.0                         # heading change that makes a turn command
 STOP_DIST = 15.0                        # metres: a destination this close means stop
-CACHE_VERSION = 2                       # bump whenever the builder changes what a sample holds
+CACHE_VERSION = 3                       # bump whenever the builder changes what a sample holds
 _NO_TRACK = ("", "-1")
 
 
+class EmptySplitError(ValueError):
+    """A data split that yields no sample (the command line reports it in one line)."""
+
+
 # --------------------------------------------------------------------------- small pieces
-def pair_geometry(inf_to_ego: Transform3D, dt: float, tau_c: float) -> np.ndarray:
-    """g_t = [dx, dy, sin dpsi, cos dpsi, dt, kappa_t] (eq:pair_geometry).
-
-    Args:
-        inf_to_ego: infrastructure LiDAR -> current ego frame; (dx, dy) is its
-            translation and dpsi its yaw (the infra LiDAR pose in the ego frame).
-        dt: t_inf - t_veh, seconds.
-        tau_c: temporal-confidence constant, seconds.
-    Returns:
-        (6,) float32.
-    """
-    dpsi = inf_to_ego.yaw
-    return np.array([inf_to_ego.t[0], inf_to_ego.t[1], math.sin(dpsi), math.cos(dpsi), dt,
-                     temporal_confidence(dt, tau_c)], dtype=np.float32)
-
-
 def route_command(dest_xy, dest_yaw: float, turn_deg: float = TURN_DEG, stop_dist: float = STOP_DIST) -> int:
     """High-level command from the sequence destination in the current ego frame.
 
@@ -201,11 +191,18 @@ class SPDDataset(Dataset):
         tau_c: temporal-confidence constant of eq:temporal_confidence, seconds.
         cache_dir: optional folder for built samples (see :meth:`cache_path`).
         verbose: print what was skipped when indexing.
+        split_file: the split JSON (default root/cooperative-split-data-spd.json; the real dataset
+            lacks it: it ships with the DAIR-V2X and UniV2X code).
+        strict: raise FileNotFoundError naming the first missing file (calibration, point cloud,
+            image or label) instead of skipping or degrading the samples that need it.
 
     Attributes:
         specs: one :class:`SampleSpec` per sample.
         skipped: counts of current frames that give no sample: ``history`` (too short),
             ``future`` (too short), ``missing_files`` (a needed point cloud, image or pose file absent).
+        missing_files: the path of every missing file the index met, in order:
+            vehicle files skip the sample, infrastructure files make it infra_valid False or leave a
+            history slot zero, cooperative label files make those steps world_valid False.
         short_sequences: ids of the sequences in which no frame has H history and T future
             steps (counted and named in :meth:`summary`, which ``verbose`` prints).
         missing_infra: samples with infra_valid False. missing_map: samples without a map.
@@ -214,13 +211,14 @@ class SPDDataset(Dataset):
 
     def __init__(self, root, split: str = "train", grid: GridConfig | None = None, history: int = 4,
                  horizon: int = 10, step_dt: float = 0.5, img_size: int = 224, tau_c: float = 0.5,
-                 cache_dir=None, verbose: bool = True):
+                 cache_dir=None, verbose: bool = True, split_file=None, strict: bool = False):
         if history < 1 or horizon < 1 or step_dt <= 0 or img_size < 1 or tau_c <= 0:
             raise ValueError(f"SPDDataset: history, horizon, step_dt, img_size and tau_c must be positive "
                              f"(got {history}, {horizon}, {step_dt}, {img_size}, {tau_c})")
         self.root = Path(root)
         self.split = split
-        self.layout = SPDLayout(self.root)
+        self.layout = SPDLayout(self.root, split_file=split_file)
+        self.strict = strict
         self.grid_cfg = grid or GridConfig()
         self.grid = BEVGrid(self.grid_cfg)
         self.history, self.horizon, self.step_dt = history, horizon, step_dt
@@ -230,14 +228,15 @@ class SPDDataset(Dataset):
         self._clouds: OrderedDict = OrderedDict()
         self._clouds_max = 2 * history + 2
         self._file_ok: dict = {}
+        self.missing_files: list[str] = []
         self.skipped = {"history": 0, "future": 0, "missing_files": 0}
         self.missing_infra = self.missing_map = self.partial_infra_history = 0
         self.short_sequences: list[str] = []
         self.specs = self._index()
         if not self.specs:
-            from ..train import EmptySplitError  # a ValueError the command line reports in one line
             raise EmptySplitError(f"SPDDataset: no samples in {self.root} for split {split!r}: "
-                                  f"{self._span_text()} (skipped frames: {self.skipped})")
+                                  f"{self._span_text()} (skipped frames: {self.skipped})"
+                                  f"{self._missing_text()}")
         if verbose:
             print(self.summary())
 
@@ -247,12 +246,20 @@ class SPDDataset(Dataset):
         return (f"{len(self.short_sequences)} sequence(s) too short for {self.history} history and "
                 f"{self.horizon} future steps at {self.step_dt} s" + (f" ({ids})" if ids else ""))
 
+    def _missing_text(self, first: int = 3) -> str:
+        """"; missing files (n): the first few", or "" when none is missing."""
+        if not self.missing_files:
+            return ""
+        more = ", ..." if len(self.missing_files) > first else ""
+        return f"; missing files ({len(self.missing_files)}): {', '.join(self.missing_files[:first])}{more}"
+
     def summary(self) -> str:
-        """One line: samples, skipped frames and missing infrastructure/maps."""
+        """One line: samples, skipped frames, missing infrastructure/maps and the first missing files."""
         short = f"; {self._span_text()} (skipped)" if self.short_sequences else ""
         return (f"SPDDataset({self.root}, split={self.split!r}): {len(self.specs)} samples; skipped "
                 f"{self.skipped}; without infra partner {self.missing_infra}; without map "
-                f"{self.missing_map}; partial infra history {self.partial_infra_history}{short}")
+                f"{self.missing_map}; partial infra history {self.partial_infra_history}{short}"
+                f"{self._missing_text()}")
 
     def __len__(self) -> int:
         return len(self.specs)
@@ -261,16 +268,43 @@ class SPDDataset(Dataset):
     def _times(self, side: str, frames: list[str]) -> np.ndarray:
         return np.array([self.layout.timestamp(side, f) for f in frames])
 
+    def _missing(self, entry: str, error: Exception) -> None:
+        """A needed file is missing: raise ``error`` in strict mode, else keep ``entry`` for the summary."""
+        if self.strict:
+            raise error
+        self.missing_files.append(entry)
+
     def _has_files(self, side: str, frame: str, keys: tuple) -> bool:
-        """Do the files that a frame's data_info record names under ``keys`` exist? (memoized)"""
+        """Do the files that a frame's data_info record names under ``keys`` exist? (memoized)
+
+        A frame absent from data_info has no files (a missing partner, not a missing file).
+        """
         rec = (self.layout.vehicle if side == "vehicle" else self.layout.infra).get(frame)
         if rec is None:
             return False
         for key in keys:
-            if (side, frame, key) not in self._file_ok:
-                path = self.root / SIDE_DIRS[side] / str(rec.get(key, ""))
-                self._file_ok[side, frame, key] = key in rec and path.is_file()
+            if (side, frame, key) in self._file_ok:
+                continue
+            path = self.root / SIDE_DIRS[side] / str(rec.get(key, ""))
+            self._file_ok[side, frame, key] = ok = key in rec and path.is_file()
+            info = self.root / DATA_INFO[side]
+            if key not in rec:
+                text = f"{info}: {side} frame {frame} lacks key '{key}'"
+                self._missing(text, ValueError(text))
+            elif not ok:
+                self._missing(str(path), FileNotFoundError(
+                    f"{path} does not exist (key '{key}' of {side} frame {frame} in {info})"))
         return all(self._file_ok[side, frame, key] for key in keys)
+
+    def _has_labels(self, frames: list) -> None:
+        """Name the cooperative label files of ``frames`` that are missing (memoized)."""
+        for frame in dict.fromkeys(frames):
+            if ("cooperative", frame, "label") not in self._file_ok:
+                path = self.root / "cooperative" / "label" / f"{frame}.json"
+                self._file_ok["cooperative", frame, "label"] = ok = path.is_file()
+                if not ok:
+                    self._missing(str(path), FileNotFoundError(
+                        f"{path} does not exist (the cooperative labels of vehicle frame {frame})"))
 
     def _index(self) -> list[SampleSpec]:
         seqs = self.layout.sequences()
@@ -302,6 +336,7 @@ class SPDDataset(Dataset):
         if not self._vehicle_files_ok(frame, history, past + future + [frames[-1]]):
             self.skipped["missing_files"] += 1
             return None
+        self._has_labels([frame, past[-2]] + future)
         infra, offset, infra_history = self._infra_spec(frame, infra_seqs)
         map_name = self._map_name(frame, infra)
         self.missing_map += map_name == ""
@@ -399,7 +434,7 @@ class SPDDataset(Dataset):
             if f is not None:
                 bev[k] = self._bev(self.points("infrastructure", f), lay.infra_to_vehicle(f, spec.frame, spec.offset))
         dt = lay.timestamp("infrastructure", spec.infra) - lay.timestamp("vehicle", spec.frame)
-        g = pair_geometry(lay.infra_to_vehicle(spec.infra, spec.frame, spec.offset), dt, self.tau_c)
+        g = pose_pair_geometry(lay.infra_to_vehicle(spec.infra, spec.frame, spec.offset), dt, self.tau_c)
         return {"img_inf": image_tensor(lay.image("infrastructure", spec.infra), S), "bev_inf": bev,
                 "pair_geometry": torch.from_numpy(g), "infra_valid": torch.tensor(True)}
 
@@ -451,7 +486,9 @@ class SPDDataset(Dataset):
         Returns:
             traj (T, 2), traj_valid (T,) bool, occ_present (X, Y), occ (T, X, Y), world_valid
             (T,) bool, flow (T, 2, X, Y), flow_valid (T, X, Y) bool, agents (T, N, 5),
-            agents_valid (T, N) bool, agents_present (M, 7), agents_present_valid (M,) bool.
+            agents_valid (T, N) bool, agents_present (M, 7), agents_present_valid (M,) bool,
+            agents_univ2x (T + 1, N', 5) and agents_univ2x_valid (T + 1, N') bool: the boxes of
+            UNIV2X_CLASSES at steps 0 (present) .. T, one slot per track, gaps not filled.
         """
         steps = [spec.frame] + spec.future
         labels = [self.step_labels(spec, f) for f in steps]
@@ -467,19 +504,21 @@ class SPDDataset(Dataset):
                "flow_valid": torch.from_numpy(np.stack([v for _, v in flows]))}
         out.update(self._agents(labels[1:]))
         out.update(self._agents_present(spec, labels[0]))
+        univ2x = self._agents(labels, UNIV2X_CLASSES)
+        out.update(agents_univ2x=univ2x["agents"], agents_univ2x_valid=univ2x["agents_valid"])
         return out
 
-    def _agents(self, future: list) -> dict:
-        """Future vehicle-class boxes (T, N, 5) with one slot per track, and their mask (T, N)."""
+    def _agents(self, labels: list, classes: tuple = VEHICLE_CLASSES) -> dict:
+        """Boxes of ``classes`` at each of S steps (S, N, 5), one slot per track, and their mask (S, N)."""
         slots: dict[str, int] = {}
         rows = []
-        for tau, lab in enumerate(future):
+        for tau, lab in enumerate(labels):
             for k in range(len(lab.tracks) if lab is not None else 0):
-                if lab.types[k] in VEHICLE_CLASSES:
+                if lab.types[k] in classes:
                     key = lab.tracks[k] if lab.tracks[k] not in _NO_TRACK else f"untracked/{tau}/{k}"
                     rows.append((tau, slots.setdefault(key, len(slots)), lab.boxes[k]))
-        agents = torch.zeros(self.horizon, len(slots), 5)
-        valid = torch.zeros(self.horizon, len(slots), dtype=torch.bool)
+        agents = torch.zeros(len(labels), len(slots), 5)
+        valid = torch.zeros(len(labels), len(slots), dtype=torch.bool)
         for tau, n, box in rows:
             if not valid[tau, n]:                                          # first of duplicates
                 agents[tau, n], valid[tau, n] = torch.from_numpy(box).float(), True
@@ -579,7 +618,8 @@ class SPDDataset(Dataset):
 
 
 # --------------------------------------------------------------------------- collate
-_PAD_AXIS = {"agents": 1, "agents_valid": 1, "agents_present": 0, "agents_present_valid": 0}
+_PAD_AXIS = {"agents": 1, "agents_valid": 1, "agents_present": 0, "agents_present_valid": 0,
+             "agents_univ2x": 1, "agents_univ2x_valid": 1}
 
 
 def _pad(t: torch.Tensor, axis: int, n: int) -> torch.Tensor:
@@ -592,8 +632,8 @@ def collate(samples: list[dict]) -> dict:
     """Stack samples into a batch; actor axes padded to the batch maximum (at least 1).
 
     ``agents``/``agents_valid`` pad N (axis 1 of (T, N, ...)), ``agents_present``/
-    ``agents_present_valid`` their own N; padding is zeros / False. ``meta`` becomes a
-    dict of lists.
+    ``agents_present_valid`` and ``agents_univ2x``/``agents_univ2x_valid`` their own N;
+    padding is zeros / False. ``meta`` becomes a dict of lists.
     """
     if not samples:
         raise ValueError("collate: empty list of samples")

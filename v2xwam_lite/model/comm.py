@@ -10,8 +10,14 @@ pass is the quantized communication and the message encoder receives an identity
 
 ``cfg.dense_fusion = True`` is the communication baseline: the message is sent as dense
 float32 without quantization (4 C_m H_m W_m bytes, no scales).
+
+For teaching, :func:`quantize_symmetric` is the same channel-wise quantizer at any bit width b
+(q_max = 2^(b-1) - 1; at 8 bits exactly :func:`quantize_int8`), and :func:`rate_distortion` counts
+the bytes and the reconstruction error of sending a message at b bits with fewer channels.
 """
 from __future__ import annotations
+
+import math
 
 import torch
 import torch.nn as nn
@@ -93,6 +99,74 @@ def config_message_nbytes(cfg: ModelConfig) -> int:
     return dense_message_nbytes(*size) if cfg.dense_fusion else message_nbytes(*size)
 
 
+# --------------------------------------------------------------------------- b-bit teaching quantizer
+def quantize_symmetric(x: torch.Tensor, bits: int = 8) -> tuple[torch.Tensor, torch.Tensor]:
+    """Channel-wise symmetric b-bit quantization (eq:quantization with q_max = 2^(b-1) - 1).
+
+    s_c = max_{h,w} |C_c,h,w| / q_max (floored as in ``quantize_int8``) and
+    q = clip(round(C / s_c), -q_max, q_max). At ``bits = 8`` this is ``quantize_int8``.
+
+    Args:
+        x: (B, C, ...) float message.
+        bits: 2 .. 16.
+    Returns:
+        q: (B, C, ...) int32 codes in [-q_max, q_max]; scales: (B, C) float32.
+    """
+    if not 2 <= int(bits) <= 16:
+        raise ValueError(f"quantize_symmetric: bits must be in 2..16, got {bits}")
+    if x.dim() < 2:
+        raise ValueError(f"quantize_symmetric: expected (B, C, ...), got {tuple(x.shape)}")
+    q, scales = symmetric_codes(x, 2 ** (int(bits) - 1) - 1)  # (B, C, ...), (B, C)
+    return q.to(torch.int32), scales
+
+
+def dequantize_symmetric(q: torch.Tensor, scales: torch.Tensor) -> torch.Tensor:
+    """Reconstruction C_bar = s_c q for codes of any bit width: (B, C, ...) float32."""
+    return q.float() * scales.reshape(scales.shape + (1,) * (q.dim() - 2))
+
+
+def packed_message_nbytes(channels: int, height: int, width: int, bits: int = 8) -> int:
+    """Bytes of a b-bit message packed tightly: ceil(C H W b / 8) codes + C float32 scales."""
+    return math.ceil(channels * height * width * int(bits) / 8) + 4 * channels
+
+
+def rate_distortion(message: torch.Tensor, bits: int, channels: int | None = None, hz: float = 2.0) -> dict:
+    """Bytes and reconstruction error of sending the first ``channels`` channels at ``bits`` bits.
+
+    Channels not sent are reconstructed as zero, so their whole energy counts as error. This
+    shows how bytes scale with C_m and b for ONE trained message; a model trained with a
+    narrower message would spread its information differently.
+
+    Args:
+        message: (C, H, W) or (1, C, H, W) float message C^i.
+        bits: bit width b. channels: channels sent (default all). hz: messages per second.
+    Returns:
+        dict bits, channels, bytes (per message), bytes_per_s, rel_error (||C_bar - C|| / ||C||),
+        rmse.
+    """
+    m = message if message.dim() == 4 else message[None]  # (1, C, H, W)
+    c_all, h, w = m.shape[1:]
+    c = c_all if channels is None else int(channels)
+    if not 1 <= c <= c_all:
+        raise ValueError(f"rate_distortion: channels must be in 1..{c_all}, got {channels}")
+    recon = torch.zeros_like(m, dtype=torch.float32)
+    recon[:, :c] = dequantize_symmetric(*quantize_symmetric(m[:, :c], bits))  # (1, c, H, W)
+    err = (recon - m.float()).flatten()
+    nbytes = packed_message_nbytes(c, h, w, bits)
+    return {"bits": int(bits), "channels": c, "bytes": nbytes, "bytes_per_s": nbytes * hz,
+            "rel_error": float(err.norm() / m.float().norm().clamp_min(1e-12)),
+            "rmse": float(err.pow(2).mean().sqrt())}
+
+
+def rate_distortion_table(message: torch.Tensor, bits=(2, 3, 4, 6, 8), channels=None,
+                          hz: float = 2.0) -> list[dict]:
+    """:func:`rate_distortion` for every (bits, channels) pair; channels default 1..C."""
+    c_all = (message if message.dim() == 3 else message[0]).shape[0]
+    chans = channels if channels is not None else range(1, c_all + 1)
+    return [rate_distortion(message, b, c, hz) for b in bits for c in chans]
+
+
+# --------------------------------------------------------------------------- the link
 class MessageEncoder(nn.Module):
     """Projection of the infrastructure feature I (B, Cb, h, w) into C^i (B, C_m, H_m, W_m).
 

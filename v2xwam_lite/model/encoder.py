@@ -20,8 +20,8 @@ along the batch axis and encoded in one call):
 
 The full-grid "high-resolution ego BEV feature" used for F^h (Sec. 3.2.2) is a shallow
 full-resolution 3 x 3 stem on the current frame and its latest difference [B_t; dB_t] (ego
-only; the paper does not specify it, and a stem on all 3H + 3(H-1) channels at 128 x 128 costs
-about 5x more on CPU for little gain, the detail being in the latest frame).
+only; not given in the paper; chosen because the full-resolution detail is in the latest frame,
+and a stem on all 3H + 3(H-1) channels costs far more: benchmarks/README.md).
 
 ``cfg.temporal = False`` ("w/o Temporal Modeling"): the encoder input is the current frame
 ``B_t`` alone (3 channels: no history frames, no differences), the per-frame encoder, the
@@ -29,15 +29,21 @@ local correlation and ``f_mot`` are not built, and ``G = G_base``. The high-reso
 sees only ``B_t``. The ego position history (a condition token, latent.py) is kept.
 
 Tensor index convention: ``[..., i, j]`` with i along x (forward) and j along y (left).
+
+Kernels (kernels.py, each equal to the plain expression it names): :func:`space_to_depth`,
+:func:`channel_normalize`, the correlation volume, and the bilinear upsampling shared with fusion.py.
 """
 from __future__ import annotations
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-from torch.autograd.function import once_differentiable
 
 from ..config import ModelConfig
+from .kernels import (channel_normalize, shifted_inner_products, space_to_depth,  # noqa: F401
+                      upsample_bilinear)
+
+# upsample_bilinear is not used here: fusion.py takes it from here with the other shared blocks
 
 
 # --------------------------------------------------------------------------- building blocks
@@ -52,24 +58,11 @@ def conv_norm_act(c_in: int, c_out: int, kernel: int = 1) -> nn.Sequential:
                          nn.GroupNorm(norm_groups(c_out), c_out), nn.GELU())
 
 
-def space_to_depth(x: torch.Tensor, factor: int) -> torch.Tensor:
-    """(B, C, X, Y) -> (B, C k^2, X / k, Y / k), same channel order as ``F.pixel_unshuffle``.
-
-    Written as view + permute + reshape, which runs about twice as fast as ``pixel_unshuffle``
-    on CPU.
-    """
-    b, c, x_, y_ = x.shape
-    if x_ % factor or y_ % factor:
-        raise ValueError(f"space_to_depth: size {x_}x{y_} is not divisible by {factor}")
-    x = x.reshape(b, c, x_ // factor, factor, y_ // factor, factor).permute(0, 1, 3, 5, 2, 4)
-    return x.reshape(b, c * factor * factor, x_ // factor, y_ // factor)
-
-
 class PatchConv(nn.Module):
     """A k x k convolution with stride k (k = ``factor``), computed as space-to-depth + 1 x 1 conv.
 
-    The same function class as ``nn.Conv2d(c_in, c_out, factor, stride=factor)``; the
-    space-to-depth form runs about twice as fast on CPU for the few-channel BEV input.
+    Equal to ``nn.Conv2d(c_in, c_out, k, stride=k)`` with weight ``proj.weight.view(c_out, c_in, k, k)``
+    and the same bias: output channel o at cell (i, j) is b_o + sum_{c,a,b} W_{o,c,a,b} x_c(k i + a, k j + b).
     """
 
     def __init__(self, c_in: int, c_out: int, factor: int):
@@ -84,7 +77,7 @@ class PatchConv(nn.Module):
 
 
 class DWBlock(nn.Module):
-    """Cheap residual block: depthwise 3 x 3, GroupNorm, pointwise 1 x 1, GELU, residual."""
+    """Depthwise-separable residual block: depthwise 3 x 3, GroupNorm, pointwise 1 x 1, GELU, residual."""
 
     def __init__(self, channels: int):
         super().__init__()
@@ -94,52 +87,6 @@ class DWBlock(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return x + F.gelu(self.pw(self.norm(self.dw(x))))  # (B, C, h, w)
-
-
-def _upsample2x_adjoint(g: torch.Tensor, dim: int) -> torch.Tensor:
-    """Adjoint of 1-D x2 bilinear upsampling (align_corners=False) along ``dim``: 2n -> n cells.
-
-    Output n receives 3/4 of g[2n], g[2n+1] and 1/4 of g[2n-1], g[2n+2]; a border cell's missing
-    outer neighbour is the border sample itself (the forward clamps there).
-    """
-    def sl(s):
-        idx = [slice(None)] * g.dim()
-        idx[dim] = s
-        return tuple(idx)
-
-    even, odd = g[sl(slice(0, None, 2))], g[sl(slice(1, None, 2))]  # g[2n], g[2n+1]
-    out = (even + odd).mul_(0.75)
-    out[sl(slice(1, None))].add_(odd[sl(slice(None, -1))], alpha=0.25)    # g[2n-1]
-    out[sl(slice(None, -1))].add_(even[sl(slice(1, None))], alpha=0.25)   # g[2n+2]
-    out[sl(slice(0, 1))].add_(even[sl(slice(0, 1))], alpha=0.25)          # border: g[-1] := g[0]
-    out[sl(slice(-1, None))].add_(odd[sl(slice(-1, None))], alpha=0.25)   # border: g[2N] := g[2N-1]
-    return out
-
-
-class _Upsample2x(torch.autograd.Function):
-    """Bilinear x2 upsampling (align_corners=False): ``F.interpolate``'s forward, a separable backward.
-
-    The adjoint of x2 bilinear upsampling filters the gradient with [1, 3, 3, 1] / 4 at stride 2
-    along each axis (:func:`_upsample2x_adjoint`). As strided slices it beats PyTorch's
-    scatter-based backward on CPU (see ``benchmarks/step_kernels.py``), with the same values up
-    to float32 rounding.
-    """
-
-    @staticmethod
-    def forward(ctx, x):
-        return F.interpolate(x, size=(2 * x.shape[-2], 2 * x.shape[-1]), mode="bilinear", align_corners=False)
-
-    @staticmethod
-    @once_differentiable
-    def backward(ctx, grad):
-        return _upsample2x_adjoint(_upsample2x_adjoint(grad, -1), -2)  # (N, C, h, w)
-
-
-def upsample_bilinear(x: torch.Tensor, size) -> torch.Tensor:
-    """``F.interpolate(x, size, mode="bilinear", align_corners=False)``; x2 with a faster backward."""
-    if tuple(size) == (2 * x.shape[-2], 2 * x.shape[-1]):
-        return _Upsample2x.apply(x)
-    return F.interpolate(x, size=size, mode="bilinear", align_corners=False)
 
 
 def feature_stride(cfg: ModelConfig) -> int:
@@ -200,55 +147,13 @@ def displacements(radius: int) -> list[tuple[int, int]]:
     return [(di, dj) for di in range(-radius, radius + 1) for dj in range(-radius, radius + 1)]
 
 
-class _ShiftedInnerProducts(torch.autograd.Function):
-    """sum_c a_c(x) b_c(x + delta) for every delta in Omega, with zero padding outside the map.
-
-    A custom backward accumulates both gradients in place over the displacements; autograd
-    through 2 (2r+1)^2 slices would allocate a zero-padded gradient per slice (4x slower on CPU).
-    """
-
-    @staticmethod
-    def forward(ctx, a, b, radius: int):
-        h, w = a.shape[-2:]
-        padded = F.pad(b, (radius, radius, radius, radius))  # (B, C, h+2r, w+2r)
-        out = a.new_empty(a.shape[0], (2 * radius + 1) ** 2, h, w)  # (B, |Omega|, h, w)
-        for k, (di, dj) in enumerate(displacements(radius)):
-            shifted = padded[..., radius + di:radius + di + h, radius + dj:radius + dj + w]  # b(x + delta)
-            torch.sum(a * shifted, dim=1, out=out[:, k])
-        ctx.save_for_backward(a, padded)
-        ctx.radius = radius
-        return out
-
-    @staticmethod
-    @once_differentiable
-    def backward(ctx, grad):
-        a, padded = ctx.saved_tensors
-        r, (h, w) = ctx.radius, a.shape[-2:]
-        grad_a, grad_padded = torch.zeros_like(a), torch.zeros_like(padded)
-        for k, (di, dj) in enumerate(displacements(r)):
-            window = (Ellipsis, slice(r + di, r + di + h), slice(r + dj, r + dj + w))
-            grad_a.addcmul_(grad[:, k:k + 1], padded[window])
-            grad_padded[window].addcmul_(grad[:, k:k + 1], a)
-        return grad_a, grad_padded[..., r:r + h, r:r + w], None
-
-
-def channel_normalize(x: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
-    """N(x) = x / max(||x||_2, eps) over the channel axis (B, C, h, w), as ``F.normalize(x, dim=1)``.
-
-    The norm is written as a square root of a channel sum: on CPU, ``F.normalize``'s vector-norm
-    reduction over a non-innermost axis of a few channels is ~5x slower, forward and backward
-    (``benchmarks/step_kernels.py``). The two agree to float32 rounding. The clamp comes before the root (sqrt(max(s, eps^2)) =
-    max(sqrt(s), eps)) so that an all-zero cell gets gradient 0, not 0 / 0.
-    """
-    return x / x.square().sum(dim=1, keepdim=True).clamp_min(eps * eps).sqrt()
-
-
 def local_correlation(u_plus: torch.Tensor, u_minus: torch.Tensor, radius: int) -> torch.Tensor:
     """Local correlation K(x, delta) = <N(U^+(x)), N(U^-(x + delta))> (eq:local_correlation).
 
-    N is channel-wise L2 normalization; U^- is read with zero padding outside the map, so
-    displacements that leave the map give 0. One loop over the (2r+1)^2 displacements, none
-    over pixels.
+    N is channel-wise L2 normalization, N(u) = u / max(||u||_2, eps) (:func:`channel_normalize`);
+    U^- is read with zero padding outside the map, so displacements that leave the map give 0.
+    The volume is ``sum_c N(U^+)_c(x) N(U^-)_c(x + delta)`` for every delta, computed by
+    :func:`~v2xwam_lite.model.kernels.shifted_inner_products`.
 
     Args:
         u_plus, u_minus: (B, C, h, w) features of the latest and the previous BEV frame.
@@ -258,7 +163,7 @@ def local_correlation(u_plus: torch.Tensor, u_minus: torch.Tensor, radius: int) 
         ``displacements(radius)[k]`` = (di, dj) in cells of the feature map.
     """
     n_plus, n_minus = channel_normalize(u_plus), channel_normalize(u_minus)  # (B, C, h, w)
-    return _ShiftedInnerProducts.apply(n_plus, n_minus, radius)  # (B, (2r+1)^2, h, w)
+    return shifted_inner_products(n_plus, n_minus, displacements(radius))  # (B, (2r+1)^2, h, w)
 
 
 # --------------------------------------------------------------------------- temporal BEV encoder

@@ -1,4 +1,4 @@
-"""Sec. 3.2.2 reliability-aware V2X fusion (eq:pair_geometry .. eq:world_feature) and F^h.
+"""Sec. 3.2.2 reliability-aware V2X fusion (eq:spatial_reliability .. eq:world_feature) and F^h.
 
 After decoding, the infrastructure message C^d is weighted by a reliability map
 ``R = kappa_t R_spa`` (temporal confidence times a learned spatial map) and fused with the ego
@@ -10,58 +10,23 @@ so that sample receives no infrastructure contribution (R reported for it is 0 a
 ``cfg.reliability = False`` ("w/o Reliability"): R = 1 everywhere (neither kappa nor R_spa).
 ``cfg.use_infra = False`` ("Ego Only"): the modules here are built without the message inputs.
 
-The pair geometry g_t is built by the data pipeline (data/samples.py); the model reads
-``kappa_t = g_t[..., 5]`` and feeds the normalized g_t to a condition token (latent.py).
+The pair geometry g_t, with the temporal confidence kappa_t as its last entry, is built by the
+data pipeline (data/pair.py); the model reads ``kappa_t = g_t[..., KAPPA_INDEX]`` from the batch
+(it never recomputes it) and feeds the normalized g_t to a condition token (latent.py).
 """
 from __future__ import annotations
-
-import math
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
 from ..config import GridConfig, ModelConfig
+from ..contract import KAPPA_INDEX
 from .encoder import (DWBlock, PatchConv, conv_norm_act, feature_stride, norm_groups,
                       upsample_bilinear)
 
-KAPPA_INDEX = 5  # position of kappa_t in g_t
 
-
-# --------------------------------------------------------------------------- eq:pair_geometry
-def temporal_confidence(dt, tau_c: float):
-    """Temporal confidence kappa_t = exp(-|dt| / tau_c) (eq:temporal_confidence).
-
-    Args:
-        dt: sensor timestamp difference in seconds (float, numpy array or tensor).
-        tau_c: time constant in seconds (``ModelConfig.tau_c``).
-    Returns:
-        kappa in (0, 1], same type as ``dt``.
-    """
-    if tau_c <= 0:
-        raise ValueError(f"temporal_confidence: tau_c must be > 0, got {tau_c}")
-    if isinstance(dt, torch.Tensor):
-        return torch.exp(-dt.abs() / tau_c)
-    if isinstance(dt, (int, float)):
-        return math.exp(-abs(dt) / tau_c)
-    import numpy as np
-    return np.exp(-np.abs(dt) / tau_c)
-
-
-def pair_geometry(dx, dy, dpsi, dt, tau_c: float) -> torch.Tensor:
-    """Pair geometry g_t = [dx, dy, sin dpsi, cos dpsi, dt, kappa_t] (eq:pair_geometry).
-
-    Args:
-        dx, dy: infrastructure position relative to the ego, metres, ego frame (tensors (...)).
-        dpsi: relative yaw in radians; dt: timestamp difference in seconds.
-        tau_c: time constant of :func:`temporal_confidence`.
-    Returns:
-        (..., 6) float tensor.
-    """
-    dx, dy, dpsi, dt = (torch.as_tensor(v, dtype=torch.float32) for v in (dx, dy, dpsi, dt))
-    return torch.stack([dx, dy, torch.sin(dpsi), torch.cos(dpsi), dt, temporal_confidence(dt, tau_c)], dim=-1)
-
-
+# --------------------------------------------------------------------------- g_t as the model reads it
 def normalize_pair_geometry(g: torch.Tensor, grid: GridConfig, tau_c: float) -> torch.Tensor:
     """Normalized g_t for the condition token: dx, dy over the grid extent, dt over tau_c.
 
@@ -73,7 +38,7 @@ def normalize_pair_geometry(g: torch.Tensor, grid: GridConfig, tau_c: float) -> 
 
 
 def pair_kappa(g: torch.Tensor) -> torch.Tensor:
-    """kappa_t read from the pair geometry (B, 6) -> (B,)."""
+    """kappa_t as the batch carries it: the last entry of the pair geometry, (B, 6) -> (B,)."""
     return g[..., KAPPA_INDEX]
 
 
@@ -121,7 +86,8 @@ class MapEncoder(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         cb = cfg.bev_channels
-        self.net = nn.Sequential(PatchConv(1, cb, feature_stride(cfg)), nn.GroupNorm(norm_groups(cb), cb), nn.GELU())
+        self.net = nn.Sequential(PatchConv(1, cb, feature_stride(cfg)), nn.GroupNorm(norm_groups(cb), cb),
+                                 nn.GELU())
 
     def forward(self, drivable: torch.Tensor) -> torch.Tensor:
         return self.net(drivable)  # (B, Cb, h, w)

@@ -25,72 +25,15 @@ import torch
 import torch.nn as nn
 
 from ..config import ModelConfig
+from ..contract import validate_batch  # the batch contract; importable from here as before
 from .comm import V2XChannel, config_message_nbytes
 from .encoder import AgentEncoder
 from .fusion import (HighResFeature, MapEncoder, SceneFusion, SpatialReliability, WorldFeature,
                      effective_message, normalize_pair_geometry, pair_kappa)
-from .latent import N_COMMANDS, ConditionTokens, SceneResampler, SceneTokenizer
+from .latent import ConditionTokens, SceneResampler, SceneTokenizer
 from .planner import MultimodalPlanner
 from .refine import Refiner, route_gradient
 from .world import WorldModel
-
-INFRA_KEYS = ("img_inf", "bev_inf", "pair_geometry", "infra_valid")
-
-
-# --------------------------------------------------------------------------- input contract
-def input_spec(cfg: ModelConfig) -> dict[str, tuple[tuple[int, ...], str]]:
-    """Per-sample shape and dtype kind ("float", "int", "bool") of every model input (DESIGN.md 4)."""
-    s, h, c, grid = cfg.img_size, cfg.history, cfg.bev_in, (cfg.grid.nx, cfg.grid.ny)
-    return {"img_ego": ((3, s, s), "float"), "img_inf": ((3, s, s), "float"),
-            "bev_ego": ((h, c) + grid, "float"), "bev_inf": ((h, c) + grid, "float"),
-            "ego_hist": ((h, 2), "float"), "ego_state": ((5,), "float"), "command": ((), "int"),
-            "pair_geometry": ((6,), "float"), "drivable": ((1,) + grid, "float"),
-            "infra_valid": ((), "bool")}
-
-
-def _dtype_kind(x: torch.Tensor) -> str:
-    if x.dtype == torch.bool:
-        return "bool"
-    return "float" if x.is_floating_point() else "int"
-
-
-def _check_key(batch: dict, key: str, shape: tuple, kind: str, b: int, dtype=None) -> None:
-    """Raise ValueError if batch[key] is not a finite tensor of shape (b,) + shape and that kind
-    (float tensors of ``dtype`` when it is given)."""
-    x = batch[key]
-    if not isinstance(x, torch.Tensor):
-        raise ValueError(f"batch[{key!r}] must be a torch.Tensor, got {type(x).__name__}")
-    if tuple(x.shape) != (b,) + shape:
-        raise ValueError(f"batch[{key!r}] must have shape {(b,) + shape}, got {tuple(x.shape)}")
-    if _dtype_kind(x) != kind:
-        raise ValueError(f"batch[{key!r}] must be a {kind} tensor, got {x.dtype}")
-    if kind == "float" and dtype is not None and x.dtype != dtype:
-        raise ValueError(f"batch[{key!r}] is {x.dtype} but the model's weights are {dtype}")
-    if kind == "float" and not torch.isfinite(x).all():
-        raise ValueError(f"batch[{key!r}] contains non-finite values (NaN or inf)")
-
-
-def validate_batch(batch: dict, cfg: ModelConfig, dtype: torch.dtype | None = None) -> None:
-    """Check the model inputs of a collated batch before any computation.
-
-    Raises ValueError naming the key for a missing key, a wrong shape or dtype, a non-finite
-    value or a route command outside 0..3. Without ``cfg.use_infra`` the infrastructure keys
-    may be absent (they are checked when present). ``dtype``: if given, the floating-point
-    dtype every float input must have (the model passes its weights' dtype).
-    """
-    if not isinstance(batch, dict):
-        raise ValueError(f"batch must be a dict of tensors, got {type(batch).__name__}")
-    spec = input_spec(cfg)
-    missing = [k for k in spec if k not in batch and (cfg.use_infra or k not in INFRA_KEYS)]
-    if missing:
-        raise ValueError(f"batch is missing key(s) {missing} of the input contract")
-    b = batch["bev_ego"].shape[0] if isinstance(batch["bev_ego"], torch.Tensor) and batch["bev_ego"].dim() else -1
-    for key, (shape, kind) in spec.items():
-        if key in batch:
-            _check_key(batch, key, shape, kind, b, dtype)
-    cmd = batch["command"]
-    if ((cmd < 0) | (cmd >= N_COMMANDS)).any():
-        raise ValueError(f"batch['command'] values must lie in 0..{N_COMMANDS - 1}, got {cmd.tolist()}")
 
 
 # --------------------------------------------------------------------------- f_scene
@@ -197,15 +140,22 @@ class V2XWAM(nn.Module):
         yield from self.world.parameters()
         yield from self.scene.world_feature_parameters()
 
+    def validate_batch(self, batch: dict) -> None:
+        """Check the model inputs of ``batch`` for this model's config and weight dtype.
+
+        Raises ValueError naming the key (:func:`v2xwam_lite.contract.validate_batch`).
+        """
+        validate_batch(batch, self.cfg, dtype=next(self.parameters()).dtype)
+
     def forward(self, batch: dict, mute_world_message: bool = False) -> dict:
         """Run V2X-WAM on a collated batch; returns the output dict of the interface notes.
 
         Args:
-            batch: dict of tensors (DESIGN.md section 4), checked by :func:`validate_batch`.
+            batch: dict of tensors (DESIGN.md section 4), checked by :meth:`validate_batch`.
             mute_world_message: keep the planner's input from the full cooperative scene but
                 zero the decoded roadside message where it enters the world branch (Sec. 4.5.2).
         """
-        validate_batch(batch, self.cfg, dtype=next(self.parameters()).dtype)
+        self.validate_batch(batch)
         c = self.cfg
         scene = self.scene(batch, mute_world_message)
         Z = scene.pop("Z")  # (B, N_z, d)

@@ -7,20 +7,21 @@ Pipeline (eq:world_base .. eq:world_token), for T future steps at once:
    learned future-time embedding, giving U_tau;
 3. separate multi-scale occupancy and flow cores on U_tau (the T steps batched into the batch
    dimension, (B*T, C, h, w)), each upsampled to the full grid (X, Y) and fused with F^h into
-   H^o_tau and H^v_tau;
+   H^o_tau and H^v_tau (steps 1-3 are :meth:`WorldModel.features`);
 4. direct occupancy sigma(L^dir), flow with a bounded occupancy residual, raw flow, motion
    confidence, adaptive dead-zone shrinkage with a straight-through estimator;
 5. flow-guided transport of the previous occupancy (the first step starts from a present-occupancy
    head on U), mixed with the direct occupancy by mu_tau;
 6. one world token per step from the pooled decoded features.
 
-Cost (the T per-horizon copies dominate, DESIGN.md section 6): the per-horizon cores run at the
-feature resolution with ``core_channels`` channels and depthwise-separable convolutions; their
-first 1 x 1 projection is evaluated with the modulation folded into its weights, so U_tau is never
-built at full width. On the full grid only 1 x 1 maps run, with ``decoder_channels`` channels,
-as batched products over the planes (:func:`planes_linear`); a 1 x 1 projection commutes with
-bilinear upsampling, so projecting before upsampling equals the 1 x 1 fusion of the
-concatenation [up(core); F^h].
+Structure of the T per-horizon copies (DESIGN.md section 6): the per-horizon cores run at the
+feature resolution with ``core_channels`` channels and depthwise-separable convolutions. U_tau is
+held factored, as U and its per-step channel affine map (:class:`ModulatedState`); the cores' first
+1 x 1 projection reads it through :func:`~v2xwam_lite.model.kernels.modulated_projection`, equal to
+the 1 x 1 conv of the dense U_tau. On the full grid only 1 x 1 maps run, with ``decoder_channels``
+channels (:func:`~v2xwam_lite.model.kernels.planes_linear`, equal to a 1 x 1 conv); a 1 x 1
+projection commutes with bilinear upsampling, so projecting before upsampling equals the 1 x 1
+fusion of the concatenation [up(core); F^h].
 
 Flow convention: V_tau(p) in metres (dx, dy) of the current ego frame, stored at the cell p where
 the actor is at step tau and pointing from where that point was at tau - 1 (DESIGN.md section 3);
@@ -29,6 +30,7 @@ backward warping O_tr(p) = O_{tau-1}(p - V_tau(p)) therefore moves occupancy for
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
 import torch.nn as nn
@@ -36,7 +38,7 @@ import torch.nn.functional as F
 
 from ..config import ModelConfig
 from ..geometry import BEVGrid
-from .encoder import upsample_bilinear
+from .kernels import channels_last, modulated_projection, planes_heads, planes_linear, upsample_bilinear
 
 # Initial value of every learned gate logit (eta_z, eta_a, eta_ov, eta^mix_tau): not given in the
 # paper; chosen because sigma(0) = 1/2 opens each gate half-way, neither branch favoured at start.
@@ -112,27 +114,6 @@ def warp_bev(occ: torch.Tensor, flow: torch.Tensor, grid: BEVGrid) -> torch.Tens
 
 
 # --------------------------------------------------------------------------- building blocks
-def _channels_last(x: torch.Tensor) -> torch.Tensor:
-    """Channels-last layout: on CPU, convolutions with few channels run several times faster."""
-    return x.contiguous(memory_format=torch.channels_last)
-
-
-def planes_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
-    """A 1 x 1 map ``W x + b`` over the channels of planes (N, C, X, Y) -> (N, O, X, Y).
-
-    ``weight`` is an ``nn.Linear``'s (O, C) or a 1 x 1 ``nn.Conv2d``'s (O, C, 1, 1); ``x`` may be
-    contiguous or channels-last. Evaluated as one batched product W (O x C) x_n (C x XY) per
-    sample: on the full grid with a few channels this is ~4x faster on CPU, forward and backward,
-    than ``nn.Linear`` on the N X Y pixel rows (a matrix product of inner size C, which MKL
-    handles poorly) followed by the copy to planes (``benchmarks/step_kernels.py``).
-    """
-    N, C, X, Y = x.shape
-    w = weight.reshape(weight.shape[0], C).expand(N, -1, C)  # (N, O, C)
-    xs = x.flatten(2)  # (N, C, XY), a view in either layout
-    out = torch.bmm(w, xs) if bias is None else torch.baddbmm(bias.view(1, -1, 1).expand(N, -1, 1), w, xs)
-    return out.view(N, -1, X, Y)
-
-
 class MultiScaleCore(nn.Module):
     """Multi-scale spatial core: depthwise 3 x 3 convs at full, 1/2, ... resolution, mixed by a 1 x 1.
 
@@ -155,7 +136,7 @@ class MultiScaleCore(nn.Module):
         """x (N, C, h, w) -> (N, C, h, w)."""
         # GroupNorm runs on the standard layout: its CPU backward crashes (torch 2.13) on a
         # channels-last input that does not require grad
-        y = x if self.norm is None else _channels_last(self.norm(x.contiguous()))  # (N, C, h, w)
+        y = x if self.norm is None else channels_last(self.norm(x.contiguous()))  # (N, C, h, w)
         acc = self.dw[0](y)  # (N, C, h, w)
         for s, dw in enumerate(self.dw[1:], start=1):
             coarse = dw(F.avg_pool2d(y, 2 ** s))  # (N, C, h / 2^s, w / 2^s)
@@ -163,13 +144,29 @@ class MultiScaleCore(nn.Module):
         return x + F.gelu(self.mix(acc))  # (N, C, h, w)
 
 
+class ModulatedState(NamedTuple):
+    """The modulated world state U_tau = U * scale_tau + shift_tau of all T steps, held factored.
+
+    ``U`` (B, C, h, w); ``scale`` and ``shift`` (B, T, C), the per-step channel affine map of
+    eq:action_time_modulation. :meth:`dense` is U_tau itself.
+    """
+
+    U: torch.Tensor
+    scale: torch.Tensor
+    shift: torch.Tensor
+
+    def dense(self) -> torch.Tensor:
+        """U_tau = U * scale_tau + shift_tau as a tensor (B, T, C, h, w)."""
+        return self.U[:, None] * self.scale[..., None, None] + self.shift[..., None, None]
+
+
 class ModulatedProjection(nn.Module):
     """1 x 1 projection of the modulated state, W U_tau + b, for all T steps at once.
 
-    U_tau = U * scale_tau + shift_tau is a per-channel affine map of U, constant over the plane,
-    so ``W U_tau + b = (W diag(scale_tau)) U + (W shift_tau + b)``: the projection is evaluated
-    on U with the modulation folded into per-step weights. The result is exactly the 1 x 1 conv
-    of eq:action_time_modulation's U_tau, without building T copies of U at full width.
+    Equal to ``self.proj(U_tau.flatten(0, 1))`` for the dense U_tau (B, T, C, h, w) of
+    :meth:`ModulatedState.dense`; computed from U, scale and shift by
+    :func:`~v2xwam_lite.model.kernels.modulated_projection`, which folds the modulation into
+    per-step weights ``W diag(scale_tau)`` and biases ``W shift_tau + b``.
     """
 
     def __init__(self, channels: int, out_channels: int):
@@ -178,14 +175,7 @@ class ModulatedProjection(nn.Module):
 
     def forward(self, U: torch.Tensor, scale: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
         """U (B, C, h, w), scale and shift (B, T, C) -> (B*T, C_out, h, w), channels-last."""
-        (B, C, h, w), T = U.shape, scale.shape[1]
-        W = self.proj.weight[:, :, 0, 0].t()  # (C, C_out)
-        w_t = (scale[..., None] * W).permute(0, 2, 1, 3).reshape(B, C, -1)  # (B, C, T*C_out)
-        b_t = (shift @ W + self.proj.bias).reshape(B, 1, -1)  # (B, 1, T*C_out)
-        u = U.permute(0, 2, 3, 1).reshape(B, h * w, C)  # (B, hw, C)
-        out = torch.baddbmm(b_t, u, w_t).view(B, h * w, T, -1)  # (B, hw, T, C_out)
-        out = out.transpose(1, 2).reshape(B * T, h, w, -1)  # (B*T, h, w, C_out)
-        return out.permute(0, 3, 1, 2)  # (B*T, C_out, h, w), channels-last
+        return modulated_projection(U, scale, shift, self.proj.weight, self.proj.bias)
 
 
 class HorizonCore(nn.Module):
@@ -196,9 +186,9 @@ class HorizonCore(nn.Module):
         self.proj = ModulatedProjection(channels, core_channels)
         self.core = MultiScaleCore(core_channels, depth, norm=False)
 
-    def forward(self, U: torch.Tensor, scale: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
-        """U (B, C, h, w), scale and shift (B, T, C) -> (B*T, C_core, h, w)."""
-        return self.core(self.proj(U, scale, shift))
+    def forward(self, U_tau: ModulatedState) -> torch.Tensor:
+        """U_tau (factored: U (B, C, h, w), scale and shift (B, T, C)) -> (B*T, C_core, h, w)."""
+        return self.core(self.proj(U_tau.U, U_tau.scale, U_tau.shift))
 
 
 class HighResFusion(nn.Module):
@@ -305,15 +295,15 @@ class WorldModel(nn.Module):
         alpha_a = torch.sigmoid(self.eta_a)
         return 1.0 + self.cfg.lambda_gamma * alpha_a * torch.tanh(gamma), alpha_a * beta
 
-    def modulate(self, U: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
+    def modulate(self, U: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor) -> ModulatedState:
         """U_tau = U (1 + lambda_gamma alpha_a tanh(gamma)) + alpha_a beta (eq:action_time_modulation).
 
-        U (B, C, h, w), gamma/beta (B, T, C) -> U_tau (B, T, C, h, w). ``forward`` never builds
-        this tensor: its cores start with a 1 x 1 projection of U_tau, which
-        :class:`ModulatedProjection` evaluates exactly from U and the same scale and shift.
+        U (B, C, h, w), gamma/beta (B, T, C) -> U_tau for the T steps, held factored as U with its
+        scale and shift (B, T, C); ``.dense()`` is the (B, T, C, h, w) tensor. The cores read U_tau
+        through their first 1 x 1 projection (:class:`ModulatedProjection`).
         """
         scale, shift = self.modulation(gamma, beta)  # (B, T, C) each
-        return U[:, None] * scale[..., None, None] + shift[..., None, None]
+        return ModulatedState(U, scale, shift)
 
     # --- decoding
     def decode_flow(self, H_o: torch.Tensor, H_v: torch.Tensor) -> dict:
@@ -322,13 +312,10 @@ class WorldModel(nn.Module):
         H_o, H_v (N, Cd, X, Y) -> flow_raw, flow (N, 2, X, Y) metres;
         motion_logits, motion_conf (N, X, Y).
         """
-        # eq:occupancy_flow_fusion: H~_v = H_v + alpha_ov sg(H_o), one fused pass
+        # eq:occupancy_flow_fusion: H~_v = H_v + alpha_ov sg(H_o)
         H_v = torch.addcmul(H_v, torch.sigmoid(self.eta_ov), H_o.detach())  # (N, Cd, X, Y)
         v_max = self.cfg.v_max
-        # f_v and f_m read the same H~_v: one product with their stacked weights, one pass over it
-        heads = planes_linear(H_v, torch.cat([self.f_v.weight, self.f_m.weight]),
-                              torch.cat([self.f_v.bias, self.f_m.bias]))  # (N, 3, X, Y)
-        f_v, f_m = heads.split([2, 1], dim=1)  # split and squeeze: backward without zero-filled copies
+        f_v, f_m = planes_heads(H_v, self.f_v, self.f_m)  # f_v(H~_v) (N, 2, X, Y), f_m(H~_v) (N, 1, X, Y)
         flow_raw = v_max * torch.tanh(f_v / v_max)  # eq:raw_flow, (N, 2, X, Y)
         motion_logits = f_m.squeeze(1)  # (N, X, Y)
         motion_conf = torch.sigmoid(motion_logits)  # eq:motion_confidence
@@ -370,11 +357,33 @@ class WorldModel(nn.Module):
 
     def world_tokens(self, H_o: torch.Tensor, H_v: torch.Tensor, B: int) -> torch.Tensor:
         """w_tau = f_w(GAP((H^o + H^v) / 2)) (eq:world_token); (B*T, Cd, X, Y) x2 -> (B, T, d)."""
-        # GAP is linear: GAP(H^o + H^v) = GAP(H^o) + GAP(H^v). Summing and then dividing the
-        # small pooled tensor spares mean()'s backward a division over every full-grid cell.
+        # GAP is linear: GAP((H^o + H^v) / 2) = (sum_p H^o + sum_p H^v) / (2 X Y)
         cells = H_o.shape[2] * H_o.shape[3]
         pooled = 0.5 * (H_o.sum(dim=(2, 3)) + H_v.sum(dim=(2, 3))) / cells  # (B*T, Cd)
         return self.f_w(pooled).unflatten(0, (B, -1))  # (B, T, d)
+
+    def features(self, F_w: torch.Tensor, F_h: torch.Tensor, z_bar: torch.Tensor, traj: torch.Tensor,
+                 actions: torch.Tensor) -> dict:
+        """The world features of a plan: U, its action-time modulation and the decoded H^o, H^v.
+
+        eq:world_base, eq:action_embedding, eq:affine_parameters, eq:action_time_modulation, then the
+        per-horizon occupancy and flow cores fused with F^h. Arguments as :meth:`forward`.
+
+        Returns:
+            dict: U (B, C, h, w); e_a (B, T, d), None without action conditioning; gamma, beta and
+            the modulation's scale, shift (B, T, C); H_o, H_v (B*T, Cd, X, Y), row b T + tau.
+        """
+        self._check(F_w, F_h, z_bar, traj, actions)
+        B = F_w.shape[0]
+        F_w, F_h = channels_last(F_w), channels_last(F_h)
+        U = self.world_base(F_w, z_bar)  # (B, C, h, w)
+        e_a = self.action_embedding(traj, actions) if self.uses_action else None  # (B, T, d)
+        gamma, beta = self.affine_parameters(e_a, B)  # (B, T, C) each
+        U_tau = self.modulate(U, gamma, beta)  # eq:action_time_modulation, factored
+        H_o = self.occ_fuse(self.occ_core(U_tau), F_h)  # (B*T, Cd, X, Y)
+        H_v = self.flow_fuse(self.flow_core(U_tau), F_h)  # (B*T, Cd, X, Y)
+        return {"U": U, "e_a": e_a, "gamma": gamma, "beta": beta, "scale": U_tau.scale, "shift": U_tau.shift,
+                "H_o": H_o, "H_v": H_v}
 
     def forward(self, F_w: torch.Tensor, F_h: torch.Tensor, z_bar: torch.Tensor,
                 traj: torch.Tensor, actions: torch.Tensor) -> dict:
@@ -394,15 +403,12 @@ class WorldModel(nn.Module):
         """
         self._check(F_w, F_h, z_bar, traj, actions)
         B, T = F_w.shape[0], self.cfg.horizon
-        F_w, F_h = _channels_last(F_w), _channels_last(F_h)
-        U = self.world_base(F_w, z_bar)  # (B, C, h, w)
-        e_a = self.action_embedding(traj, actions) if self.uses_action else None
-        scale, shift = self.modulation(*self.affine_parameters(e_a, B))  # (B, T, C) each
-        H_o = self.occ_fuse(self.occ_core(U, scale, shift), F_h)  # (B*T, Cd, X, Y)
-        H_v = self.flow_fuse(self.flow_core(U, scale, shift), F_h)  # (B*T, Cd, X, Y)
+        F_h = channels_last(F_h)  # one copy, read by features and by the present-occupancy fusion
+        f = self.features(F_w, F_h, z_bar, traj, actions)
+        H_o, H_v = f["H_o"], f["H_v"]  # (B*T, Cd, X, Y) each
         out = {k: v.unflatten(0, (B, T)) for k, v in self.decode_flow(H_o, H_v).items()}
         L_dir, occ_direct = self.decode_occupancy(H_o, B)  # (B, T, X, Y) each
-        H_p = self.present_fuse(U, F_h)  # (B, Cd, X, Y), U before modulation
+        H_p = self.present_fuse(f["U"], F_h)  # (B, Cd, X, Y), U before modulation
         L_pres = planes_linear(H_p, self.f_pres.weight, self.f_pres.bias).squeeze(1)  # (B, X, Y)
         occ_present = torch.sigmoid(L_pres)  # (B, X, Y)
         if self.cfg.flow_transport:

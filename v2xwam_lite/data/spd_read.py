@@ -1,7 +1,8 @@
-"""V2X-Seq-SPD on-disk layout: one reader (:class:`SPDLayout`) and one writer (:class:`SPDWriter`).
+"""V2X-Seq-SPD on-disk layout, read side: :class:`SPDLayout` and the records it returns.
 
 The reader follows /work/shared/V2X_SEQ_SPD_FORMAT.md and is used unchanged for the real
-dataset and for the synthetic scenes the simulator writes through :class:`SPDWriter`.
+dataset and for the synthetic scenes the simulator writes through
+:class:`~v2xwam_lite.data.spd_write.SPDWriter`.
 
 Conventions (format doc sections 4-5):
 
@@ -23,9 +24,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import shutil
-import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -33,7 +31,7 @@ import cv2
 import numpy as np
 
 from ..geometry import Transform3D
-from .pcd import read_pcd, write_pcd
+from .pcd import read_pcd
 
 SIDE_DIRS = {"vehicle": "vehicle-side", "infrastructure": "infrastructure-side"}
 DATA_INFO = {"vehicle": "vehicle-side/data_info.json",
@@ -48,9 +46,6 @@ _REQUIRED = {"vehicle": ("frame_id", "sequence_id", "pointcloud_timestamp"),
 _TO_CAMERA_KEY = {"vehicle": "calib_lidar_to_camera_path",
                   "infrastructure": "calib_virtuallidar_to_camera_path"}
 _BOX_KEYS = ("token", "type", "track_id", "3d_dimensions", "3d_location", "rotation")
-_COOP_KEYS = ("from_side", "veh_pointcloud_timestamp", "inf_pointcloud_timestamp", "veh_frame_id",
-              "inf_frame_id", "veh_track_id", "inf_track_id", "veh_token", "inf_token")
-_TOKEN_NAMESPACE = uuid.UUID("6ba7b811-9dad-11d1-80b4-00c04fd430c8")  # uuid.NAMESPACE_URL
 
 
 # --------------------------------------------------------------------------- records
@@ -141,7 +136,7 @@ def _micros(value, where: str) -> int:
     return int(text)
 
 
-def _finite(value, where: str) -> float:
+def finite_number(value, where: str) -> float:
     """A finite float, or a ValueError naming ``where``."""
     try:
         out = float(value)
@@ -152,7 +147,7 @@ def _finite(value, where: str) -> float:
     return out
 
 
-def _array(value, shapes: tuple, where: str) -> np.ndarray:
+def finite_array(value, shapes: tuple, where: str) -> np.ndarray:
     """A finite float64 array whose shape is one of ``shapes``."""
     try:
         arr = np.asarray(value, dtype=np.float64)
@@ -178,10 +173,10 @@ def _transform(obj, path: Path) -> Transform3D:
     if not isinstance(obj, dict):
         raise ValueError(f"{path}: calibration must be a JSON object")
     if "rotation" in obj and "translation" in obj:
-        R = _array(obj["rotation"], ((3, 3),), f"{path}: key '{prefix}rotation'")
-        t = _array(obj["translation"], ((3, 1), (3,), (1, 3)), f"{path}: key '{prefix}translation'")
+        R = finite_array(obj["rotation"], ((3, 3),), f"{path}: key '{prefix}rotation'")
+        t = finite_array(obj["translation"], ((3, 1), (3,), (1, 3)), f"{path}: key '{prefix}translation'")
     elif "Tr_velo_to_cam" in obj:
-        m = _array(obj["Tr_velo_to_cam"], ((12,), (3, 4)), f"{path}: key '{prefix}Tr_velo_to_cam'")
+        m = finite_array(obj["Tr_velo_to_cam"], ((12,), (3, 4)), f"{path}: key '{prefix}Tr_velo_to_cam'")
         R, t = m.reshape(3, 4)[:, :3], m.reshape(3, 4)[:, 3]
     else:
         raise ValueError(f"{path}: missing key '{prefix}rotation' or '{prefix}translation'")
@@ -196,9 +191,9 @@ def _intrinsics(obj, path: Path) -> np.ndarray:
     if not isinstance(obj, dict):
         raise ValueError(f"{path}: camera intrinsics must be a JSON object")
     if "cam_K" in obj:
-        return _array(obj["cam_K"], ((9,), (3, 3)), f"{path}: key 'cam_K'").reshape(3, 3)
+        return finite_array(obj["cam_K"], ((9,), (3, 3)), f"{path}: key 'cam_K'").reshape(3, 3)
     if "P" in obj:
-        return _array(obj["P"], ((12,), (3, 4)), f"{path}: key 'P'").reshape(3, 4)[:, :3].copy()
+        return finite_array(obj["P"], ((12,), (3, 4)), f"{path}: key 'P'").reshape(3, 4)[:, :3].copy()
     raise ValueError(f"{path}: missing key 'cam_K' (or 'P')")
 
 
@@ -213,11 +208,11 @@ def _box(obj, where: str) -> Box3D:
     for key, sub, names in (("3d_dimensions", dims, "lwh"), ("3d_location", loc, "xyz")):
         if not isinstance(sub, dict) or any(n not in sub for n in names):
             raise ValueError(f"{where}: key '{key}' must hold {', '.join(names)}, got {sub!r}")
-    l, w, h = (_finite(dims[n], f"{where}: key '3d_dimensions.{n}'") for n in "lwh")
+    l, w, h = (finite_number(dims[n], f"{where}: key '3d_dimensions.{n}'") for n in "lwh")
     if min(l, w, h) < 0:
         raise ValueError(f"{where}: key '3d_dimensions' has a negative size {dims!r}")
-    x, y, z = (_finite(loc[n], f"{where}: key '3d_location.{n}'") for n in "xyz")
-    yaw = _finite(obj["rotation"], f"{where}: key 'rotation'")
+    x, y, z = (finite_number(loc[n], f"{where}: key '3d_location.{n}'") for n in "xyz")
+    yaw = finite_number(obj["rotation"], f"{where}: key 'rotation'")
     extra = {k: v for k, v in obj.items() if k not in _BOX_KEYS}
     return Box3D(str(obj["type"]), str(obj.get("track_id", "-1")), x, y, z, l, w, h, yaw,
                  str(obj.get("token", "")), extra)
@@ -234,7 +229,7 @@ def _points2d(seq, where: str) -> np.ndarray:
         parts = p.strip().strip("()").split(",") if isinstance(p, str) else p
         if not isinstance(parts, (list, tuple)) or len(parts) < 2:
             raise ValueError(f"{where}[{k}]: not an \"(x, y)\" point: {p!r}")
-        out[k] = [_finite(parts[0], f"{where}[{k}]"), _finite(parts[1], f"{where}[{k}]")]
+        out[k] = [finite_number(parts[0], f"{where}[{k}]"), finite_number(parts[1], f"{where}[{k}]")]
     return out
 
 
@@ -314,8 +309,15 @@ def check_time_order(records: dict[str, dict], where: str) -> None:
 class SPDLayout:
     """Read access to a folder in the V2X-Seq-SPD layout (real or synthetic).
 
+    Args:
+        root: the dataset folder.
+        split_file: the split JSON (``batch_split`` of sequence ids per split name); default
+            root/cooperative-split-data-spd.json. The real V2X-Seq-SPD does not contain it: it
+            ships with the DAIR-V2X and UniV2X code (data/split_datas/).
+
     Attributes:
         root: the dataset folder.
+        split_file: the split JSON that :meth:`split_sequences` reads.
         vehicle, infra: frame_id -> data_info record (``num_frames`` normalized to int).
         pairs: vehicle frame id -> :class:`CoopPair`, every record of
             cooperative/data_info.json. A pair whose ``infrastructure_frame`` is not in
@@ -325,8 +327,11 @@ class SPDLayout:
         missing_partners: those pairs (sorted by vehicle frame), ``len()`` counts them.
     """
 
-    def __init__(self, root):
+    def __init__(self, root, split_file=None):
         self.root = Path(root)
+        self.split_file = self.root / SPLIT_FILE if split_file is None else Path(split_file)
+        if split_file is not None and not self.split_file.is_file():
+            raise FileNotFoundError(f"split file {self.split_file} does not exist")
         missing = [DATA_INFO[k] for k in DATA_INFO if not (self.root / DATA_INFO[k]).is_file()]
         if missing:
             unfinished = any((self.root / d).is_dir() for d in (*SIDE_DIRS.values(), "cooperative"))
@@ -392,7 +397,7 @@ class SPDLayout:
             where = f"{path}: entry {k} key 'system_error_offset"
             pair = CoopPair(str(rec["vehicle_frame"]), str(rec["infrastructure_frame"]),
                             str(rec["vehicle_sequence"]), str(rec["infrastructure_sequence"]),
-                            (_finite(off["delta_x"], where + ".delta_x'"), _finite(off["delta_y"], where + ".delta_y'")))
+                            (finite_number(off["delta_x"], where + ".delta_x'"), finite_number(off["delta_y"], where + ".delta_y'")))
             if pair.vehicle_frame in out:
                 raise ValueError(f"{path}: vehicle_frame {pair.vehicle_frame} is paired twice")
             out[pair.vehicle_frame] = pair
@@ -523,17 +528,19 @@ class SPDLayout:
     def split_sequences(self, split: str) -> list[str]:
         """Sorted sequence ids of a split that are present in this folder.
 
-        ``"all"`` gives every vehicle sequence; other names are read from
-        ``batch_split`` of root/cooperative-split-data-spd.json. Sequences the split lists
-        but this folder lacks are left out, so a subset of the dataset works with the
-        full split file.
+        ``"all"`` gives every vehicle sequence; other names are read from ``batch_split``
+        of :attr:`split_file`. Sequences the split lists but this folder lacks are left out,
+        so a subset of the dataset works with the full split file.
         """
         present = self.sequences()
         if split == "all":
             return sorted(present)
-        path = self.root / SPLIT_FILE
+        path = self.split_file
         if not path.is_file():
-            raise FileNotFoundError(f"{path} does not exist (needed for split {split!r}; split 'all' needs none)")
+            raise FileNotFoundError(
+                f"{path} does not exist (needed for split {split!r}; split 'all' needs none). The real "
+                f"V2X-Seq-SPD does not contain {SPLIT_FILE}: it ships with the DAIR-V2X and UniV2X code "
+                "(data/split_datas/); pass its path with --split-file PATH (split_file= in Python)")
         content = _read_json(path)
         batch = content.get("batch_split") if isinstance(content, dict) else None
         if not isinstance(batch, dict):
@@ -541,295 +548,3 @@ class SPDLayout:
         if split not in batch:
             raise KeyError(f"{path}: key 'batch_split' has no split {split!r} (has {sorted(batch)})")
         return sorted(str(s) for s in batch[split] if str(s) in present)
-
-
-# --------------------------------------------------------------------------- writer
-def _check_id(value, what: str) -> str:
-    if not isinstance(value, str) or not value.isdigit():
-        raise ValueError(f"{what} must be a string of digits (e.g. '000009'), got {value!r}")
-    return value
-
-
-def _rt_json(T: Transform3D) -> dict:
-    """{"rotation": 3x3, "translation": [[tx], [ty], [tz]]} as in the real calibration files."""
-    return {"rotation": np.asarray(T.R, dtype=float).tolist(),
-            "translation": [[float(v)] for v in np.asarray(T.t, dtype=float).reshape(3)]}
-
-
-def _write_json(path: Path, obj) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w", encoding="utf-8") as f:
-        json.dump(obj, f)
-
-
-def _write_atomic(path: Path, obj) -> None:
-    """Write JSON to a temporary file beside ``path``, then rename it into place."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(obj, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def _write_image(path: Path, rgb) -> None:
-    img = np.asarray(rgb)
-    if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
-        raise ValueError(f"{path}: image must be (H, W, 3) uint8 RGB, got {img.shape} {img.dtype}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90]):
-        raise OSError(f"{path}: could not write the JPEG image")
-
-
-def _label_json(box: Box3D, token_seed: str) -> dict:
-    """A side-label record with every key of format doc 5.1 (zeros where ``extra`` has none)."""
-    ex = box.extra
-    rec = {"token": box.token or str(uuid.uuid3(_TOKEN_NAMESPACE, token_seed)),
-           "type": box.type, "track_id": str(box.track_id),
-           "truncated_state": ex.get("truncated_state", 0), "occluded_state": ex.get("occluded_state", 0),
-           "alpha": ex.get("alpha", 0.0),
-           "2d_box": ex.get("2d_box", {"xmin": 0.0, "ymin": 0.0, "xmax": 0.0, "ymax": 0.0}),
-           "3d_dimensions": {"l": float(box.l), "w": float(box.w), "h": float(box.h)},
-           "3d_location": {"x": float(box.x), "y": float(box.y), "z": float(box.z)},
-           "rotation": float(box.yaw)}
-    rec.update({k: v for k, v in ex.items() if k not in rec})
-    return rec
-
-
-def _split_ranges(fids: list[str]) -> list[dict]:
-    """Contiguous runs of consecutive frame ids -> valid_frames_splits entries."""
-    runs: list[list[str]] = []
-    for f in fids:
-        if runs and int(f) == int(runs[-1][-1]) + 1:
-            runs[-1].append(f)
-        else:
-            runs.append([f])
-    return [{"start_frame_id": r[0], "end_frame_id": r[-1]} for r in runs]
-
-
-def _map_json(map_data: MapData) -> dict:
-    """MapData -> maps/*.json content with "(x, y)" point strings."""
-    def pts(a):
-        return [f"({float(x)!r}, {float(y)!r})" for x, y in np.asarray(a, dtype=float).reshape(-1, 2)]
-    lanes = {ln.id: {"lane_type": ln.lane_type, "turn_direction": ln.turn_direction,
-                     "is_intersection": bool(ln.is_intersection), "has_traffic_control": False,
-                     "l_neighbor_id": None, "r_neighbor_id": None,
-                     "predecessors": list(ln.predecessors), "successors": list(ln.successors),
-                     "centerline": pts(ln.centerline), "left_boundary": pts(ln.left_boundary),
-                     "right_boundary": pts(ln.right_boundary)} for ln in map_data.lanes}
-    return {"LANE": lanes,
-            "JUNCTION": {str(k): {"polygon": pts(p)} for k, p in enumerate(map_data.junctions)},
-            "CROSSWALK": {str(k): {"polygon": pts(p)} for k, p in enumerate(map_data.crosswalks)},
-            "STOPLINE": {}}
-
-
-class SPDWriter:
-    """Writes the V2X-Seq-SPD layout (used by the simulator and by tests).
-
-    Frames, maps and the PCD/JPEG/calibration/label files are written as they are
-    added; :meth:`finalize` writes cooperative labels and the split file, then the three
-    data_info.json files last, each atomically (temporary file + rename). A writer
-    killed before :meth:`finalize` therefore leaves a folder :class:`SPDLayout` rejects.
-    """
-
-    def __init__(self, root, overwrite: bool = False, pcd_precision: str = "float32"):
-        self.root = Path(root)
-        self.pcd_precision = pcd_precision  # "float32" or "half" (see pcd.PRECISIONS)
-        if self.root.exists() and not self.root.is_dir():
-            raise NotADirectoryError(f"{self.root} exists and is not a folder")
-        if self.root.is_dir() and any(self.root.iterdir()):
-            if not overwrite:
-                raise FileExistsError(f"{self.root} is not empty (pass overwrite=True to replace its SPD layout)")
-            self._clear()
-        self.root.mkdir(parents=True, exist_ok=True)
-        self._vehicle: dict[str, dict] = {}
-        self._infra: dict[str, dict] = {}
-        self._pairs: dict[str, dict] = {}
-        self._coop: dict[str, list[Box3D]] = {}
-        self._split: dict[str, list[str]] | None = None
-
-    def _clear(self) -> None:
-        """Remove an earlier SPD layout (data_info files first); other files stay."""
-        for rel in DATA_INFO.values():
-            (self.root / rel).unlink(missing_ok=True)
-        (self.root / SPLIT_FILE).unlink(missing_ok=True)
-        for name in (*SIDE_DIRS.values(), "cooperative", "maps"):
-            shutil.rmtree(self.root / name, ignore_errors=True)
-
-    def _frame_files(self, side_dir: str, fid: str, points, image, pcd_data: str) -> Path:
-        base = self.root / side_dir
-        _write_image(base / "image" / f"{fid}.jpg", image)
-        (base / "velodyne").mkdir(parents=True, exist_ok=True)
-        write_pcd(base / "velodyne" / f"{fid}.pcd", points, data=pcd_data, precision=self.pcd_precision)
-        return base
-
-    @staticmethod
-    def _labels(base: Path, fid: str, folder: str, labels, side: str) -> None:
-        recs = [_label_json(b, f"{side}/{fid}/{k}/{b.type}/{b.track_id}") for k, b in enumerate(labels)]
-        _write_json(base / "label" / folder / f"{fid}.json", recs)
-        _write_json(base / "label" / "camera" / f"{fid}.json", recs)
-
-    @staticmethod
-    def _intrinsic_json(K) -> dict:
-        K = _array(K, ((3, 3),), "camera matrix K")
-        return {"cam_K": K.reshape(9).tolist(), "cam_D": [0.0, 0.0, 0.0, 0.0, 0.0]}
-
-    def _new_frame(self, records: dict, fid: str, seq: str, what: str) -> None:
-        _check_id(fid, f"{what} frame_id")
-        _check_id(seq, f"{what} sequence_id")
-        if fid in records:
-            raise ValueError(f"{what} frame {fid} was already added")
-
-    def add_vehicle_frame(self, frame_id, sequence_id, *, points, image, K, lidar_to_camera: Transform3D,
-                          lidar_to_novatel: Transform3D, novatel_to_world: Transform3D, labels,
-                          image_timestamp_us: int, pointcloud_timestamp_us: int, intersection: str,
-                          pcd_data: str = "binary_compressed") -> None:
-        """Write one vehicle frame and record it for vehicle-side/data_info.json.
-
-        Args:
-            points: (N, 3) or (N, 4) vehicle-LiDAR points; image: (H, W, 3) uint8 RGB;
-            K: (3, 3) intrinsics; labels: Box3D in the vehicle-LiDAR frame, written to both
-            label/lidar and label/camera; timestamps: integer microseconds.
-        """
-        self._new_frame(self._vehicle, frame_id, sequence_id, "vehicle")
-        fid, intrinsic = frame_id, self._intrinsic_json(K)
-        base = self._frame_files("vehicle-side", fid, points, image, pcd_data)
-        _write_json(base / "calib" / "camera_intrinsic" / f"{fid}.json", intrinsic)
-        _write_json(base / "calib" / "lidar_to_camera" / f"{fid}.json", _rt_json(lidar_to_camera))
-        _write_json(base / "calib" / "lidar_to_novatel" / f"{fid}.json", {"transform": _rt_json(lidar_to_novatel)})
-        _write_json(base / "calib" / "novatel_to_world" / f"{fid}.json", _rt_json(novatel_to_world))
-        self._labels(base, fid, "lidar", labels, "vehicle")
-        self._vehicle[fid] = {
-            "image_path": f"image/{fid}.jpg", "pointcloud_path": f"velodyne/{fid}.pcd",
-            "calib_camera_intrinsic_path": f"calib/camera_intrinsic/{fid}.json",
-            "calib_lidar_to_camera_path": f"calib/lidar_to_camera/{fid}.json",
-            "calib_lidar_to_novatel_path": f"calib/lidar_to_novatel/{fid}.json",
-            "calib_novatel_to_world_path": f"calib/novatel_to_world/{fid}.json",
-            "label_camera_std_path": f"label/camera/{fid}.json", "label_lidar_std_path": f"label/lidar/{fid}.json",
-            "intersection_loc": str(intersection), "image_timestamp": str(int(image_timestamp_us)),
-            "pointcloud_timestamp": str(int(pointcloud_timestamp_us)), "frame_id": fid,
-            "start_frame_id": fid, "end_frame_id": fid, "num_frames": 1, "sequence_id": sequence_id}
-
-    def add_infra_frame(self, frame_id, sequence_id, *, points, image, K, virtuallidar_to_camera: Transform3D,
-                        virtuallidar_to_world: Transform3D, labels, image_timestamp_us: int,
-                        pointcloud_timestamp_us: int, intersection: str, pcd_data: str = "binary_compressed") -> None:
-        """Write one infrastructure frame and record it (labels go to label/virtuallidar and label/camera)."""
-        self._new_frame(self._infra, frame_id, sequence_id, "infrastructure")
-        fid, intrinsic = frame_id, self._intrinsic_json(K)
-        base = self._frame_files("infrastructure-side", fid, points, image, pcd_data)
-        _write_json(base / "calib" / "camera_intrinsic" / f"{fid}.json", intrinsic)
-        _write_json(base / "calib" / "virtuallidar_to_camera" / f"{fid}.json", _rt_json(virtuallidar_to_camera))
-        _write_json(base / "calib" / "virtuallidar_to_world" / f"{fid}.json", _rt_json(virtuallidar_to_world))
-        self._labels(base, fid, "virtuallidar", labels, "infrastructure")
-        # one simulated roadside unit: camera/LiDAR identifiers are fixed strings
-        self._infra[fid] = {
-            "image_path": f"image/{fid}.jpg", "pointcloud_path": f"velodyne/{fid}.pcd",
-            "calib_camera_intrinsic_path": f"calib/camera_intrinsic/{fid}.json",
-            "calib_virtuallidar_to_camera_path": f"calib/virtuallidar_to_camera/{fid}.json",
-            "calib_virtuallidar_to_world_path": f"calib/virtuallidar_to_world/{fid}.json",
-            "label_camera_std_path": f"label/camera/{fid}.json",
-            "label_lidar_std_path": f"label/virtuallidar/{fid}.json",
-            "intersection_loc": str(intersection), "camera_ip": "127_0_0_1", "camera_id": "0", "lidar_id": "0",
-            "image_timestamp": str(int(image_timestamp_us)), "pointcloud_timestamp": str(int(pointcloud_timestamp_us)),
-            "frame_id": fid, "valid_frames_splits": [], "num_frames": 1, "sequence_id": sequence_id}
-
-    def add_pair(self, vehicle_frame, infrastructure_frame, sequence_id, offset=(0.0, 0.0)) -> None:
-        """Record a cooperative pair; ``offset`` is the system error (dx, dy) in metres."""
-        _check_id(vehicle_frame, "vehicle_frame")
-        _check_id(infrastructure_frame, "infrastructure_frame")
-        _check_id(sequence_id, "pair sequence_id")
-        if vehicle_frame in self._pairs:
-            raise ValueError(f"vehicle frame {vehicle_frame} was already paired")
-        dx, dy = (_finite(v, f"system_error_offset of pair {vehicle_frame}") for v in offset)
-        self._pairs[vehicle_frame] = {
-            "vehicle_frame": vehicle_frame, "infrastructure_frame": infrastructure_frame,
-            "vehicle_sequence": sequence_id, "infrastructure_sequence": sequence_id,
-            "system_error_offset": {"delta_x": dx, "delta_y": dy}}
-
-    def add_cooperative_labels(self, vehicle_frame, boxes) -> None:
-        """Cooperative boxes of a vehicle frame (vehicle-LiDAR frame); written by :meth:`finalize`.
-
-        ``Box3D.extra`` may hold from_side, veh_/inf_ track ids, tokens, frame ids and
-        timestamps; missing ones are filled from the frame and its pair ("-1" when absent).
-        """
-        _check_id(vehicle_frame, "vehicle_frame")
-        self._coop[vehicle_frame] = list(boxes)
-
-    def add_map(self, name: str, map_data: MapData) -> None:
-        """Write maps/{name}.json."""
-        if not name or "/" in name or "\\" in name:
-            raise ValueError(f"map name must be a plain file stem, got {name!r}")
-        _write_json(self.root / "maps" / f"{name}.json", _map_json(map_data))
-
-    def set_split(self, split: dict) -> None:
-        """Sequence ids per split name, written as ``batch_split`` by :meth:`finalize`."""
-        if not isinstance(split, dict):
-            raise ValueError(f"split must be a dict of split name -> sequence ids, got {type(split).__name__}")
-        self._split = {str(k): [_check_id(s, f"split {k!r} sequence id") for s in v] for k, v in split.items()}
-
-    # --- finalize
-    def _coop_json(self, vf: str, boxes: list[Box3D]) -> list[dict]:
-        pair = self._pairs.get(vf, {})
-        inf = pair.get("infrastructure_frame", "-1")
-        veh_ts = self._vehicle[vf]["pointcloud_timestamp"]
-        inf_ts = self._infra[inf]["pointcloud_timestamp"] if inf in self._infra else "-1"
-        out = []
-        for k, b in enumerate(boxes):
-            rec = _label_json(b, f"cooperative/{vf}/{k}/{b.type}/{b.track_id}")
-            seen_by_vehicle = b.extra.get("from_side", "veh") != "inf"
-            defaults = {"from_side": "veh", "veh_pointcloud_timestamp": veh_ts, "inf_pointcloud_timestamp": inf_ts,
-                        "veh_frame_id": vf, "inf_frame_id": inf,
-                        "veh_track_id": rec["track_id"] if seen_by_vehicle else "-1", "inf_track_id": "-1",
-                        "veh_token": rec["token"] if seen_by_vehicle else "-1", "inf_token": "-1"}
-            for key in _COOP_KEYS:
-                rec[key] = b.extra.get(key, defaults[key])
-            out.append(rec)
-        return out
-
-    @staticmethod
-    def _fill_sequences(records: dict[str, dict], infra: bool) -> list[dict]:
-        """data_info records sorted by frame id with start/end_frame_id, num_frames filled."""
-        by_seq: dict[str, list[str]] = {}
-        for fid, rec in records.items():
-            by_seq.setdefault(rec["sequence_id"], []).append(fid)
-        for fids in by_seq.values():
-            fids.sort(key=frame_key)
-            for fid in fids:
-                rec = records[fid]
-                rec["num_frames"] = len(fids)
-                if infra:
-                    rec["valid_frames_splits"] = _split_ranges(fids)
-                else:
-                    rec["start_frame_id"], rec["end_frame_id"] = fids[0], fids[-1]
-        return [records[f] for f in sorted(records, key=frame_key)]
-
-    def _split_json(self) -> dict:
-        """The split file: batch_split plus the frame lists of its sequences (real file schema)."""
-        def frames(records, split_seqs):
-            return sorted((f for f, r in records.items() if r["sequence_id"] in split_seqs), key=frame_key)
-        out = {"batch_split": self._split, "vehicle_split": {}, "infrastructure_split": {}, "cooperative_split": {}}
-        for name, seqs in self._split.items():
-            seqs = set(seqs)
-            out["vehicle_split"][name] = frames(self._vehicle, seqs)
-            out["infrastructure_split"][name] = frames(self._infra, seqs)
-            out["cooperative_split"][name] = sorted(
-                (v for v, p in self._pairs.items() if p["vehicle_sequence"] in seqs), key=frame_key)
-        return out
-
-    def finalize(self) -> None:
-        """Write cooperative labels, the split file, then the three data_info.json files (last, atomic)."""
-        for what, frames in (("pair", self._pairs), ("cooperative labels", self._coop)):
-            unknown = sorted(set(frames) - set(self._vehicle), key=frame_key)
-            if unknown:
-                raise ValueError(f"{what} given for vehicle frames never added: {unknown[:5]}")
-        check_time_order(self._vehicle, str(self.root / DATA_INFO["vehicle"]))
-        check_time_order(self._infra, str(self.root / DATA_INFO["infrastructure"]))
-        for vf, boxes in self._coop.items():
-            _write_json(self.root / "cooperative" / "label" / f"{vf}.json", self._coop_json(vf, boxes))
-        if self._split is not None:
-            _write_json(self.root / SPLIT_FILE, self._split_json())
-        pairs = [self._pairs[v] for v in sorted(self._pairs, key=frame_key)]
-        _write_atomic(self.root / DATA_INFO["vehicle"], self._fill_sequences(self._vehicle, infra=False))
-        _write_atomic(self.root / DATA_INFO["infrastructure"], self._fill_sequences(self._infra, infra=True))
-        _write_atomic(self.root / DATA_INFO["cooperative"], pairs)
