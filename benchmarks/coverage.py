@@ -12,8 +12,6 @@ actor. A model can only anticipate what some sensor sees now, so the gap between
 import argparse
 from collections import Counter
 
-import numpy as np
-
 from v2xwam_lite.data import SPDDataset
 from v2xwam_lite.data.raster import rasterize_boxes
 from v2xwam_lite.notebooks import data_root
@@ -52,7 +50,8 @@ def coverage(ds: SPDDataset) -> Counter:
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", default=str(data_root()), help="SPD-layout folder (default: the shipped subset)")
+    ap.add_argument("--data", default=str(data_root()),
+                    help="SPD-layout folder (default: the shipped subset)")
     ap.add_argument("--split", default="val")
     args = ap.parse_args()
     ds = SPDDataset(args.data, split=args.split, verbose=False)

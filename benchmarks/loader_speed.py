@@ -49,20 +49,21 @@ def write_scene(root: Path, frames: int, pcd: str, seed: int = 0) -> None:
         ego = Transform3D.from_pose2d(4.0 * k, 0.0, 0.0, z=1.8)
         vf, inf = f"{k:06d}", f"{1000 + k:06d}"
         w.add_vehicle_frame(vf, "0000", points=_cloud(rng, 60_000, ego), image=_image(rng), K=K,
-                            lidar_to_camera=cam, lidar_to_novatel=Transform3D.identity(), novatel_to_world=ego,
-                            labels=[], image_timestamp_us=round(t * 1e6), pointcloud_timestamp_us=round(t * 1e6),
-                            intersection="bench", pcd_data=pcd)
+                            lidar_to_camera=cam, lidar_to_novatel=Transform3D.identity(),
+                            novatel_to_world=ego, labels=[], image_timestamp_us=round(t * 1e6),
+                            pointcloud_timestamp_us=round(t * 1e6), intersection="bench", pcd_data=pcd)
         w.add_infra_frame(inf, "0000", points=_cloud(rng, 100_000, infra), image=_image(rng), K=K,
                           virtuallidar_to_camera=cam, virtuallidar_to_world=infra, labels=[],
-                          image_timestamp_us=round((t + 0.04) * 1e6), pointcloud_timestamp_us=round((t + 0.04) * 1e6),
-                          intersection="bench", pcd_data=pcd)
+                          image_timestamp_us=round((t + 0.04) * 1e6),
+                          pointcloud_timestamp_us=round((t + 0.04) * 1e6), intersection="bench", pcd_data=pcd)
         w.add_pair(vf, inf, "0000")
         car_x = [20.0 + 10.0 * n + 3.0 * 0.5 * k for n in range(3)]          # world x, cars at 3 m/s
         cars = [Box3D("Car", f"{n + 1:06d}", car_x[n] - ego.t[0], 3.5 * (n - 1), -1.0, 4.5, 1.9, 1.6, 0.0)
                 for n in range(3)]
         w.add_cooperative_labels(vf, cars)
     xs = np.linspace(-100, 4.0 * frames + 150, 20)
-    w.add_map("bench", MapData(lanes=[Lane("1", np.column_stack([xs, 0 * xs]), np.column_stack([xs, 0 * xs + 4]),
+    w.add_map("bench", MapData(lanes=[Lane("1", np.column_stack([xs, 0 * xs]),
+                                           np.column_stack([xs, 0 * xs + 4]),
                                             np.column_stack([xs, 0 * xs - 4]))]))
     w.finalize()
 

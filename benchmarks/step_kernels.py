@@ -62,12 +62,14 @@ def cases(gen: torch.Generator) -> list[tuple[str, object, object, float]]:
     H = torch.randn(80, 4, 128, 128, generator=gen).requires_grad_()
     head = torch.nn.Linear(4, 3)
     H_rows = H.detach().permute(0, 2, 3, 1).contiguous().requires_grad_()  # the pixel-major input
-    heads = ("3 heads on 80 x 4 x 128 x 128", forward_backward(lambda x: planes_linear(x, head.weight, head.bias), H),
+    heads = ("3 heads on 80 x 4 x 128 x 128",
+             forward_backward(lambda x: planes_linear(x, head.weight, head.bias), H),
              forward_backward(lambda x: head(x).permute(0, 3, 1, 2).contiguous(), H_rows), 1e-5)
 
     low = torch.randn(80, 4, 64, 64, generator=gen).requires_grad_()
     g = torch.randn(80, 4, 128, 128, generator=gen)
-    up = ("x2 upsampling (80, 4, 64, 64)", forward_backward(lambda x: upsample_bilinear(x, (128, 128)), low, grad=g),
+    up = ("x2 upsampling (80, 4, 64, 64)",
+          forward_backward(lambda x: upsample_bilinear(x, (128, 128)), low, grad=g),
           forward_backward(lambda x: F.interpolate(x, size=(128, 128), mode="bilinear", align_corners=False),
                            low, grad=g), 1e-5)
     return [kth, norm, heads, up]

@@ -27,7 +27,8 @@ def _parse_options(items: list[str]) -> dict:
             raise SystemExit(f"--option needs name=value, got {item!r}")
         parts = [float(v) if v.replace(".", "", 1).lstrip("-").isdigit() else v for v in value.split(",")]
         parsed = tuple(parts) if len(parts) > 1 else parts[0]
-        out[name] = int(parsed) if isinstance(parsed, float) and parsed.is_integer() and "." not in value else parsed
+        out[name] = (int(parsed) if isinstance(parsed, float) and parsed.is_integer()
+                     and "." not in value else parsed)
     return out
 
 
@@ -46,7 +47,8 @@ def main() -> None:
     ap.add_argument("--scenes", type=int, default=3)
     ap.add_argument("--duration", type=float, default=20.0, help="seconds per scene (default 20)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--all-frames", action="store_true", help="write every 10 Hz frame, not only 2 Hz keyframes")
+    ap.add_argument("--all-frames", action="store_true",
+                    help="write every 10 Hz frame, not only 2 Hz keyframes")
     ap.add_argument("--option", action="append", default=[], help="a SynthOptions field as name=value")
     args = ap.parse_args()
     options = _parse_options(args.option)
@@ -60,11 +62,12 @@ def main() -> None:
     n = summary["scenes"]
     print(f"{n} scenes x {args.duration:g} s ({'10 Hz' if args.all_frames else '2 Hz keyframes'}), "
           f"{summary['pairs']} frame pairs, options {options or 'default'}")
-    print(f"wall time {wall:.1f} s -> {60.0 * n / wall:.1f} scenes per minute ({wall / summary['pairs']:.2f} s per pair); "
-          f"CPU time {cpu:.1f} s -> {60.0 * n / cpu:.1f} scenes per CPU minute")
+    print(f"wall time {wall:.1f} s -> {60.0 * n / wall:.1f} scenes per minute ({wall / summary['pairs']:.2f} "
+          f"s per pair); CPU time {cpu:.1f} s -> {60.0 * n / cpu:.1f} scenes per CPU minute")
     pts = summary["mean_points"]
     print(f"points per cloud: vehicle {pts['vehicle']:.0f}, infrastructure {pts['infrastructure']:.0f}")
-    print(f"disk: {summary['bytes'] / 1e6 / n:.2f} MB per scene ({summary['bytes'] / 1e3 / summary['pairs']:.0f} kB per pair)")
+    print(f"disk: {summary['bytes'] / 1e6 / n:.2f} MB per scene "
+          f"({summary['bytes'] / 1e3 / summary['pairs']:.0f} kB per pair)")
     for key, size in by_folder.items():
         print(f"  {key:40s} {size / 1e6:8.2f} MB")
     print(f"commands {summary['commands']}  junctions {summary['junctions']}  "

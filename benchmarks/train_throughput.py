@@ -77,7 +77,8 @@ def measure(name: str, batch_size: int, steps: int, device, peak: float) -> dict
             torch.cuda.synchronize()
         times.append(time.perf_counter() - t)
     sec = sorted(times)[len(times) // 2]  # median step
-    flops = step_flops(model, cfg, batch_size)  # forward + loss + backward (AdamW's elementwise work not counted)
+    flops = step_flops(model, cfg, batch_size)  # forward + loss + backward (AdamW's
+                                                # elementwise work not counted)
     return {"preset": name, "batch": batch_size, "step_s": sec, "samples_per_s": batch_size / sec,
             "gflop_per_step": flops / 1e9, "achieved_gflop_s": flops / sec / 1e9,
             "fraction_of_matmul": flops / sec / peak, "params": sum(p.numel() for p in model.parameters())}
@@ -99,7 +100,8 @@ def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--steps", type=int, default=3, help="timed steps per preset (after one warm-up)")
     p.add_argument("--lite-batch", type=int, default=8, help="lite batch size (default 8, the paper's)")
-    p.add_argument("--paper-batch", type=int, default=2, help="paper batch size (default 2: batch 8 is minutes on CPU)")
+    p.add_argument("--paper-batch", type=int, default=2,
+                   help="paper batch size (default 2: batch 8 is minutes on CPU)")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--no-paper", action="store_true", help="skip the paper preset")
@@ -109,7 +111,8 @@ def main(argv=None) -> dict:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     peak = matmul_flops_per_s(device=device)
-    print(f"device {device}, {torch.get_num_threads()} threads; 2048^2 float32 matmul: {peak / 1e9:.1f} GFLOP/s")
+    print(f"device {device}, {torch.get_num_threads()} threads; "
+          f"2048^2 float32 matmul: {peak / 1e9:.1f} GFLOP/s")
     default_alloc = measure("lite", args.lite_batch, args.steps, device, peak)
     retained = retain_freed_memory()
     runs = [("lite", args.lite_batch)] + ([] if args.no_paper else [("paper", args.paper_batch)])
@@ -119,9 +122,9 @@ def main(argv=None) -> dict:
               f"vs {default_alloc['step_s']:.2f} s with the default allocation "
               f"({default_alloc['step_s'] / rows[0]['step_s']:.2f}x)")
     for r in rows:
-        print(f"{r['preset']:6} batch {r['batch']:2d}: {r['step_s']:.2f} s/step, {r['samples_per_s']:.2f} samples/s, "
-              f"{r['gflop_per_step']:.1f} GFLOP/step, {r['achieved_gflop_s']:.1f} GFLOP/s "
-              f"= {100 * r['fraction_of_matmul']:.0f}% of the matmul")
+        print(f"{r['preset']:6} batch {r['batch']:2d}: {r['step_s']:.2f} s/step, {r['samples_per_s']:.2f} "
+              f"samples/s, {r['gflop_per_step']:.1f} GFLOP/step, {r['achieved_gflop_s']:.1f} GFLOP/s = "
+              f"{100 * r['fraction_of_matmul']:.0f}% of the matmul")
     table = profile_step(args.lite_batch, device)
     print(f"\ntorch.profiler, one lite training step (batch {args.lite_batch}):\n{table}")
     result = {"matmul_gflop_s": peak / 1e9, "threads": torch.get_num_threads(), "runs": rows,

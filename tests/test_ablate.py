@@ -5,15 +5,26 @@ import json
 
 import pytest
 import torch
+from utils import random_batch
 
 from v2xwam_lite import ModelConfig
-from v2xwam_lite.ablate import (ABLATIONS, FULL, PAPER_TABLE4, directions, evaluate_checkpoints, mean_spread,
-                                run_ablations, slug, summarize, table_markdown, variant_config)
+from v2xwam_lite.ablate import (
+    ABLATIONS,
+    FULL,
+    PAPER_TABLE4,
+    directions,
+    evaluate_checkpoints,
+    mean_spread,
+    run_ablations,
+    slug,
+    summarize,
+    table_markdown,
+    variant_config,
+)
 from v2xwam_lite.cli import main
 from v2xwam_lite.geometry import BEVGrid
 from v2xwam_lite.losses import total_loss
 from v2xwam_lite.model.wam import V2XWAM
-from utils import random_batch
 
 TINY = ModelConfig.tiny()
 
@@ -55,7 +66,8 @@ def test_mean_and_spread_over_seeds():
 
 def test_suite_writes_table_and_checkpoints_and_resumes(spd_folder, tmp_path):
     variants = ["Ego Only", FULL]
-    res = run_ablations(spd_folder, tmp_path, seeds=(0,), variants=variants, base=TINY, steps=2, log=lambda *_: None)
+    res = run_ablations(spd_folder, tmp_path, seeds=(0,), variants=variants, base=TINY, steps=2,
+                        log=lambda *_: None)
     assert list(res["table"]) == variants
     for v in variants:
         ck = tmp_path / "checkpoints" / f"{slug(v)}_s0.pt"
@@ -67,7 +79,8 @@ def test_suite_writes_table_and_checkpoints_and_resumes(spd_folder, tmp_path):
     assert str(tmp_path) not in table_json and str(spd_folder) not in table_json  # names, not paths
     done = tmp_path / "ego_only_s0" / "metrics.json"
     stamp = done.stat().st_mtime_ns
-    run_ablations(spd_folder, tmp_path, seeds=(0,), variants=variants, base=TINY, steps=2, log=lambda *_: None)
+    run_ablations(spd_folder, tmp_path, seeds=(0,), variants=variants, base=TINY, steps=2,
+                  log=lambda *_: None)
     assert done.stat().st_mtime_ns == stamp  # a finished run is read back, not retrained
     with pytest.raises(FileNotFoundError, match="wo_action_conditioning_s0.pt"):
         evaluate_checkpoints(tmp_path / "checkpoints", spd_folder)

@@ -21,10 +21,9 @@ from utils import random_batch
 
 from v2xwam_lite import AugmentConfig, LossWeights, ModelConfig, TrainConfig
 from v2xwam_lite.cli import main
-from v2xwam_lite.data import SPDLayout, read_pcd, write_pcd
+from v2xwam_lite.data import EmptySplitError, SPDLayout, read_pcd, write_pcd
 from v2xwam_lite.data.samples import SPDDataset
 from v2xwam_lite.model.wam import V2XWAM, validate_batch
-from v2xwam_lite.data import EmptySplitError
 
 TINY = ModelConfig.tiny()
 COARSE = dict(progress=False, ego_beams=8, rsu_beams=8, image_width=96, image_height=54)
@@ -109,7 +108,8 @@ def test_entries_pointing_at_missing_image_and_label_files(spd):
     info = _named(spd / "vehicle-side/data_info.json")
     with pytest.raises(FileNotFoundError, match=f"image/{frame}.jpg does not exist .*'image_path'.*{info}"):
         lay.image("vehicle", frame)
-    with pytest.raises(FileNotFoundError, match=f"label/lidar/{frame}.json does not exist .*'label_lidar_std_path'"):
+    with pytest.raises(FileNotFoundError,
+                       match=f"label/lidar/{frame}.json does not exist .*'label_lidar_std_path'"):
         lay.labels("vehicle", frame)
 
 
@@ -150,9 +150,11 @@ def test_infrastructure_timestamps_going_backwards(spd):
     recs = sorted(_load(path), key=lambda r: r["frame_id"])
     a, b = recs[2], recs[3]                                   # same sequence, consecutive frame ids
     assert a["sequence_id"] == b["sequence_id"]
-    a["pointcloud_timestamp"], b["pointcloud_timestamp"] = b["pointcloud_timestamp"], a["pointcloud_timestamp"]
+    a["pointcloud_timestamp"], b["pointcloud_timestamp"] = (b["pointcloud_timestamp"],
+                                                            a["pointcloud_timestamp"])
     _dump(path, recs)
-    with pytest.raises(ValueError, match=_named(path) + r": key 'pointcloud_timestamp' goes backwards in sequence "
+    with pytest.raises(ValueError, match=_named(path)
+                       + r": key 'pointcloud_timestamp' goes backwards in sequence "
                                        f"{a['sequence_id']}: frame {b['frame_id']}"):
         SPDLayout(spd)
 
@@ -162,8 +164,8 @@ def test_timestamp_that_is_not_microseconds_names_file_frame_and_key(spd):
     recs = _load(path)
     recs[1]["pointcloud_timestamp"] = "1626155122.5"
     _dump(path, recs)
-    with pytest.raises(ValueError, match=_named(path) + f": frame {recs[1]['frame_id']} key 'pointcloud_timestamp'"
-                                       ": timestamp must be a string of microseconds"):
+    with pytest.raises(ValueError, match=_named(path) + f": frame {recs[1]['frame_id']} key "
+                                       "'pointcloud_timestamp': timestamp must be a string of microseconds"):
         SPDLayout(spd)
 
 
@@ -259,7 +261,8 @@ def test_data_folder_without_samples_for_train_and_evaluate(short, tiny_ckpt, tm
     assert main(["train", "--data", str(short), "--preset", "tiny", "--out", str(tmp_path / "run"),
                  "--train-split", "all", "--val-split", "", "--no-progress"]) == 2
     line = _one_error_line(capsys)
-    assert f"no samples in {short} for split 'all'" in line and "too short for 4 history and 10 future" in line
+    assert (f"no samples in {short} for split 'all'" in line
+            and "too short for 4 history and 10 future" in line)
     assert main(["evaluate", "--ckpt", str(tiny_ckpt), "--data", str(short), "--split", "all",
                  "--out", str(tmp_path / "ev"), "--no-figures"]) == 2
     assert f"no samples in {short} for split 'all'" in _one_error_line(capsys)
@@ -269,5 +272,6 @@ def test_resume_with_another_config_lists_the_shape_mismatches(scenes, tiny_ckpt
     assert main(["train", "--data", str(scenes), "--out", str(tmp_path / "run"), "--resume", str(tiny_ckpt),
                  "--set", "d_model=16", "--no-progress"]) == 2
     line = _one_error_line(capsys)
-    assert "tiny.pt" in line and "tensors differ" in line and "checkpoint (32," in line and "vs model (16," in line
+    assert ("tiny.pt" in line and "tensors differ" in line and "checkpoint (32," in line
+            and "vs model (16," in line)
     assert "and" in line and "more" in line and len(line) < 1200          # the first few, then a count

@@ -30,6 +30,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.slow  # starts JupyterLab and Chromium and runs notebooks in them
+
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "tests" / "output" / "browser"
 # notebook -> label of the slider the test moves (the communication and the action-conditioning notebook)
@@ -113,7 +115,10 @@ def _log_tail(home: Path, n: int = 3000) -> str:
 
 
 def _wait_for_server(proc: subprocess.Popen, url: str, home: Path) -> bool:
-    """Poll ``api/status`` until it answers (True) or the server exits (False); TimeoutError after SERVER_START_S."""
+    """Poll ``api/status`` until it answers (True) or the server exits (False).
+
+    Raises TimeoutError after SERVER_START_S.
+    """
     deadline = time.monotonic() + SERVER_START_S
     while time.monotonic() < deadline:
         if proc.poll() is not None:
@@ -125,7 +130,8 @@ def _wait_for_server(proc: subprocess.Popen, url: str, home: Path) -> bool:
         except (urllib.error.URLError, OSError):
             pass
         time.sleep(0.3)
-    raise TimeoutError(f"jupyter lab did not answer at {url} within {SERVER_START_S:.0f} s:\n{_log_tail(home)}")
+    raise TimeoutError(f"jupyter lab did not answer at {url} "
+                       f"within {SERVER_START_S:.0f} s:\n{_log_tail(home)}")
 
 
 def _stop(proc: subprocess.Popen) -> None:
@@ -166,7 +172,7 @@ def _api(lab: dict, path: str):
 
 
 def _kernel_prefix(lab: dict, notebook: str) -> str:
-    """``sys.prefix`` inside the kernel JupyterLab started for ``notebook`` (asked over its connection file)."""
+    """``sys.prefix`` of the kernel JupyterLab started for ``notebook`` (asked over its connection file)."""
     from jupyter_client import BlockingKernelClient
 
     session = next(s for s in _api(lab, "api/sessions") if s["path"] == notebook)
@@ -331,10 +337,12 @@ def test_notebook_slider_redraws_the_figure_in_jupyterlab(lab, browser, notebook
         (OUT / f"{stem}_console.log").write_text("\n".join(console) + "\n")
         context.close()
     (old, new, lowest), (text_before, text_after) = moved["value"], moved["readout"]
-    assert new == lowest != old, f"slider {CASES[notebook]!r}: value {old} -> {new}, expected its minimum {lowest}"
+    assert new == lowest != old, (f"slider {CASES[notebook]!r}: value {old} -> {new}, "
+                                  f"expected its minimum {lowest}")
     assert text_after != text_before, f"the readout did not change: {text_before!r}"
     assert moved["changed"] > 0.005, f"only {moved['changed']:.2%} of the figure's pixels changed"
-    assert _kernel_prefix(lab, notebook) == sys.prefix, "JupyterLab ran the notebook in another environment's kernel"
+    assert _kernel_prefix(lab, notebook) == sys.prefix, (
+        "JupyterLab ran the notebook in another environment's kernel")
 
 
 def test_a_failing_cell_is_reported_and_stops_the_run(lab, browser):

@@ -85,7 +85,8 @@ def test_bad_override_and_unwritable_output(tmp_path, capsys):
 
 
 def test_module_entry_point_exits_2_without_traceback():
-    run = subprocess.run([sys.executable, "-m", "v2xwam_lite", "train", "--preset", "nope", "--data", "/nonexistent"],
+    run = subprocess.run([sys.executable, "-m", "v2xwam_lite", "train", "--preset", "nope", "--data",
+                          "/nonexistent"],
                          capture_output=True, text=True, timeout=120)
     assert run.returncode == 2
     assert run.stderr.strip().count("\n") == 0 and run.stderr.startswith("error: ")

@@ -7,10 +7,21 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from v2xwam_lite import ModelConfig
-from v2xwam_lite.model.comm import (SCALE_FLOOR, V2XChannel, config_message_nbytes, dense_message_nbytes,
-                                    dequantize_int8, dequantize_symmetric, message_nbytes,
-                                    packed_message_nbytes, quantize_int8, quantize_symmetric, rate_distortion,
-                                    rate_distortion_table, straight_through)
+from v2xwam_lite.model.comm import (
+    SCALE_FLOOR,
+    V2XChannel,
+    config_message_nbytes,
+    dense_message_nbytes,
+    dequantize_int8,
+    dequantize_symmetric,
+    message_nbytes,
+    packed_message_nbytes,
+    quantize_int8,
+    quantize_symmetric,
+    rate_distortion,
+    rate_distortion_table,
+    straight_through,
+)
 
 TINY = ModelConfig.tiny()
 
@@ -19,7 +30,8 @@ TINY = ModelConfig.tiny()
 @given(seed=st.integers(0, 10_000), log_scale=st.floats(-6.0, 4.0))
 def test_quantization_error_is_at_most_half_a_step(seed, log_scale):
     gen = torch.Generator().manual_seed(seed)
-    x = torch.randn(2, 5, 7, 6, generator=gen) * torch.logspace(log_scale - 2, log_scale, 5)[None, :, None, None]
+    x = (torch.randn(2, 5, 7, 6, generator=gen)
+         * torch.logspace(log_scale - 2, log_scale, 5)[None, :, None, None])
     q, s = quantize_int8(x)
     assert q.dtype == torch.int8 and s.dtype == torch.float32 and s.shape == (2, 5)
     assert int(q.min()) >= -127 and int(q.max()) <= 127

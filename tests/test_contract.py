@@ -6,8 +6,15 @@ import pytest
 import torch
 
 from v2xwam_lite import ModelConfig, losses, model
-from v2xwam_lite.contract import (INPUTS, OUTPUT_KEYS, TARGETS, input_spec, random_batch, validate_batch,
-                                  validate_targets)
+from v2xwam_lite.contract import (
+    INPUTS,
+    OUTPUT_KEYS,
+    TARGETS,
+    input_spec,
+    random_batch,
+    validate_batch,
+    validate_targets,
+)
 from v2xwam_lite.model.wam import V2XWAM
 
 TINY = ModelConfig.tiny()

@@ -209,7 +209,8 @@ def test_sample_lanes_are_in_the_ego_frame():
     assert np.allclose(lanes["west"][:, 0], 20.0)             # 20 m ahead, crossing from right to left
     assert "junction_x" not in C.sample_lanes(ds, 0, include_intersection=False)
     cor = C.sample_corridor(ds, 0)
-    assert cor.lane_id == "north" and np.allclose(cor.origin, 0.0, atol=1e-9) and np.allclose(cor.tangent, [1, 0])
+    assert (cor.lane_id == "north" and np.allclose(cor.origin, 0.0, atol=1e-9)
+            and np.allclose(cor.tangent, [1, 0]))
     cross = C.sample_corridor(ds, 0, lane_id="west")
     assert np.allclose(cross.origin, [20.0, 0.0]) and np.allclose(cross.tangent, [0.0, 1.0])
     with pytest.raises(ValueError, match="lane 'east' is not in map"):

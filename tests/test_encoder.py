@@ -5,9 +5,18 @@ import pytest
 import torch
 
 from v2xwam_lite import ModelConfig
-from v2xwam_lite.model.encoder import (AgentEncoder, ImageEncoder, PatchConv, SemanticGate,
-                                       TemporalBEVEncoder, bev_differences, displacements,
-                                       encoder_in_channels, local_correlation, temporal_bev_input)
+from v2xwam_lite.model.encoder import (
+    AgentEncoder,
+    ImageEncoder,
+    PatchConv,
+    SemanticGate,
+    TemporalBEVEncoder,
+    bev_differences,
+    displacements,
+    encoder_in_channels,
+    local_correlation,
+    temporal_bev_input,
+)
 from v2xwam_lite.model.kernels import space_to_depth
 
 TINY = ModelConfig.tiny()

@@ -9,11 +9,22 @@ import torch
 from utils import random_batch
 
 from v2xwam_lite import ModelConfig
-from v2xwam_lite.baselines import (constant_velocity_plan, dense_fusion_bytes_per_s,
-                                   extrapolate_present_occupancy, hold_present_occupancy)
+from v2xwam_lite.baselines import (
+    constant_velocity_plan,
+    dense_fusion_bytes_per_s,
+    extrapolate_present_occupancy,
+    hold_present_occupancy,
+)
 from v2xwam_lite.data.raster import rasterize_boxes
-from v2xwam_lite.evaluate import PAPER_GROUP, evaluate_model, preset_name, table_markdown, write_report
-from v2xwam_lite.evaluate import UNIV2X_PLANNING, UNIV2X_WORLD
+from v2xwam_lite.evaluate import (
+    PAPER_GROUP,
+    UNIV2X_PLANNING,
+    UNIV2X_WORLD,
+    evaluate_model,
+    preset_name,
+    table_markdown,
+    write_report,
+)
 from v2xwam_lite.geometry import BEVGrid
 from v2xwam_lite.model.wam import V2XWAM
 from v2xwam_lite.viz import plot_plan_and_occupancy
@@ -55,7 +66,8 @@ def test_extrapolated_box_moves_by_velocity_and_carries_v_dt_flow():
         assert torch.equal(out["occ"][0, tau - 1], torch.from_numpy(want))
         cells = out["occ"][0, tau - 1] > 0
         assert torch.allclose(out["flow"][0, tau - 1, 0][cells], torch.tensor(1.0))  # 2 m/s x 0.5 s
-        assert out["flow"][0, tau - 1, 1].abs().sum() == 0 and out["flow"][0, tau - 1, 0][~cells].abs().sum() == 0
+        assert (out["flow"][0, tau - 1, 1].abs().sum() == 0
+                and out["flow"][0, tau - 1, 0][~cells].abs().sum() == 0)
 
 
 def test_extrapolation_clears_the_ego_footprint():
@@ -86,7 +98,8 @@ def test_tables_hold_our_rows_and_the_paper_group(result):
         ours, paper = table["groups"]
         assert paper["name"] == PAPER_GROUP and "not measured here" in paper["name"]
         assert all(len(r["values"]) == len(table["columns"]) - 1 for r in ours["rows"] + paper["rows"])
-    assert planning["groups"][1]["rows"][0]["values"] == [0.53, 0.92, 1.45, 0.97, 0.00, 0.00, 0.04, 0.01, 98400.0]
+    assert (planning["groups"][1]["rows"][0]["values"]
+            == [0.53, 0.92, 1.45, 0.97, 0.00, 0.00, 0.04, 0.01, 98400.0])
     assert world["groups"][1]["rows"][0]["values"] == [27.90, 21.69, 19.63, 23.07, 1.01, 1.09, 1.16, 1.08]
     plan_rows = {r["method"]: r["values"] for r in planning["groups"][0]["rows"]}
     assert any("Constant velocity" in m for m in plan_rows)
@@ -140,7 +153,8 @@ def test_trained_dense_fusion_row_replaces_the_byte_cost_only_row():
     rows = {r["method"]: r["values"] for r in res["planning"]["groups"][0]["rows"]}
     assert list(rows) == ["Dense float32 fusion (trained, no INT8)"]
     assert rows["Dense float32 fusion (trained, no INT8)"][-1] == 4 * 16 * 16 * 4 * 2  # float32, no scales
-    assert [r["method"] for r in res["world"]["groups"][0]["rows"]] == ["Dense float32 fusion (trained, no INT8)"]
+    assert ([r["method"] for r in res["world"]["groups"][0]["rows"]]
+            == ["Dense float32 fusion (trained, no INT8)"])
 
 
 def _with_univ2x(batch):

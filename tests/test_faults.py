@@ -22,8 +22,16 @@ from v2xwam_lite.cli import main
 from v2xwam_lite.config import AugmentConfig, LossWeights, TrainConfig
 from v2xwam_lite.data import Box3D, SPDWriter
 from v2xwam_lite.data.samples import SPDDataset, collate
-from v2xwam_lite.faults import (CodeCorruption, Fault, FaultyDataset, channel_fault, corrupt_codes,
-                                default_faults, fault_curves, plot_fault_curves)
+from v2xwam_lite.faults import (
+    CodeCorruption,
+    Fault,
+    FaultyDataset,
+    channel_fault,
+    corrupt_codes,
+    default_faults,
+    fault_curves,
+    plot_fault_curves,
+)
 from v2xwam_lite.geometry import Transform3D, points_in_boxes_2d
 from v2xwam_lite.model.wam import V2XWAM
 
@@ -82,7 +90,8 @@ def write_scene(root) -> None:
     for k in range(N_FRAMES):
         vf, inf, tv = f"{k:06d}", f"{100 + k:06d}", T0 + 0.5 * k
         ti, pose = tv + DT_INF, ego_pose(tv)
-        veh_pts = np.column_stack([pose.inverse().apply(ground_points()), np.full(256, 30.0)]).astype(np.float32)
+        veh_pts = np.column_stack([pose.inverse().apply(ground_points()),
+                                   np.full(256, 30.0)]).astype(np.float32)
         w.add_vehicle_frame(vf, "0000", points=veh_pts, image=img, K=K, lidar_to_camera=cam,
                             lidar_to_novatel=Transform3D.identity(), novatel_to_world=pose, labels=[],
                             image_timestamp_us=round(tv * 1e6), pointcloud_timestamp_us=round(tv * 1e6),
@@ -106,7 +115,8 @@ def scene(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def ds(scene):
-    return SPDDataset(scene, split="val", grid=CFG.grid, img_size=CFG.img_size, tau_c=CFG.tau_c, verbose=False)
+    return SPDDataset(scene, split="val", grid=CFG.grid, img_size=CFG.img_size, tau_c=CFG.tau_c,
+                      verbose=False)
 
 
 @pytest.fixture(scope="module")
@@ -189,7 +199,8 @@ def test_translation_error_shifts_every_roadside_point_by_m_metres(ds):
     assert np.allclose(shift, shift[0], atol=1e-9)
     assert np.linalg.norm(shift[0]) == pytest.approx(m) and shift[0, 2] == pytest.approx(0.0, abs=1e-12)
     g0, g = clean["pair_geometry"].double(), f[0]["pair_geometry"].double()
-    assert torch.allclose(g[:2] - g0[:2], torch.tensor(shift[0, :2]), atol=1e-4) and torch.equal(g[2:], g0[2:])
+    assert (torch.allclose(g[:2] - g0[:2], torch.tensor(shift[0, :2]), atol=1e-4)
+            and torch.equal(g[2:], g0[2:]))
     assert_only_infra_changed(clean, f[0], changed=("bev_inf", "pair_geometry"))
     other = faulted(ds, "calib_m", m, seed=3).believed_infra_to_ego(spec, spec.infra)
     assert np.allclose(other.t, f.believed_infra_to_ego(spec, spec.infra).t)         # seeded: reproducible
@@ -216,7 +227,8 @@ def test_half_the_current_sweep_is_lost_and_the_history_is_intact(ds):
     full, thin = ds.layout.points("infrastructure", spec.infra), f.infra_points(spec, spec.infra)
     assert len(thin) == len(full) - len(full) // 2
     rows = {tuple(r) for r in full.tolist()}
-    assert all(tuple(r) in rows for r in thin.tolist()) and len({tuple(r) for r in thin.tolist()}) == len(thin)
+    assert (all(tuple(r) in rows for r in thin.tolist())
+            and len({tuple(r) for r in thin.tolist()}) == len(thin))
     for frame in spec.infra_history[:-1]:
         assert np.array_equal(f.infra_points(spec, frame), ds.layout.points("infrastructure", frame))
     s = f[1]
@@ -284,7 +296,8 @@ def test_fault_evaluation_runs_end_to_end_without_nan(scene, tmp_path, capsys):
     for r in rows:
         assert r["finite"] and r["samples"] == 3 and r["nonfinite"] == 0
         assert all(v is not None and math.isfinite(v) for k, v in r["metrics"].items() if k != "bytes_per_s")
-        assert r["delta_ego"]["l2_avg"] == pytest.approx(r["metrics"]["l2_avg"] - rows[1]["metrics"]["l2_avg"])
+        assert r["delta_ego"]["l2_avg"] == pytest.approx(r["metrics"]["l2_avg"]
+                                                         - rows[1]["metrics"]["l2_avg"])
         assert r["delta_clean"]["iou_avg"] == pytest.approx(r["metrics"]["iou_avg"]
                                                             - rows[0]["metrics"]["iou_avg"])
     by_name = {r["name"]: r for r in rows}

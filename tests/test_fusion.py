@@ -7,8 +7,16 @@ import torch
 
 from v2xwam_lite import GridConfig, ModelConfig
 from v2xwam_lite.data.pair import pair_geometry, temporal_confidence
-from v2xwam_lite.model.fusion import (HighResFeature, MapEncoder, SceneFusion, SpatialReliability, WorldFeature,
-                                      effective_message, normalize_pair_geometry, pair_kappa)
+from v2xwam_lite.model.fusion import (
+    HighResFeature,
+    MapEncoder,
+    SceneFusion,
+    SpatialReliability,
+    WorldFeature,
+    effective_message,
+    normalize_pair_geometry,
+    pair_kappa,
+)
 
 TINY = ModelConfig.tiny()
 CB = TINY.bev_channels
@@ -27,7 +35,8 @@ def test_kappa_formula():
 
 
 def test_pair_geometry_components():
-    g = pair_geometry(torch.tensor(10.0), torch.tensor(-5.0), torch.tensor(math.pi / 2), torch.tensor(0.5), 0.5)
+    g = pair_geometry(torch.tensor(10.0), torch.tensor(-5.0), torch.tensor(math.pi / 2), torch.tensor(0.5),
+                      0.5)
     expected = torch.tensor([10.0, -5.0, 1.0, 0.0, 0.5, math.exp(-1.0)])
     assert torch.allclose(g, expected, atol=1e-6)
     assert pair_kappa(g[None]).item() == pytest.approx(math.exp(-1.0))

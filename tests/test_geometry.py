@@ -9,7 +9,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from v2xwam_lite import BEVGrid, GridConfig, ModelConfig
-from v2xwam_lite.geometry import Transform3D, box_corners_2d, points_in_boxes_2d, points_in_polygon, wrap_angle
+from v2xwam_lite.geometry import (
+    Transform3D,
+    box_corners_2d,
+    points_in_boxes_2d,
+    points_in_polygon,
+    wrap_angle,
+)
 
 
 def test_paper_grid_cell_sizes():
@@ -58,8 +64,10 @@ def test_transform_inverts_exactly(x, y, yaw):
 
 
 def test_box_corners_and_containment():
-    c = box_corners_2d(np.array([0.0]), np.array([0.0]), np.array([4.0]), np.array([2.0]), np.array([math.pi / 2]))
-    assert np.allclose(np.sort(c[0, :, 0]), [-1, -1, 1, 1]) and np.allclose(np.sort(c[0, :, 1]), [-2, -2, 2, 2])
+    c = box_corners_2d(np.array([0.0]), np.array([0.0]), np.array([4.0]), np.array([2.0]),
+                       np.array([math.pi / 2]))
+    assert (np.allclose(np.sort(c[0, :, 0]), [-1, -1, 1, 1])
+            and np.allclose(np.sort(c[0, :, 1]), [-2, -2, 2, 2]))
     inside = points_in_boxes_2d(torch.tensor([0.0, 1.5]), torch.tensor([1.9, 0.0]), torch.tensor([0.0]),
                                 torch.tensor([0.0]), torch.tensor([4.0]), torch.tensor([2.0]),
                                 torch.tensor([math.pi / 2]))

@@ -43,7 +43,10 @@ class Import:
 
 # --------------------------------------------------------------------------- reading the package
 def module_names(root: Path, package: str) -> dict[str, Path]:
-    """Dotted module name -> file, for every .py file under ``root`` (a package ``__init__`` names the package)."""
+    """Dotted module name -> file, for every .py file under ``root``.
+
+    A package's ``__init__`` names the package.
+    """
     out = {}
     for path in sorted(root.rglob("*.py")):
         parts = list(path.relative_to(root).with_suffix("").parts)
@@ -191,7 +194,8 @@ def forbidden_paths(g, imports, layer: str, banned: tuple, matplotlib: bool) -> 
         if chain:
             out.append(" -> ".join(chain))
         if matplotlib:
-            chain = _path(g, module, lambda n: any(t.split(".")[0] == "matplotlib" for t in external.get(n, ())))
+            chain = _path(g, module, lambda n: any(t.split(".")[0] == "matplotlib"
+                                                   for t in external.get(n, ())))
             if chain:
                 out.append(" -> ".join(chain) + " -> matplotlib")
     return out
@@ -242,7 +246,8 @@ def _write(root: Path, files: dict[str, str]) -> None:
 
 def test_checker_resolves_relative_imports_and_finds_a_cycle_and_a_function_import(tmp_path):
     _write(tmp_path, {"__init__.py": "", "a.py": "from .sub import b\n", "sub/__init__.py": "",
-                      "sub/b.py": "def f():\n    from ..c import g\n", "c.py": "from . import a\nimport os\n"})
+                      "sub/b.py": "def f():\n    from ..c import g\n",
+                      "c.py": "from . import a\nimport os\n"})
     imports = read_imports(tmp_path, PKG, resolve=False)
     g = graph(imports)
     assert g[f"{PKG}.a"] == {f"{PKG}.sub", f"{PKG}.sub.b"}

@@ -2,8 +2,14 @@
 import torch
 
 from v2xwam_lite import ModelConfig
-from v2xwam_lite.model.latent import (ConditionTokens, SceneResampler, SceneTokenizer, fourier_features,
-                                      history_features, token_centres)
+from v2xwam_lite.model.latent import (
+    ConditionTokens,
+    SceneResampler,
+    SceneTokenizer,
+    fourier_features,
+    history_features,
+    token_centres,
+)
 
 TINY = ModelConfig.tiny()  # 32 x 32 grid, 16 x 16 features, token_patch 4 -> 4 x 4 tokens
 
@@ -44,7 +50,8 @@ def test_condition_tokens_and_command():
     a = cond(*args, torch.tensor([0, 1]))
     b = cond(*args, torch.tensor([0, 2]))
     assert a.shape == (2, 3, TINY.d_model)
-    assert torch.equal(a[:, :2], b[:, :2]) and torch.equal(a[0], b[0])  # only sample 1's command token differs
+    assert torch.equal(a[:, :2], b[:, :2]) and torch.equal(a[0], b[0])  # only sample 1's
+                                                                        # command token differs
     assert not torch.allclose(a[1, 2], b[1, 2])
 
 

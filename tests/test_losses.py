@@ -58,15 +58,16 @@ def test_every_part_finite_non_negative_and_groups_sum():
         v.requires_grad_(v.is_floating_point())
     loss, parts = L.total_loss(outputs, batch, W, GRID)
     names = ["plan", "plan_best", "plan_top", "plan_mode", "plan_act", "reg_tail", "reg_prog", "reg_smooth",
-             "reg_div", "safe", "safe_col", "safe_road", "occ", "occ_final", "occ_direct", "occ_present", "flow",
-             "flow_reg", "flow_motion", "flow_bg", "world", "total"]
+             "reg_div", "safe", "safe_col", "safe_road", "occ", "occ_final", "occ_direct", "occ_present",
+             "flow", "flow_reg", "flow_motion", "flow_bg", "world", "total"]
     assert set(names) <= set(parts)
     for n in names:
         assert torch.isfinite(parts[n]) and parts[n].item() >= 0.0, n
         assert parts[n].requires_grad == (n == "total"), n
     p = {k: v.item() for k, v in parts.items()}
     groups = {"plan": names[1:9], "safe": ["safe_col", "safe_road"],
-              "occ": ["occ_final", "occ_direct", "occ_present"], "flow": ["flow_reg", "flow_motion", "flow_bg"]}
+              "occ": ["occ_final", "occ_direct", "occ_present"],
+              "flow": ["flow_reg", "flow_motion", "flow_bg"]}
     for group, members in groups.items():
         assert p[group] == pytest.approx(sum(p[m] for m in members), rel=1e-5), group
     assert p["world"] == pytest.approx(p["occ"] + W.flow * p["flow"], rel=1e-5)
@@ -231,7 +232,8 @@ def test_hbce_and_tversky_by_hand():
     target = torch.tensor([1.0] * 4 + [0.0] * 12)
     mask = torch.ones(16, dtype=torch.bool)
     # at p = 0.5 the four positives cost 2 log 2 (weight 2) and are the hardest ceil(0.25 * 16) = 4
-    assert L.hbce(torch.full((16,), 0.5), target, mask, 0.25, 2.0).item() == pytest.approx(2 * math.log(2), rel=1e-5)
+    assert (L.hbce(torch.full((16,), 0.5), target, mask, 0.25, 2.0).item()
+            == pytest.approx(2 * math.log(2), rel=1e-5))
     pred = target.clone()
     pred[4] = 0.9                     # one confident false positive among 12 negatives
     # the hardest 4 cells: -log(0.1) and three ~0

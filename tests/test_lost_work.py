@@ -87,7 +87,8 @@ def _kill_three_times(data: Path, out: Path, log: Path) -> None:
         old = _file_id(out / "last.pt")
         proc = _start(_train_cmd(data, out) + (["--resume"] if kill else []), log)
         try:
-            _wait_for_new_checkpoint(proc, out / "last.pt", old, log)  # every run gets at least one step further
+            _wait_for_new_checkpoint(proc, out / "last.pt", old, log)  # every run gets at
+                                                                       # least one step further
             time.sleep(rng.uniform(0.0, 0.3))                          # then a kill at a random moment
         finally:
             proc.send_signal(signal.SIGKILL)
@@ -100,6 +101,7 @@ def _kill_three_times(data: Path, out: Path, log: Path) -> None:
     assert saved[0] < 12
 
 
+@pytest.mark.slow
 def test_sigkilled_training_leaves_a_loadable_checkpoint_and_resumes_to_the_same_weights(scenes, tmp_path):
     straight_out, broken_out, log = tmp_path / "straight", tmp_path / "broken", tmp_path / "stderr.txt"
     straight = _start(_train_cmd(scenes, straight_out), tmp_path / "straight_stderr.txt")  # runs alongside
@@ -148,8 +150,8 @@ class _Killed(Exception):
 
 def _trainer(out):
     """2 epochs of 2 steps; last.pt every 2 steps, so also at each epoch's last step, before validation."""
-    return Trainer(TINY, TrainConfig(batch_size=2, epochs=2, log_every=1, seed=1), _Samples(4, 0), _Samples(2, 9),
-                   out, collate_fn=collate, progress=False, checkpoint_every=2)
+    return Trainer(TINY, TrainConfig(batch_size=2, epochs=2, log_every=1, seed=1), _Samples(4, 0),
+                   _Samples(2, 9), out, collate_fn=collate, progress=False, checkpoint_every=2)
 
 
 def test_kill_between_validation_and_its_checkpoint_keeps_each_log_row_once(tmp_path):
@@ -173,7 +175,8 @@ def test_kill_between_validation_and_its_checkpoint_keeps_each_log_row_once(tmp_
     resumed = _trainer(tmp_path / "b")
     resumed.fit(resume=tmp_path / "b" / "last.pt")
     assert [r["step"] for r in resumed.val_log.rows()] == [2, 4]        # validated again, logged once
-    assert [r["criterion"] for r in resumed.val_log.rows()] == [r["criterion"] for r in straight.val_log.rows()]
+    assert ([r["criterion"] for r in resumed.val_log.rows()]
+            == [r["criterion"] for r in straight.val_log.rows()])
     assert [r["loss"] for r in resumed.train_log.rows()] == [r["loss"] for r in straight.train_log.rows()]
     a, b = straight.module.state_dict(), resumed.module.state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a)
@@ -181,7 +184,8 @@ def test_kill_between_validation_and_its_checkpoint_keeps_each_log_row_once(tmp_
 
 # --------------------------------------------------------------------------- sample cache
 def _cached_dataset(root, cache):
-    return SPDDataset(root, split="all", grid=TINY.grid, img_size=TINY.img_size, cache_dir=cache, verbose=False)
+    return SPDDataset(root, split="all", grid=TINY.grid, img_size=TINY.img_size, cache_dir=cache,
+                      verbose=False)
 
 
 def _same_sample(a: dict, b: dict) -> bool:
@@ -195,7 +199,8 @@ def test_cache_entry_carries_version_and_config_hash(scenes, tmp_path):
     entry = torch.load(ds.cache_path(0), weights_only=True)
     assert entry["version"] == CACHE_VERSION and entry["config_hash"] == ds.config_hash()
     assert entry["key"] == [ds.specs[0].sequence, ds.specs[0].frame]
-    other = SPDDataset(scenes, split="all", grid=TINY.grid, img_size=16, cache_dir=tmp_path / "cache", verbose=False)
+    other = SPDDataset(scenes, split="all", grid=TINY.grid, img_size=16, cache_dir=tmp_path / "cache",
+                       verbose=False)
     assert other.config_hash() != ds.config_hash() and other.cache_path(0) != ds.cache_path(0)
 
 
@@ -240,7 +245,8 @@ def test_synth_refuses_an_existing_folder_unless_overwrite(tmp_path, capsys):
     line = _one_error_line(capsys)
     assert str(out) in line and "not empty" in line and "--overwrite" in line
     assert [p.name for p in out.iterdir()] == ["notes.txt"]
-    assert main(["synth", "--out", str(out), "--scenes", "1", "--duration", "1", "--no-progress", "--overwrite"]) == 0
+    assert main(["synth", "--out", str(out), "--scenes", "1", "--duration", "1", "--no-progress",
+                 "--overwrite"]) == 0
     assert len(SPDLayout(out).vehicle) == 2 and (out / "notes.txt").read_text() == "keep me"
 
 
@@ -262,10 +268,12 @@ def _kill_synth(out: Path, extra=()) -> None:
     assert proc.returncode == -signal.SIGKILL, "synth ended before it could be killed"
 
 
+@pytest.mark.slow
 def test_killed_synth_leaves_a_folder_the_reader_rejects(tmp_path, capsys):
     out = tmp_path / "spd"
     _kill_synth(out)
-    with pytest.raises(FileNotFoundError, match="vehicle-side/data_info.json.*interrupted or unfinished write"):
+    with pytest.raises(FileNotFoundError,
+                       match="vehicle-side/data_info.json.*interrupted or unfinished write"):
         SPDLayout(out)
     assert main(["train", "--data", str(out), "--out", str(tmp_path / "run")]) == 2
     assert "is not a V2X-Seq-SPD folder" in _one_error_line(capsys)

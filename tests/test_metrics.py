@@ -9,8 +9,14 @@ from hypothesis import strategies as st
 
 from v2xwam_lite import metrics as M
 from v2xwam_lite.config import GridConfig
-from v2xwam_lite.geometry import (BEVGrid, box_overlap_depth, ego_boxes, points_in_boxes_2d,
-                                  trajectory_headings, wrap_angle)
+from v2xwam_lite.geometry import (
+    BEVGrid,
+    box_overlap_depth,
+    ego_boxes,
+    points_in_boxes_2d,
+    trajectory_headings,
+    wrap_angle,
+)
 
 T = 6
 
@@ -22,7 +28,10 @@ def line(B=1, direction=(1.0, 0.0), speed=1.0):
 
 
 def boxes_on(traj, ahead=0.5, dx=0.0, dy=0.0, length=1.0, width=1.0, steps=None):
-    """One axis-aligned agent per step at each waypoint + (ahead + dx, dy); valid only at ``steps`` (1-based)."""
+    """One axis-aligned agent per step at each waypoint + (ahead + dx, dy).
+
+    Valid only at ``steps`` (1-based).
+    """
     B = traj.shape[0]
     box = torch.stack([traj[..., 0] + ahead + dx, traj[..., 1] + dy, torch.full((B, T), length),
                        torch.full((B, T), width), torch.zeros(B, T)], -1)[:, :, None]
@@ -211,7 +220,8 @@ def test_table_keys():
 
 
 @settings(max_examples=15, deadline=None)
-@given(seed=st.integers(0, 10_000), B=st.integers(2, 6), chunk=st.integers(1, 3), perm_seed=st.integers(0, 100))
+@given(seed=st.integers(0, 10_000), B=st.integers(2, 6), chunk=st.integers(1, 3),
+       perm_seed=st.integers(0, 100))
 def test_metrics_do_not_depend_on_sample_order_or_batching(seed, B, chunk, perm_seed):
     outputs, batch = random_split(B, seed)
     ref = _table(outputs, batch, torch.arange(B), B)

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.slow  # runs nbval on stored notebooks
+
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 
 

@@ -54,4 +54,5 @@ def test_stored_notebooks_match_their_sources():
         stored = nbformat.read(nb.REPO / "notebooks" / f"{src.stem}.ipynb", as_version=4)
         want = [(c.cell_type, c.source) for c in nb.to_notebook(src).cells]
         assert [(c.cell_type, c.source) for c in stored.cells] == want, (
-            f"notebooks/{src.stem}.ipynb differs from {src.name}: run `python -m v2xwam_lite notebooks --execute {src.stem}`")
+            f"notebooks/{src.stem}.ipynb differs from {src.name}: run `python -m v2xwam_lite notebooks "
+            f"--execute {src.stem}`")

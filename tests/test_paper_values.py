@@ -48,7 +48,8 @@ def test_paper_model_is_sec_4_1_2():
     assert cfg.n_latents == 96          # Sec. 4.1.2: "compressed into 96 latent tokens"
     assert cfg.modes == 6               # Sec. 4.1.2: "predicts six parallel trajectory modes"
     assert cfg.world_channels == 128    # Sec. 4.1.2: "The spatial world representation contains 128 channels"
-    assert (cfg.msg_channels, cfg.msg_height, cfg.msg_width) == (12, 64, 64)  # Sec. 4.1.2: "a 12x64x64 message"
+    # Sec. 4.1.2: "a 12x64x64 message"
+    assert (cfg.msg_channels, cfg.msg_height, cfg.msg_width) == (12, 64, 64)
     assert cfg.q_max == 127             # Sec. 4.1.2: "channel-wise INT8 quantization" (codes in [-127, 127])
     assert config_message_nbytes(cfg) == 49_200  # Sec. 4.1.2: "each message requires 49,200 bytes"
     assert cfg.comm_hz == 2.0           # Sec. 4.1.2: "the communication frequency of 2 Hz"
@@ -76,12 +77,15 @@ def test_train_config_defaults_are_sec_4_1_2():
     tc = TrainConfig()
     assert tc.batch_size == 8            # Sec. 4.1.2: "AdamW with a batch size of 8"
     assert tc.lr == 2e-4                 # Sec. 4.1.2: "The base learning rate is 2x10^-4"
-    assert tc.world_lr_mult == 1.25      # Sec. 4.1.2: world-modeling parameters "use a 1.25 learning-rate multiplier"
+    assert tc.world_lr_mult == 1.25      # Sec. 4.1.2: world-modeling parameters
+                                         # "use a 1.25 learning-rate multiplier"
     assert tc.weight_decay == 1e-2       # Sec. 4.1.2: "weight decays are 10^-2 and 5x10^-4"
     assert tc.world_weight_decay == 5e-4  # Sec. 4.1.2: (same sentence, world-modeling parameters)
-    assert tc.warmup_frac == 0.06        # Sec. 4.1.2: "linearly warmed up over the first 6% of training steps"
+    assert tc.warmup_frac == 0.06        # Sec. 4.1.2: "linearly warmed up over
+                                         # the first 6% of training steps"
     assert tc.grad_clip == 2.0           # Sec. 4.1.2: "The gradient norm is clipped at 2.0"
-    assert tc.ema_decay == 0.999         # Sec. 4.1.2: "an exponential moving average with a decay factor of 0.999"
+    assert tc.ema_decay == 0.999         # Sec. 4.1.2: "an exponential moving
+                                         # average with a decay factor of 0.999"
     assert tc.ema_warmup is False        # Sec. 4.1.2 names no EMA warm-up: 0.999 from the first update
     assert tc.epochs == 40               # Sec. 4.1.2: "trained for at most 40 epochs"
     assert tc.patience == 8              # Sec. 4.1.2: "early stopping ... after eight consecutive epochs"
@@ -108,7 +112,8 @@ def test_short_cpu_recipes_keep_the_ema_warm_up():
 
 def test_augmentations_and_threshold_are_sec_4_1_2():
     a = AugmentConfig()
-    assert a.photometric == 0.12         # Sec. 4.1.2: "photometric image augmentation with a strength of 0.12"
+    assert a.photometric == 0.12         # Sec. 4.1.2: "photometric image
+                                         # augmentation with a strength of 0.12"
     assert a.bev_block_dropout == 0.04   # Sec. 4.1.2: "spatial BEV block dropout with a probability of 0.04"
     assert a.bev_noise == 0.01           # Sec. 4.1.2: "Gaussian BEV noise with a standard deviation of 0.01"
     assert a.infra_dropout == 0.03       # Sec. 4.1.2: "infrastructure dropout with a probability of 0.03"

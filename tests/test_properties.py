@@ -29,13 +29,15 @@ SETTINGS = settings(max_examples=40, deadline=None)
 # --------------------------------------------------------------------------- quantization
 # Any finite float32 value up to 1e38: above about 3.40e38 the reconstruction s_c * 127 itself
 # exceeds the largest float32 and becomes inf (a limit of the number format, not of the quantizer).
-FINITE32 = st.floats(float(np.float32(-1e38)), float(np.float32(1e38)), allow_nan=False, allow_infinity=False, width=32)
+FINITE32 = st.floats(float(np.float32(-1e38)), float(np.float32(1e38)), allow_nan=False, allow_infinity=False,
+                     width=32)
 
 
 @st.composite
 def messages(draw):
     """(B, C, H, W) float32 tensor of arbitrary finite values, some channels all zero."""
-    b, c, h, w = draw(st.integers(1, 2)), draw(st.integers(1, 4)), draw(st.integers(1, 4)), draw(st.integers(1, 4))
+    b, c, h, w = (draw(st.integers(1, 2)), draw(st.integers(1, 4)), draw(st.integers(1, 4)),
+                  draw(st.integers(1, 4)))
     x = draw(arrays(np.float32, (b, c, h, w), elements=FINITE32))
     zero = draw(arrays(np.bool_, (b, c)))
     x[zero] = 0.0
@@ -62,7 +64,8 @@ def test_quantization_error_bound_for_any_finite_tensor(msg):
 def grids(draw):
     """A GridConfig with arbitrary origin, extent and cell counts (cells need not be square)."""
     x0, y0, z0 = draw(st.floats(-100, 0)), draw(st.floats(-100, 0)), draw(st.floats(-5, 0))
-    return GridConfig(x_min=x0, x_max=x0 + draw(st.floats(5, 200)), y_min=y0, y_max=y0 + draw(st.floats(5, 200)),
+    return GridConfig(x_min=x0, x_max=x0 + draw(st.floats(5, 200)), y_min=y0,
+                      y_max=y0 + draw(st.floats(5, 200)),
                       z_min=z0, z_max=z0 + draw(st.floats(0.5, 10)), nx=draw(st.integers(1, 24)),
                       ny=draw(st.integers(1, 24)), density_ref=1e9)  # density_ref 1e9: counts never saturate
 
@@ -134,7 +137,7 @@ def test_inverse_composes_to_identity_for_any_rigid_transform(a, b):
     eye = np.eye(4)
     np.testing.assert_allclose((a.inverse() @ a).matrix(), eye, atol=1e-9)
     np.testing.assert_allclose((a @ a.inverse()).matrix(), eye, atol=1e-9)
-    chain = a @ b                                                          # e.g. novatel->world @ lidar->novatel
+    chain = a @ b                                         # e.g. novatel->world @ lidar->novatel
     np.testing.assert_allclose((b.inverse() @ a.inverse() @ chain).matrix(), eye, atol=1e-9)
     pts = np.array([[3.0, -2.0, 0.5, 7.0], [0.0, 0.0, 0.0, 1.0], [120.0, 40.0, -3.0, 0.0]])
     back = chain.inverse().apply(chain.apply(pts))
@@ -144,8 +147,8 @@ def test_inverse_composes_to_identity_for_any_rigid_transform(a, b):
 
 # --------------------------------------------------------------------------- flow transport
 @SETTINGS
-@given(cfg=grids(), b=st.integers(1, 2), c=st.integers(1, 3), dtype=st.sampled_from([torch.float32, torch.float64]),
-       seed=st.integers(0, 2**31 - 1))
+@given(cfg=grids(), b=st.integers(1, 2), c=st.integers(1, 3),
+       dtype=st.sampled_from([torch.float32, torch.float64]), seed=st.integers(0, 2**31 - 1))
 def test_warp_with_zero_flow_is_the_identity_on_any_grid(cfg, b, c, dtype, seed):
     g = BEVGrid(cfg)
     gen = torch.Generator().manual_seed(seed)

@@ -10,8 +10,14 @@ import torch
 import torch.nn.functional as F
 
 from v2xwam_lite.config import GridConfig
-from v2xwam_lite.data.raster import (box_id_raster, drivable_raster, flow_targets, points_to_bev,
-                                     rasterize_boxes, rigid_flow)
+from v2xwam_lite.data.raster import (
+    box_id_raster,
+    drivable_raster,
+    flow_targets,
+    points_to_bev,
+    rasterize_boxes,
+    rigid_flow,
+)
 from v2xwam_lite.geometry import BEVGrid, Transform3D, points_in_boxes_2d
 
 # 1 m x 1 m cells: cell (i, j) spans x in [i - 10, i - 9), y in [j - 10, j - 9)

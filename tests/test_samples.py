@@ -20,8 +20,16 @@ from v2xwam_lite.config import GridConfig
 from v2xwam_lite.data import Box3D, Lane, MapData, SPDWriter
 from v2xwam_lite.data.pair import temporal_confidence
 from v2xwam_lite.data.raster import box_id_raster, rasterize_boxes
-from v2xwam_lite.data.samples import (FOLLOW, LEFT, RIGHT, STOP, SPDDataset, collate, ego_state_from_poses,
-                                      route_command)
+from v2xwam_lite.data.samples import (
+    FOLLOW,
+    LEFT,
+    RIGHT,
+    STOP,
+    SPDDataset,
+    collate,
+    ego_state_from_poses,
+    route_command,
+)
 from v2xwam_lite.geometry import BEVGrid, Transform3D
 
 N_FRAMES, V, HEADING = 76, 6.0, 0.3
@@ -105,8 +113,9 @@ def write_scene(root, keep=lambda k: True, with_split=True) -> None:
         tv, ti = vtime(k), itime(k)
         pose = ego_pose(tv)
         w.add_vehicle_frame(vf, "0000", points=pole_points(pose), image=image(1), K=K, lidar_to_camera=cam,
-                            lidar_to_novatel=LIDAR_TO_NOVATEL, novatel_to_world=pose @ LIDAR_TO_NOVATEL.inverse(),
-                            labels=[], image_timestamp_us=round(tv * 1e6), pointcloud_timestamp_us=round(tv * 1e6),
+                            lidar_to_novatel=LIDAR_TO_NOVATEL,
+                            novatel_to_world=pose @ LIDAR_TO_NOVATEL.inverse(), labels=[],
+                            image_timestamp_us=round(tv * 1e6), pointcloud_timestamp_us=round(tv * 1e6),
                             intersection="testmap", pcd_data="binary")
         w.add_infra_frame(inf, "0000", points=pole_points(INFRA_POSE), image=image(2), K=K,
                           virtuallidar_to_camera=cam, virtuallidar_to_world=INFRA_POSE, labels=[],
@@ -167,7 +176,8 @@ def test_every_contract_key_and_shape(ds10):
     for key, shape in SHAPES_H4_T10.items():
         assert tuple(s[key].shape) == shape, key
     assert s["command"].dtype == torch.long
-    for key in ("infra_valid", "traj_valid", "world_valid", "flow_valid", "agents_valid", "agents_present_valid"):
+    for key in ("infra_valid", "traj_valid", "world_valid", "flow_valid", "agents_valid",
+                "agents_present_valid"):
         assert s[key].dtype == torch.bool, key
     assert s["img_ego"].min() >= 0 and s["img_ego"].max() <= 1
     assert s["meta"]["sequence"] == "0000" and s["meta"]["vehicle_frame"] == "000015"
@@ -397,7 +407,8 @@ def test_collate_pads_agents(ds10):
     batch = collate([a, b])
     assert batch["agents"].shape == (2, 10, 3, 5) and batch["agents_valid"].shape == (2, 10, 3)
     assert batch["agents_valid"][0, :, 0].all() and not batch["agents_valid"][0, :, 1:].any()
-    assert batch["agents_present"].shape == (2, 1, 7) and batch["agents_present_valid"].tolist() == [[True], [False]]
+    assert (batch["agents_present"].shape == (2, 1, 7)
+            and batch["agents_present_valid"].tolist() == [[True], [False]])
     assert batch["bev_ego"].shape == (2, 4, 3, 128, 128) and batch["command"].shape == (2,)
     assert batch["meta"]["vehicle_frame"] == ["000015", "000015"]
     empty = dict(b, agents=torch.zeros(10, 0, 5), agents_valid=torch.zeros(10, 0, dtype=torch.bool))
@@ -429,7 +440,8 @@ def test_cache_entry_for_another_config_is_not_used(scene2, tmp_path):
     assert a.cache_path(0) != b.cache_path(0)
     ka, kb = a[0]["pair_geometry"][5].item(), b[0]["pair_geometry"][5].item()
     dt = itime(15) - vtime(15)
-    assert ka == pytest.approx(math.exp(-dt / 0.5), abs=1e-5) and kb == pytest.approx(math.exp(-dt / 0.1), abs=1e-5)
+    assert (ka == pytest.approx(math.exp(-dt / 0.5), abs=1e-5)
+            and kb == pytest.approx(math.exp(-dt / 0.1), abs=1e-5))
     # an entry renamed onto another config's path (stale hash inside) is rebuilt, not used
     shutil.copy(a.cache_path(0), b.cache_path(0))
     assert b[0]["pair_geometry"][5].item() == pytest.approx(kb, abs=1e-6)

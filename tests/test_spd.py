@@ -40,7 +40,8 @@ def _vehicle_record(fid, ts_us):
             "calib_lidar_to_camera_path": f"calib/lidar_to_camera/{fid}.json",
             "calib_lidar_to_novatel_path": f"calib/lidar_to_novatel/{fid}.json",
             "calib_novatel_to_world_path": f"calib/novatel_to_world/{fid}.json",
-            "label_camera_std_path": f"label/camera/{fid}.json", "label_lidar_std_path": f"label/lidar/{fid}.json",
+            "label_camera_std_path": f"label/camera/{fid}.json",
+            "label_lidar_std_path": f"label/lidar/{fid}.json",
             "intersection_loc": "yizhuang10", "image_timestamp": str(ts_us + 79500),
             "pointcloud_timestamp": str(ts_us), "frame_id": fid, "start_frame_id": "000000",
             "end_frame_id": "000002", "num_frames": 3, "sequence_id": "0000"}
@@ -87,12 +88,14 @@ def make_spd(root):
         _dump(veh / "calib/novatel_to_world" / f"{f}.json",
               {"rotation": ROT90, "translation": [100.0, 200.0, 10.0]})  # flat
         _dump(veh / "calib/lidar_to_camera" / f"{f}.json",
-              {"rotation": [[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]], "translation": [[0.0], [0.5], [-1.0]]})
+              {"rotation": [[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]],
+               "translation": [[0.0], [0.5], [-1.0]]})
         _dump(veh / "calib/camera_intrinsic" / f"{f}.json",
               {"cam_K": [2000.0, 0.0, 960.0, 0.0, 2100.0, 540.0, 0.0, 0.0, 1.0], "cam_D": [0.0] * 5})
         _dump(veh / "label/lidar" / f"{f}.json", [_label("004211", 18.0), _label("004212", 30.0)])
         _dump(veh / "label/camera" / f"{f}.json", [_label("004211", 18.1)])
-        _ascii_pcd(veh / "velodyne" / f"{f}.pcd", [[1.5, -2.0, 0.25, 10], [float("nan"), 0, 0, 0], [3, 4, 5, 255]])
+        _ascii_pcd(veh / "velodyne" / f"{f}.pcd",
+                   [[1.5, -2.0, 0.25, 10], [float("nan"), 0, 0, 0], [3, 4, 5, 255]])
         (veh / "image").mkdir(parents=True, exist_ok=True)
         bgr = np.zeros((8, 16, 3), np.uint8)
         bgr[..., 2] = 255  # pure red in OpenCV's BGR order
@@ -101,8 +104,10 @@ def make_spd(root):
     _dump(inf / "data_info.json", [_infra_record(f, t) for f, t in itimes.items()])
     for f in itimes:
         _dump(inf / "calib/virtuallidar_to_world" / f"{f}.json",
-              {"rotation": ROT180, "translation": [[110.0], [205.0], [16.0]], "relative_error": {"delta_x": 0.0}})
-        _dump(inf / "calib/virtuallidar_to_camera" / f"{f}.json", {"rotation": EYE, "translation": [0.0, 0.0, 0.0]})
+              {"rotation": ROT180, "translation": [[110.0], [205.0], [16.0]],
+               "relative_error": {"delta_x": 0.0}})
+        _dump(inf / "calib/virtuallidar_to_camera" / f"{f}.json",
+              {"rotation": EYE, "translation": [0.0, 0.0, 0.0]})
         _dump(inf / "calib/camera_intrinsic" / f"{f}.json",  # only the 3x4 P fallback
               {"P": [1000.0, 0.0, 640.0, 5.0, 0.0, 1100.0, 360.0, 6.0, 0.0, 0.0, 1.0, 7.0]})
         _dump(inf / "label/virtuallidar" / f"{f}.json", [_label("000733", 40.0)])
@@ -143,7 +148,8 @@ def test_hand_made_folder_records_and_pairs(spd):
     assert lay.infra_sequences() == {"0000": ["000010", "000011"]}
     assert lay.infra["000010"]["num_frames"] == 2  # given as the string "2"
     assert lay.timestamp("vehicle", "000001") == pytest.approx(1626155122.1, abs=1e-6)
-    assert lay.timestamp("infrastructure", "000010") - lay.timestamp("vehicle", "000000") == pytest.approx(0.0629, abs=1e-6)
+    assert (lay.timestamp("infrastructure", "000010") - lay.timestamp("vehicle", "000000")
+            == pytest.approx(0.0629, abs=1e-6))
     assert lay.pairs["000000"].infrastructure_frame == "000010"
     assert lay.pairs["000000"].offset == (-0.5, 0.25)
     assert "000002" not in lay.pairs
@@ -163,7 +169,8 @@ def test_hand_made_labels_points_images_cameras(spd):
     assert (b.type, b.x, b.y, b.z, b.l, b.w, b.h, b.yaw) == ("Car", 18.0, -3.0, -0.8, 4.4, 1.8, 1.5, 0.5)
     assert b.token.endswith("4e11") and b.extra["2d_box"]["xmax"] == 960.7 and b.extra["occluded_state"] == 1
     coop = lay.labels("cooperative", "000000")[0]
-    assert coop.track_id == "002762" and coop.extra["veh_track_id"] == "004211" and coop.extra["inf_track_id"] == "-1"
+    assert (coop.track_id == "002762" and coop.extra["veh_track_id"] == "004211"
+            and coop.extra["inf_track_id"] == "-1")
     assert lay.labels("infrastructure", "000011")[0].x == 40.0
     np.testing.assert_array_equal(lay.points("vehicle", "000002"), [[1.5, -2.0, 0.25, 10.0], [3, 4, 5, 255]])
     img = lay.image("vehicle", "000000")
@@ -215,7 +222,8 @@ def _scene_writer(root, finalize=True):
         box = Box3D("Car", "000007", 10.0 + k, -2.5, -0.75, 4.5, 1.9, 1.6, 0.25, extra={"occluded_state": 2})
         w.add_vehicle_frame(fid, "0001", points=rng.normal(0, 20, (500, 4)), image=img, K=K,
                             lidar_to_camera=Transform3D.from_pose2d(0, 0, -math.pi / 2),
-                            lidar_to_novatel=l2n, novatel_to_world=Transform3D.from_pose2d(2636.0 + k, 1745.0, 0.3, 21.0),
+                            lidar_to_novatel=l2n,
+                            novatel_to_world=Transform3D.from_pose2d(2636.0 + k, 1745.0, 0.3, 21.0),
                             labels=[box], image_timestamp_us=T0 + 100_000 * k + 80_000,
                             pointcloud_timestamp_us=T0 + 100_000 * k, intersection="sim00")
     for k, fid in enumerate(["000020", "000021", "000023"]):
@@ -223,7 +231,8 @@ def _scene_writer(root, finalize=True):
                           virtuallidar_to_camera=Transform3D.identity(),
                           virtuallidar_to_world=Transform3D.from_pose2d(2650.0, 1740.0, math.pi, 6.0),
                           labels=[], image_timestamp_us=T0 + 100_000 * k + 50_000,
-                          pointcloud_timestamp_us=T0 + 100_000 * k + 40_000, intersection="sim00", pcd_data="binary")
+                          pointcloud_timestamp_us=T0 + 100_000 * k + 40_000, intersection="sim00",
+                          pcd_data="binary")
     w.add_pair("000005", "000020", "0001", offset=(-0.7, -0.14))
     w.add_pair("000006", "000022", "0001")  # infra frame 000022 was dropped
     w.add_cooperative_labels("000005", [Box3D("Truck", "000100", 15.0, 3.0, -0.5, 8.0, 2.5, 3.0, -1.0,
@@ -245,14 +254,17 @@ def test_writer_round_trip(tmp_path):
     assert lay.sequences() == {"0001": ["000005", "000006"]}
     rec = lay.vehicle["000006"]
     assert (rec["start_frame_id"], rec["end_frame_id"], rec["num_frames"]) == ("000005", "000006", 2)
-    assert lay.infra["000021"]["valid_frames_splits"] == [{"start_frame_id": "000020", "end_frame_id": "000021"},
-                                                          {"start_frame_id": "000023", "end_frame_id": "000023"}]
+    assert lay.infra["000021"]["valid_frames_splits"] == [{"start_frame_id": "000020",
+                                                           "end_frame_id": "000021"},
+                                                          {"start_frame_id": "000023",
+                                                           "end_frame_id": "000023"}]
     box = lay.labels("vehicle", "000006")[0]
     assert (box.type, box.track_id, box.x, box.l, box.yaw) == ("Car", "000007", 11.0, 4.5, 0.25)
     assert box.extra["occluded_state"] == 2 and set(box.extra["2d_box"]) == {"xmin", "ymin", "xmax", "ymax"}
     assert re.fullmatch(r"[0-9a-f]{8}-[0-9a-f]{4}-3[0-9a-f]{3}-[0-9a-f]{4}-[0-9a-f]{12}", box.token)
     coop = lay.labels("cooperative", "000005")[0]
-    assert coop.type == "Truck" and coop.extra["from_side"] == "inf" and coop.extra["inf_track_id"] == "000042"
+    assert (coop.type == "Truck" and coop.extra["from_side"] == "inf"
+            and coop.extra["inf_track_id"] == "000042")
     assert coop.extra["veh_track_id"] == "-1" and coop.extra["inf_frame_id"] == "000020"
     assert coop.extra["veh_pointcloud_timestamp"] == str(T0)
     Kr, l2c = lay.camera("vehicle", "000005")
@@ -266,7 +278,8 @@ def test_writer_round_trip(tmp_path):
     assert [p.vehicle_frame for p in lay.missing_partners] == ["000006"]
     lane = lay.map("sim00").lanes[0]
     np.testing.assert_array_equal(lane.centerline, [[0.0, 0.0], [10.0, 0.1]])
-    assert lane.right_boundary.shape == (0, 2) and lane.successors == ["L1"] and lane.turn_direction == "RIGHT"
+    assert (lane.right_boundary.shape == (0, 2) and lane.successors == ["L1"]
+            and lane.turn_direction == "RIGHT")
     assert lay.split_sequences("train") == ["0001"] and lay.split_sequences("val") == []
     split = json.loads((root / "cooperative-split-data-spd.json").read_text())
     assert split["vehicle_split"]["train"] == ["000005", "000006"]
@@ -282,7 +295,8 @@ def test_writer_points_and_json_format(tmp_path):
     np.testing.assert_array_equal(lay.points("vehicle", "000005"), read_pcd(pcd_path))
     rng = np.random.default_rng(0)  # the same draws as _scene_writer: image, then frame 000005's points
     rng.integers(0, 256, (24, 32, 3), dtype=np.uint8)
-    np.testing.assert_array_equal(lay.points("vehicle", "000005"), rng.normal(0, 20, (500, 4)).astype(np.float32))
+    np.testing.assert_array_equal(lay.points("vehicle", "000005"),
+                                  rng.normal(0, 20, (500, 4)).astype(np.float32))
     l2n = json.loads((root / "vehicle-side/calib/lidar_to_novatel/000005.json").read_text())
     assert set(l2n) == {"transform"} and np.array(l2n["transform"]["translation"]).shape == (3, 1)
     n2w = json.loads((root / "vehicle-side/calib/novatel_to_world/000005.json").read_text())
@@ -329,7 +343,8 @@ def test_writer_rejects_backwards_timestamps(tmp_path):
 def test_not_an_spd_folder(tmp_path):
     with pytest.raises(FileNotFoundError) as err:
         SPDLayout(tmp_path)
-    for name in ("vehicle-side/data_info.json", "infrastructure-side/data_info.json", "cooperative/data_info.json"):
+    for name in ("vehicle-side/data_info.json", "infrastructure-side/data_info.json",
+                 "cooperative/data_info.json"):
         assert name in str(err.value)
     _dump(tmp_path / "vehicle-side/data_info.json", [])
     with pytest.raises(FileNotFoundError) as err:
@@ -351,7 +366,8 @@ def test_missing_calib_and_missing_point_cloud(spd):
 
 def test_bad_calibration_values(spd):
     _dump(spd / "vehicle-side/calib/lidar_to_novatel/000000.json",
-          {"transform": {"rotation": [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], "translation": [[0.0], [0.0], [0.0]]}})
+          {"transform": {"rotation": [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]],
+                         "translation": [[0.0], [0.0], [0.0]]}})
     # json.dumps writes NaN as a bare token, which json.load reads back as float('nan')
     _dump(spd / "infrastructure-side/calib/virtuallidar_to_world/000010.json",
           {"rotation": EYE, "translation": [[1.0], [float("nan")], [0.0]]})
@@ -378,8 +394,8 @@ def test_timestamps_going_backwards(spd):
     recs = json.loads(path.read_text())
     recs[2]["pointcloud_timestamp"] = str(T0 + 50_000)  # frame 000002 earlier than 000001
     _dump(path, recs)
-    with pytest.raises(ValueError, match=r"vehicle-side/data_info.json: key 'pointcloud_timestamp' goes backwards"
-                                         r" in sequence 0000: frame 000002"):
+    with pytest.raises(ValueError, match=r"vehicle-side/data_info.json: key 'pointcloud_timestamp' goes "
+                                         r"backwards in sequence 0000: frame 000002"):
         SPDLayout(spd)
 
 
@@ -391,7 +407,8 @@ def test_garbled_data_info_and_split(spd):
     recs = json.loads(path.read_text())
     del recs[1]["system_error_offset"]
     _dump(path, recs)
-    with pytest.raises(ValueError, match="cooperative/data_info.json: entry 1 lacks key 'system_error_offset'"):
+    with pytest.raises(ValueError,
+                       match="cooperative/data_info.json: entry 1 lacks key 'system_error_offset'"):
         SPDLayout(spd)
     path.write_text("{not json")
     with pytest.raises(ValueError, match="cooperative/data_info.json: invalid JSON"):

@@ -167,7 +167,8 @@ def test_cooperative_ids_are_consistent(layout, meta):
         inf = {b.track_id for b in layout.labels("infrastructure", pair.infrastructure_frame)}
         for b in layout.labels("cooperative", vf):
             a, ex = by_coop[b.track_id], b.extra
-            assert ex["veh_track_id"] in (a["veh_track_id"], "-1") and ex["inf_track_id"] in (a["inf_track_id"], "-1")
+            assert (ex["veh_track_id"] in (a["veh_track_id"], "-1")
+                    and ex["inf_track_id"] in (a["inf_track_id"], "-1"))
             assert (ex["veh_track_id"] != "-1") == (ex["from_side"] != "inf") == (ex["veh_track_id"] in veh)
             assert (ex["inf_track_id"] != "-1") == (ex["from_side"] != "veh") == (ex["inf_track_id"] in inf)
             assert b.token == (ex["veh_token"] if ex["veh_token"] != "-1" else ex["inf_token"])
@@ -184,7 +185,8 @@ def test_building_hides_a_car_from_the_ego_but_not_from_the_rsu():
     """A corner block between the ego's arm and the crossing arm blocks every ray to the car."""
     opt = synth.SynthOptions()
     j = world.build_junction("cross", np.random.default_rng(0), opt, "t")
-    j.rsu_xy, j.rsu_yaw = np.array([8.5, 8.5]), -0.75 * math.pi          # north-east corner, facing the centre
+    j.rsu_xy, j.rsu_yaw = np.array([8.5, 8.5]), -0.75 * math.pi          # north-east corner,
+                                                                         # facing the centre
     car = _car(30.0, 1.75, math.pi)                                      # east arm, driving west
     block = [25.0, -25.0, 6.0, 28.0, 28.0, 12.0, 0.0]                    # x 11..39, y -39..-11, 12 m tall
     ego = rig.ego_lidar_pose(1.75, -30.0, math.pi / 2, opt)               # south arm, 30 m out, heading north

@@ -146,11 +146,13 @@ def test_every_plot_function_returns_a_figure_on_small_inputs():
         viz.occupancy_panel(ax[0, 0], rng.random(GRID.shape), GRID, gt=rng.random(GRID.shape) > 0.9,
                             background=np.ones(GRID.shape)),
         viz.reliability_map(ax[0, 1], rng.random((8, 8)), GRID, infra_xy=(20.0, 10.0)),
-        viz.camera_image(ax[0, 2], torch.rand(3, 16, 16)), viz.camera_image(ax[0, 2], np.zeros((8, 8, 3), np.uint8)),
+        viz.camera_image(ax[0, 2], torch.rand(3, 16, 16)),
+        viz.camera_image(ax[0, 2], np.zeros((8, 8, 3), np.uint8)),
         viz.boxes_bev(ax[1, 0], boxes), viz.ego_marker(ax[1, 0]),
         viz.points_bev(ax[1, 1], rng.random((50, 4)) * 40, rng.random((50, 4)) * 40, GRID, max_points=10),
         viz.horizon_profile(ax[1, 2], np.ones((2, 4)), labels=["a", "b"]),
-        viz.rate_distortion_plot(ax[1, 2], [{"bits": 8, "channels": 1, "bytes_per_s": 10.0, "rel_error": 0.1}],
+        viz.rate_distortion_plot(ax[1, 2], [{"bits": 8, "channels": 1, "bytes_per_s": 10.0,
+                                             "rel_error": 0.1}],
                                  dense_bytes=100.0),
     ]
     assert all(r is fig for r in results)

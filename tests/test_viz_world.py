@@ -104,7 +104,8 @@ def test_loss_contributions_sum_to_the_total_formula():
     parts = {k: 1.0 for k in LEAVES}
     world, flow = 0.5, 3.0
     c = viz.loss_contributions(parts, world, flow)
-    # 8 plan + 2 safe leaves count once, 3 occupancy leaves lambda_world, 3 flow leaves lambda_world lambda_flow
+    # 8 plan + 2 safe leaves count once, 3 occupancy leaves
+    # lambda_world, 3 flow leaves lambda_world lambda_flow
     assert sum(c.values()) == pytest.approx(10 + 3 * world + 3 * world * flow)
     assert c["flow_reg"] == pytest.approx(world * flow) and c["occ_final"] == pytest.approx(world)
 

@@ -43,7 +43,8 @@ def _check_outputs(out, cfg, b):
 
 
 def _backward(model, out):
-    loss = out["traj"].square().mean() + out["occ"].mean() + out["flow"].square().mean() + out["mode_logits"].mean()
+    loss = (out["traj"].square().mean() + out["occ"].mean() + out["flow"].square().mean()
+            + out["mode_logits"].mean())
     loss.backward()
     grads = [p.grad for p in model.parameters() if p.grad is not None]
     assert grads and all(torch.isfinite(g).all() for g in grads)

@@ -1,4 +1,7 @@
-"""Teaching computations and widgets of notebooks 06-09: edited plans, world rollouts, dead-zone, warp, refinement."""
+"""Teaching computations and widgets of notebooks 06-09.
+
+Edited plans, world rollouts, dead-zone, warp, refinement.
+"""
 import matplotlib
 
 matplotlib.use("Agg")
@@ -8,7 +11,7 @@ import torch  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from utils import random_batch  # noqa: E402
 
-from v2xwam_lite import ModelConfig, V2XWAM, viz, widgets  # noqa: E402
+from v2xwam_lite import V2XWAM, ModelConfig, viz, widgets  # noqa: E402
 from v2xwam_lite.geometry import BEVGrid  # noqa: E402
 from v2xwam_lite.model.planner import action_sequence  # noqa: E402
 
@@ -122,7 +125,8 @@ def test_warp_figure_moves_the_centroid_by_the_flow(cells):
     box[12:15, 14:18] = 1.0  # interior: nothing leaves the grid
     dx, dy = cells[0] * GRID.dx, cells[1] * GRID.dy  # metres
     _, s = widgets.warp_figure(box, GRID, dx, dy, center=(10.0, 0.0))
-    assert s["mass_after"] == pytest.approx(s["mass_before"], rel=1e-5)  # bilinear warping keeps interior mass
+    assert s["mass_after"] == pytest.approx(s["mass_before"], rel=1e-5)  # bilinear warping
+                                                                         # keeps interior mass
     assert s["shift"][0] == pytest.approx(dx, abs=1e-4) and s["shift"][1] == pytest.approx(dy, abs=1e-4)
     assert torch.equal(widgets.constant_flow(GRID, dx, dy, batch=2)[1, :, 3, 4], torch.tensor([dx, dy]))
 

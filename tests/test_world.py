@@ -3,8 +3,14 @@ import pytest
 import torch
 
 from v2xwam_lite import BEVGrid, GridConfig, ModelConfig
-from v2xwam_lite.model.world import (ModulatedState, WorldModel, adaptive_deadzone, flow_shrinkage, flow_ste,
-                                     warp_bev)
+from v2xwam_lite.model.world import (
+    ModulatedState,
+    WorldModel,
+    adaptive_deadzone,
+    flow_shrinkage,
+    flow_ste,
+    warp_bev,
+)
 
 CFG = ModelConfig.tiny()
 B = 2

@@ -138,13 +138,15 @@ def summarize(runs: list[dict]) -> dict:
 
 def table_markdown(table: dict, title: str) -> str:
     """Table 4 shape (mean ± spread over seeds) beside the paper's quoted numbers."""
-    head = ("| Method | Avg. L2 (m) | Avg. Collision (%) | Avg. Occupied IoU (%) | Avg. Flow EPE (m) | seeds |"
+    head = ("| Method | Avg. L2 (m) | Avg. Collision (%) | Avg. Occupied IoU (%) "
+            "| Avg. Flow EPE (m) | seeds |"
             "\n|---|---:|---:|---:|---:|---|")
     lines = [f"**{title}**", "", head, "| *Measured here, on the synthetic benchmark* | | | | | |"]
     for variant, row in table.items():
         cells = [f"{row[m][0]:.2f} ± {row[m][1]:.2f}" for m in METRICS]
         lines.append(f"| {variant} | " + " | ".join(cells) + f" | {', '.join(map(str, row['seeds']))} |")
-    lines.append("| *Reported by the paper's authors on real V2X-Seq-SPD (Table 4); not measured here* | | | | | |")
+    lines.append("| *Reported by the paper's authors on real V2X-Seq-SPD (Table 4); not measured here* "
+                 "| | | | | |")
     for variant, vals in PAPER_TABLE4.items():
         lines.append(f"| {variant} (paper) | " + " | ".join(f"{v:.2f}" for v in vals) + " | |")
     return "\n".join(lines) + "\n"
@@ -168,8 +170,8 @@ def run_ablations(data_root, out_dir, *, seeds=(0, 1), variants=None, base: Mode
         for variant in variants:
             log(f"ablation {variant!r}, seed {seed}: {steps} steps")
             runs.append(run_variant(variant, seed, data_root, out, base=base, steps=steps, lr=lr,
-                                    val_split=val_split, cache_dir=cache_dir, device=device, progress=progress,
-                                    split_file=split_file))
+                                    val_split=val_split, cache_dir=cache_dir, device=device,
+                                    progress=progress, split_file=split_file))
     table = summarize(runs)
     budget = {"steps": steps, "batch_size": TrainConfig().batch_size, "lr": lr, "seeds": list(seeds),
               "data": Path(data_root).name, "val_split": val_split}

@@ -21,8 +21,13 @@ from pathlib import Path
 from torch.utils.flop_counter import FlopCounterMode
 
 from .ablate import ABLATIONS, DEFAULT_LR, DEFAULT_STEPS, run_ablations
-from .checkpoint import (CheckpointMismatchError, configs_from_checkpoint, load_checkpoint, mismatch_message,
-                         state_mismatches)
+from .checkpoint import (
+    CheckpointMismatchError,
+    configs_from_checkpoint,
+    load_checkpoint,
+    mismatch_message,
+    state_mismatches,
+)
 from .config import AugmentConfig, ModelConfig, TrainConfig
 from .contract import random_batch
 from .data import EmptySplitError, SPDLayout
@@ -110,7 +115,8 @@ def _writable_dir(path) -> Path:
         probe.write_bytes(b"")
         probe.unlink()
     except OSError as e:
-        raise UserError(f"cannot write to output folder {p} ({e.strerror or e}); choose another with --out") from None
+        raise UserError(f"cannot write to output folder {p} ({e.strerror or e}); "
+                        "choose another with --out") from None
     return p
 
 
@@ -192,8 +198,8 @@ def cmd_train(args) -> int:
         _check_data(data, args.val_split, args.split_file)
     summary = _guarded(train, data, out, model_cfg, train_cfg, aug, device=args.device, bf16=args.bf16,
                        resume=resume, checkpoint_every=args.checkpoint_every, progress=_progress(args),
-                       train_split=args.train_split, val_split=args.val_split or None, cache_dir=args.cache_dir,
-                       split_file=args.split_file, strict=args.strict)
+                       train_split=args.train_split, val_split=args.val_split or None,
+                       cache_dir=args.cache_dir, split_file=args.split_file, strict=args.strict)
     trainer = summary.pop("trainer")
     if trainer.dist.is_main:
         print(f"trained {summary['step']} steps ({summary['epoch']} epochs); best criterion "
@@ -315,7 +321,8 @@ def cmd_demo(args) -> int:
                                 no_figures=False, data_label=None, figure_fallback="train",
                                 split_file=args.split_file, strict=False)
         cmd_evaluate(ev)
-    print(f"run folder: {out}\n  checkpoints: best.pt, last.pt\n  logs: train_log.csv/.jsonl, val_log.csv/.jsonl\n"
+    print(f"run folder: {out}\n  checkpoints: best.pt, last.pt\n"
+          "  logs: train_log.csv/.jsonl, val_log.csv/.jsonl\n"
           f"  tables: eval_tables.md, eval_tables.json\n  figure: qualitative.png\n"
           f"  total time {time.perf_counter() - t0:.0f} s")
     return 0
@@ -337,8 +344,8 @@ def cmd_synth(args) -> int:
                              pcd_crop=args.pcd_crop, pcd_crop_margin=args.pcd_crop_margin)
     except (FileExistsError, PermissionError, ValueError) as e:
         raise UserError(f"{_first_line(e)}") from None
-    print(f"wrote {summary.get('scenes', args.scenes)} synthetic scenes (seed {args.seed}) in the V2X-Seq-SPD "
-          f"layout to {out}")
+    print(f"wrote {summary.get('scenes', args.scenes)} synthetic scenes (seed {args.seed}) in the "
+          f"V2X-Seq-SPD layout to {out}")
     return 0
 
 
@@ -359,7 +366,8 @@ def preset_info(name: str, cfg, batch_size: int = 8, flops: bool = True, exact: 
     model = V2XWAM(cfg)
     world = sum(p.numel() for p in model.world_parameters())
     row = {"preset": name, "params": sum(p.numel() for p in model.parameters()), "world_params": world,
-           "message_bytes": config_message_nbytes(cfg), "bytes_per_s": config_message_nbytes(cfg) * cfg.comm_hz}
+           "message_bytes": config_message_nbytes(cfg),
+           "bytes_per_s": config_message_nbytes(cfg) * cfg.comm_hz}
     if flops:
         measured_b = batch_size if (exact or name != "paper") else 1
         row["flops_per_step"] = step_flops(model, cfg, measured_b) * batch_size / measured_b
@@ -383,7 +391,8 @@ def format_info(rows: list[dict], batch_size: int) -> str:
              f"{'GFLOP/step (fwd+bwd, batch ' + str(batch_size) + ')':>36}"]
     for r in rows:
         fl = "--" if "flops_per_step" not in r else f"{r['flops_per_step'] / 1e9:,.1f}" + (
-            "" if r["flops_batch_measured"] == batch_size else f" (batch {r['flops_batch_measured']} x {batch_size})")
+            "" if r["flops_batch_measured"] == batch_size
+            else f" (batch {r['flops_batch_measured']} x {batch_size})")
         lines.append(f"{r['preset']:8} {r['params']:>12,} {r['world_params']:>13,} {r['message_bytes']:>10,} "
                      f"{r['bytes_per_s']:>9,.0f} {fl:>36}")
     return "\n".join(lines)
@@ -396,7 +405,8 @@ def _common(p, data_required=False, data_help="V2X-Seq-SPD layout folder (real o
                    help="cooperative split JSON to read the splits from (default: "
                         "cooperative-split-data-spd.json in --data; the real V2X-Seq-SPD ships without it, "
                         "it comes with the DAIR-V2X / UniV2X code)")
-    p.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: CUDA when present, else CPU)")
+    p.add_argument("--device", default=None,
+                   help="cpu, cuda or cuda:N (default: CUDA when present, else CPU)")
     p.add_argument("--cache-dir", default=None, help="folder for cached preprocessed samples (default: none)")
 
 
@@ -410,25 +420,29 @@ def _model_opts(p, default_help="lite"):
 
 def _add_train(sub):
     p = sub.add_parser("train", help="train V2X-WAM on an SPD-layout folder",
-                       description="Train with the Sec. 4.1.2 recipe (AdamW groups, warm-up + cosine, clipping, "
-                                   "EMA, early stopping). --preset paper follows Sec. 4.1.2 exactly (EMA 0.999 "
-                                   "from the first step); the lite and tiny presets warm the EMA decay up "
-                                   "(min(0.999, (1+n)/(10+n))) for short CPU runs. Runs under torchrun for "
-                                   "DistributedDataParallel.")
+                       description="Train with the Sec. 4.1.2 recipe (AdamW groups, warm-up + cosine, "
+                                   "clipping, EMA, early stopping). --preset paper follows Sec. 4.1.2 "
+                                   "exactly (EMA 0.999 from the first step); the lite and tiny presets warm "
+                                   "the EMA decay up (min(0.999, (1+n)/(10+n))) for short CPU runs. Runs "
+                                   "under torchrun for DistributedDataParallel.")
     _common(p, data_required=True)
     _model_opts(p, "lite, or the checkpoint's when resuming")
-    p.add_argument("--out", default="runs/train", help="run folder for checkpoints and logs (default: runs/train)")
+    p.add_argument("--out", default="runs/train",
+                   help="run folder for checkpoints and logs (default: runs/train)")
     p.add_argument("--resume", nargs="?", const="auto", default=None, metavar="CKPT",
                    help="continue from CKPT (default when given without a path: OUT/last.pt)")
     p.add_argument("--epochs", type=int, default=None, help="at most this many epochs (default 40)")
     p.add_argument("--batch-size", type=int, default=None, help="samples per step and process (default 8)")
     p.add_argument("--lr", type=float, default=None, help="base learning rate (default 2e-4)")
-    p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps (default 0: no cap)")
+    p.add_argument("--max-steps", type=int, default=None,
+                   help="stop after this many steps (default 0: no cap)")
     p.add_argument("--patience", type=int, default=None, help="early-stop patience in epochs (default 8)")
-    p.add_argument("--seed", type=int, default=None, help="seed of initialization, data order, augmentation (0)")
+    p.add_argument("--seed", type=int, default=None,
+                   help="seed of initialization, data order, augmentation (0)")
     p.add_argument("--num-workers", type=int, default=None, help="DataLoader worker processes (default 0)")
     p.add_argument("--log-every", type=int, default=None, help="log every N steps (default 10)")
-    p.add_argument("--checkpoint-every", type=int, default=0, help="also write last.pt every N steps (0: epoch ends)")
+    p.add_argument("--checkpoint-every", type=int, default=0,
+                   help="also write last.pt every N steps (0: epoch ends)")
     p.add_argument("--train-split", default="train", help="split used for training (default: train)")
     p.add_argument("--val-split", default="val", help="split used for validation; '' for none (default: val)")
     p.add_argument("--no-augment", action="store_true", help="train without the Sec. 4.1.2 augmentations")
@@ -442,14 +456,16 @@ def _add_train(sub):
 
 def _add_evaluate(sub):
     p = sub.add_parser("evaluate", help="evaluate a checkpoint: Tables 2 and 3 with baselines",
-                       description="Score a checkpoint's EMA weights and the baselines with the Sec. 4.1.3 metrics; "
-                                   "print and write the tables (JSON and Markdown) and a qualitative figure.")
+                       description="Score a checkpoint's EMA weights and the baselines with the Sec. 4.1.3 "
+                                   "metrics; print and write the tables (JSON and Markdown) and a "
+                                   "qualitative figure.")
     _common(p, data_help="V2X-Seq-SPD layout folder (default: data_samples or $V2XWAM_DATA)")
     _model_opts(p, "the checkpoint's")
     p.add_argument("--ckpt", required=True, help="checkpoint written by train (best.pt or last.pt)")
     p.add_argument("--split", default="val", help="split to evaluate (default: val)")
     p.add_argument("--out", default=None, help="folder for the tables and figure (default: the checkpoint's)")
-    p.add_argument("--dense-ckpt", default=None, help="checkpoint of a dense_fusion=true model for the dense row")
+    p.add_argument("--dense-ckpt", default=None,
+                   help="checkpoint of a dense_fusion=true model for the dense row")
     p.add_argument("--batch-size", type=int, default=8, help="evaluation batch size (default 8)")
     p.add_argument("--max-batches", type=int, default=None, help="evaluate only the first N batches")
     p.add_argument("--strict", action="store_true",
@@ -457,23 +473,27 @@ def _add_evaluate(sub):
                         "(default: skip its sample and name the first few in the dataset summary)")
     p.add_argument("--no-figures", action="store_true", help="skip the qualitative figure")
     p.add_argument("--figure-fallback", default=None, metavar="SPLIT",
-                   help="take turn directions missing from --split from this split for the figure (e.g. train)")
+                   help="take turn directions missing from --split from this split for the figure "
+                        "(e.g. train)")
     p.add_argument("--data-label", default=None,
-                   help="what --data is, for the table titles (default: 'synthetic benchmark (<folder>, <split>)')")
+                   help="what --data is, for the table titles "
+                        "(default: 'synthetic benchmark (<folder>, <split>)')")
     p.add_argument("--faults", action="store_true",
-                   help="instead of Tables 2 and 3, run the cooperative fault suite: the clean split, the message "
-                        "dropped (ego-only), delayed 0.1/0.3/0.5/1.0 s (flagged: kappa_t falls; hidden: it does "
-                        "not), calibration errors of 0.5/1/2 m and 2/5 deg, 1/5/20%% of the INT8 codes corrupted "
-                        "and half the current roadside points lost; writes faults_tables.json/.md (L2, collision, "
-                        "IoU and their deltas vs clean and vs ego-only) and fault_curves.png to --out")
+                   help="instead of Tables 2 and 3, run the cooperative fault suite: the clean split, the "
+                        "message dropped (ego-only), delayed 0.1/0.3/0.5/1.0 s (flagged: kappa_t falls; "
+                        "hidden: it does not), calibration errors of 0.5/1/2 m and 2/5 deg, 1/5/20%% of the "
+                        "INT8 codes corrupted and half the current roadside points lost; writes "
+                        "faults_tables.json/.md (L2, collision, IoU and their deltas vs clean and vs "
+                        "ego-only) and fault_curves.png to --out")
     p.set_defaults(func=cmd_evaluate)
 
 
 def _add_demo(sub):
-    p = sub.add_parser("demo", help="train, evaluate and plot the lite model on data_samples in a few minutes",
-                       description="Train the lite model for a short fixed budget on the shipped data_samples "
-                                   "(or --data), evaluate it, and write a run folder with the log, checkpoints, "
-                                   "tables and a figure.")
+    p = sub.add_parser("demo",
+                       help="train, evaluate and plot the lite model on data_samples in a few minutes",
+                       description="Train the lite model for a short fixed budget on the shipped "
+                                   "data_samples (or --data), evaluate it, and write a run folder with the "
+                                   "log, checkpoints, tables and a figure.")
     _common(p, data_help="V2X-Seq-SPD layout folder (default: data_samples or $V2XWAM_DATA)")
     _model_opts(p)
     p.set_defaults(preset="lite")
@@ -487,8 +507,8 @@ def _add_demo(sub):
 
 def _add_synth(sub):
     p = sub.add_parser("synth", help="simulate cooperative scenes and write them in the V2X-Seq-SPD layout",
-                       description="Simulate unsignalized-intersection scenes (ego vehicle, roadside unit, traffic) "
-                                   "and write them in the V2X-Seq-SPD on-disk layout.")
+                       description="Simulate unsignalized-intersection scenes (ego vehicle, roadside unit, "
+                                   "traffic) and write them in the V2X-Seq-SPD on-disk layout.")
     p.add_argument("--out", required=True, help="output folder (must be empty unless --overwrite)")
     p.add_argument("--scenes", type=int, default=4, help="number of scenes (sequences) (default 4)")
     p.add_argument("--seed", type=int, default=0, help="simulation seed (default 0)")
@@ -512,7 +532,8 @@ def _add_info(sub):
     p = sub.add_parser("info", help="parameter counts and per-step FLOPs of each preset",
                        description="Parameters, message size and forward+backward FLOPs per training step "
                                    "(torch.utils.flop_counter) of each preset.")
-    p.add_argument("--preset", action="append", default=None, help="preset to report (repeatable; default all)")
+    p.add_argument("--preset", action="append", default=None,
+                   help="preset to report (repeatable; default all)")
     p.add_argument("--batch-size", type=int, default=8, help="batch size of the FLOP count (default 8)")
     p.add_argument("--exact", action="store_true",
                    help="count the paper preset at the full batch (slow on CPU; default: batch 1 scaled)")
@@ -538,7 +559,8 @@ def _add_notebooks(sub):
                                    "notebooks/src and, with --execute, run each in a fresh kernel so "
                                    "the stored outputs are what nbval compares against.")
     p.add_argument("names", nargs="*", help="substrings selecting notebooks (default: all)")
-    p.add_argument("--execute", action="store_true", help="execute and store outputs (the regression baseline)")
+    p.add_argument("--execute", action="store_true",
+                   help="execute and store outputs (the regression baseline)")
     p.set_defaults(func=cmd_notebooks)
 
 
@@ -572,9 +594,11 @@ def _add_ablate(sub):
     _common(p, data_required=True)
     _model_opts(p)
     p.add_argument("--out", default="runs/ablate", help="output folder (default: runs/ablate)")
-    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1], help="seeds, one run each per variant (default 0 1)")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1],
+                   help="seeds, one run each per variant (default 0 1)")
     p.add_argument("--steps", type=int, default=DEFAULT_STEPS,
-                   help=f"training steps per run, batch 8 (default {DEFAULT_STEPS}: the suite fits ~90 min on 2 CPU cores)")
+                   help=f"training steps per run, batch 8 "
+                        f"(default {DEFAULT_STEPS}: the suite fits ~90 min on 2 CPU cores)")
     p.add_argument("--lr", type=float, default=DEFAULT_LR, help=f"base learning rate (default {DEFAULT_LR})")
     p.add_argument("--split", default="val", help="split every variant is scored on (default: val)")
     p.add_argument("--variant", action="append", default=[], metavar="NAME",
@@ -585,7 +609,8 @@ def _add_ablate(sub):
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="v2xwam-lite", description="V2X-WAM lite: train, evaluate and inspect the model.")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="{demo,train,evaluate,synth,info,notebooks,ablate}",
+    sub = parser.add_subparsers(dest="command", required=True,
+                                metavar="{demo,train,evaluate,synth,info,notebooks,ablate}",
                                 parser_class=_Parser)
     for add in (_add_demo, _add_train, _add_evaluate, _add_synth, _add_info, _add_notebooks, _add_ablate):
         add(sub)

@@ -76,16 +76,23 @@ class ModelConfig(_Replace):
     n_latents: int = 96         # N_z, Sec. 4.1.2
     modes: int = 6              # K, Sec. 4.1.2
     world_channels: int = 128   # spatial world representation, Sec. 4.1.2
-    bev_channels: int = 128     # not given in the paper; chosen equal to the world channels so F^w keeps the encoder width
+    bev_channels: int = 128     # not given in the paper; chosen equal to the
+                                # world channels so F^w keeps the encoder width
     img_channels: int = 64      # not given in the paper; width of our small from-scratch image CNN
-    hr_channels: int = 32       # not given in the paper; F^h width at 128 x 128, where cost is quadratic in resolution
-    resampler_layers: int = 2   # L_r; not given in the paper; two cross-attention passes over the scene tokens
+    hr_channels: int = 32       # not given in the paper; F^h width at 128 x
+                                # 128, where cost is quadratic in resolution
+    resampler_layers: int = 2   # L_r; not given in the paper; two
+                                # cross-attention passes over the scene tokens
     planner_layers: int = 2     # not given in the paper; stacked cross-attention blocks of the planner
-    token_patch: int = 4        # not given in the paper; conv tokenizer stride on the 64 x 64 F^c (16 x 16 = 256 tokens)
-    corr_radius: int = 3        # not given in the paper; Omega = (2r+1)^2 displacements = +-3.5 m x +-2.3 m at 64 x 64
+    token_patch: int = 4        # not given in the paper; conv tokenizer stride
+                                # on the 64 x 64 F^c (16 x 16 = 256 tokens)
+    corr_radius: int = 3        # not given in the paper; Omega = (2r+1)^2
+                                # displacements = +-3.5 m x +-2.3 m at 64 x 64
     ms_depth: int = 2           # not given in the paper; scales of each multi-scale core (full, 1/2, ...)
-    core_channels: int = 0      # per-horizon occupancy/flow core width (0: world_channels); not given in the paper; chosen because its T copies dominate CPU cost
-    decoder_channels: int = 0   # width of H^o, H^v on the full grid (0: hr_channels); not given in the paper; chosen because T maps at 128 x 128 per branch dominate CPU cost
+    core_channels: int = 0      # per-horizon occupancy/flow core width (0: world_channels); not
+                                # given in the paper; chosen because its T copies dominate CPU cost
+    decoder_channels: int = 0   # width of H^o, H^v on the full grid (0: hr_channels); not given in the
+                                # paper; chosen because T maps at 128 x 128 per branch dominate CPU cost
 
     # message (Sec. 3.2.2 and 4.1.2)
     msg_channels: int = 12      # C_m
@@ -95,23 +102,31 @@ class ModelConfig(_Replace):
     comm_hz: float = 2.0        # communication frequency, Sec. 4.1.3
 
     # reliability
-    tau_c: float = 0.5          # not given in the paper; seconds: kappa = 0.82 at 0.1 s, 0.37 at 0.5 s, 0.14 at 1 s
+    tau_c: float = 0.5          # not given in the paper; seconds: kappa =
+                                # 0.82 at 0.1 s, 0.37 at 0.5 s, 0.14 at 1 s
 
     # planner (Sec. 3.3)
     lambda_z: float = 1.0       # not given in the paper; pooled latent enters the query at unit weight
-    lambda_rho: float = 0.5     # not given in the paper; progress factor in [0.5, 1.5] covers braking to accelerating
-    s_res: tuple = (20.0, 20.0)  # metres; not given in the paper; at 5 s a turn departs the CV prior by up to ~20 m
+    lambda_rho: float = 0.5     # not given in the paper; progress factor in
+                                # [0.5, 1.5] covers braking to accelerating
+    s_res: tuple = (20.0, 20.0)  # metres; not given in the paper; at 5 s a
+                                 # turn departs the CV prior by up to ~20 m
     gamma_p: float = 1.5        # not given in the paper; > 1 as the paper requires
-    s_plan: tuple = (100.0, 50.0)  # s_p, metres; not given in the paper; the grid's forward and lateral extent
-    s_act: tuple = (8.0, 4.0)   # s_a, metres per 0.5 s step; not given in the paper; ~16 m/s forward, 8 m/s lateral
+    s_plan: tuple = (100.0, 50.0)  # s_p, metres; not given in the paper;
+                                   # the grid's forward and lateral extent
+    s_act: tuple = (8.0, 4.0)   # s_a, metres per 0.5 s step; not given in
+                                # the paper; ~16 m/s forward, 8 m/s lateral
 
     # world model (Sec. 3.4)
     lambda_gamma: float = 0.5   # not given in the paper; multiplicative modulation bounded to [0.5, 1.5]
     v_max: float = 8.0          # metres per step; not given in the paper; 16 m/s at 0.5 s, above urban speeds
-    d0: float = 0.05            # metres; not given in the paper; a twentieth of a cell, removes numerical jitter
-    d_max: float = 0.5          # metres; not given in the paper; under half a cell, so confident motion is not eaten
+    d0: float = 0.05            # metres; not given in the paper; a twentieth
+                                # of a cell, removes numerical jitter
+    d_max: float = 0.5          # metres; not given in the paper; under half
+                                # a cell, so confident motion is not eaten
     flow_eps: float = 1e-6      # epsilon of eq:flow_shrinkage
-    occ_prior: float = 0.01     # initial occupancy / motion probability; not given in the paper; about the occupied share of our grids
+    occ_prior: float = 0.01     # initial occupancy / motion probability; not given
+                                # in the paper; about the occupied share of our grids
 
     # refinement (Sec. 3.5.1)
     s_ref: tuple = (2.0, 2.0)   # metres; not given in the paper; a refinement, not a new manoeuvre
@@ -128,7 +143,8 @@ class ModelConfig(_Replace):
     flow_transport: bool = True         # False: "w/o Flow Transport" (direct occupancy only)
     reliability: bool = True            # False: "w/o Reliability" (R = 1)
     temporal: bool = True               # False: "w/o Temporal Modeling" (current BEV frame only)
-    coupling: bool = True               # False: "w/o World-Action Coupling" (no refinement, no action conditioning)
+    coupling: bool = True               # False: "w/o World-Action Coupling" (no
+                                        # refinement, no action conditioning)
     dense_fusion: bool = False          # True: dense float32 message, no INT8 compression
 
     @staticmethod
@@ -212,23 +228,31 @@ class LossWeights(_Replace):
     anchor_weights: tuple = (1.0, 1.0, 1.0)  # w^a: not given in the paper; the metric averages them equally
     dense_weights: tuple = (1.0,) * 10       # w^d: not given in the paper; uniform dense supervision
     lambda_e: float = 0.5                    # not given in the paper; endpoint term at half the anchor weight
-    sl1_beta: float = 1.0                    # not given in the paper; the standard smooth-L1 transition (metres)
-    tail_q: float = 0.25                     # q of MeanTop_q: not given in the paper; the worst quarter of the batch
+    sl1_beta: float = 1.0                    # not given in the paper; the standard
+                                             # smooth-L1 transition (metres)
+    tail_q: float = 0.25                     # q of MeanTop_q: not given in the
+                                             # paper; the worst quarter of the batch
     div_margin: float = 2.0                  # m_div, metres: not given in the paper; about a lane half-width
     col_abs: float = 0.1                     # lambda_abs: not given in the paper; "weaker" absolute penalty
-    col_delta: float = 0.05                  # delta_c: not given in the paper; GT risk below this counts as safe
+    col_delta: float = 0.05                  # delta_c: not given in the paper;
+                                             # GT risk below this counts as safe
     col_q: float = 0.25                      # q_c: not given in the paper; as tail_q
     road_abs: float = 0.1                    # lambda^r_abs: not given in the paper; as col_abs
     road_delta: float = 0.05                 # delta_r: not given in the paper; as col_delta
-    col_sharpness: float = 4.0               # 1/m: not given in the paper; softness of the differentiable box overlap
+    col_sharpness: float = 4.0               # 1/m: not given in the paper; softness
+                                             # of the differentiable box overlap
     footprint_lateral: tuple = (-0.925, 0.0, 0.925)  # the three lateral points: ego half-width 1.85 / 2
-    hbce_hard_fraction: float = 0.25         # not given in the paper; hardest quarter of the valid cells (FIERY's top-k ratio)
-    hbce_pos_weight: float = 2.0             # not given in the paper; occupied-cell weight of FIERY's segmentation loss
+    hbce_hard_fraction: float = 0.25         # not given in the paper; hardest quarter
+                                             # of the valid cells (FIERY's top-k ratio)
+    hbce_pos_weight: float = 2.0             # not given in the paper; occupied-cell
+                                             # weight of FIERY's segmentation loss
     tv_alpha: float = 0.3                    # not given in the paper; Tversky FP weight
     tv_beta: float = 0.7                     # not given in the paper; FN weighted more: occupancy is sparse
     flow_time_weights: tuple = (1.0,) * 10   # omega_tau: not given in the paper; uniform
-    motion_delta: float = 0.1                # delta_m, metres per step: not given in the paper; 0.2 m/s counts as static
-    motion_scale: float = 0.5                # s_m, metres per step: not given in the paper; confidence saturates at 1.2 m/s
+    motion_delta: float = 0.1                # delta_m, metres per step: not given in
+                                             # the paper; 0.2 m/s counts as static
+    motion_scale: float = 0.5                # s_m, metres per step: not given in the
+                                             # paper; confidence saturates at 1.2 m/s
     eps: float = 1e-6
 
     @staticmethod

@@ -217,19 +217,23 @@ def _random_inputs(cfg: ModelConfig, b: int, gen: torch.Generator) -> dict:
 
 
 def _random_targets(cfg: ModelConfig, b: int, n: int, valid_fraction: float, gen: torch.Generator) -> dict:
-    """Targets and masks: trajectory, occupancy, flow, future and present actors."""
+    """Targets and masks: trajectory, occupancy, flow, future and present actors, UniV2X obstacle tracks."""
     T, X, Y = cfg.horizon, cfg.grid.nx, cfg.grid.ny
     tau = torch.arange(1, T + 1, dtype=torch.float32) * cfg.step_dt
     traj = torch.stack([6.0 * tau.expand(b, T), 0.2 * _randn(gen, b, T)], dim=-1)  # (B, T, 2)
     agents = torch.cat([60 * _rand(gen, b, T, n, 2) - 20, 4.0 + _rand(gen, b, T, n, 1),
                         1.8 + 0.2 * _rand(gen, b, T, n, 1), math.pi * (2 * _rand(gen, b, T, n, 1) - 1)], -1)
     present = torch.cat([agents[:, 0], 3 * _randn(gen, b, n, 2)], dim=-1)  # (B, N, 7)
-    return {"traj": traj, "traj_valid": torch.ones(b, T, dtype=torch.bool),
-            "occ_present": (_rand(gen, b, X, Y) < 0.05).float(),
-            "occ": (_rand(gen, b, T, X, Y) < 0.05).float(), "world_valid": torch.ones(b, T, dtype=torch.bool),
-            "flow": _randn(gen, b, T, 2, X, Y), "flow_valid": _rand(gen, b, T, X, Y) < 0.05,
-            "agents": agents, "agents_valid": _rand(gen, b, T, n) < valid_fraction,
-            "agents_present": present, "agents_present_valid": _rand(gen, b, n) < valid_fraction}
+    out = {"traj": traj, "traj_valid": torch.ones(b, T, dtype=torch.bool),
+           "occ_present": (_rand(gen, b, X, Y) < 0.05).float(),
+           "occ": (_rand(gen, b, T, X, Y) < 0.05).float(), "world_valid": torch.ones(b, T, dtype=torch.bool),
+           "flow": _randn(gen, b, T, 2, X, Y), "flow_valid": _rand(gen, b, T, X, Y) < 0.05,
+           "agents": agents, "agents_valid": _rand(gen, b, T, n) < valid_fraction,
+           "agents_present": present, "agents_present_valid": _rand(gen, b, n) < valid_fraction}
+    # the same actors as UniV2X obstacle tracks: the present box, then the future ones
+    out["agents_univ2x"] = torch.cat([present[:, None, :, :5], agents], dim=1)             # (B, T + 1, N, 5)
+    out["agents_univ2x_valid"] = torch.cat([out["agents_present_valid"][:, None], out["agents_valid"]], dim=1)
+    return out
 
 
 def random_batch(cfg: ModelConfig, batch_size: int = 2, seed: int | torch.Generator = 0, agents: int = 3,

@@ -103,7 +103,8 @@ class Corridor:
     def polygon(self) -> np.ndarray:
         """(4, 2) corners in the ego frame (x, y), counter-clockwise, for drawing."""
         t, n, L, w = self.tangent, self.normal, self.half_length, self.width / 2
-        return np.array([self.origin + a * L * t + b * w * n for a, b in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
+        return np.array([self.origin + a * L * t + b * w * n
+                         for a, b in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
 
 
 def nearest_on_polyline(polyline, point) -> tuple[np.ndarray, np.ndarray, float]:
@@ -248,7 +249,10 @@ class SpaceTimeSlice:
 
 def corridor_slice(corridor: Corridor, grid: BEVGrid, occ=None, gt=None, steps=None,
                    bin_m: float = DEFAULT_BIN_M, step_dt: float = 0.5) -> SpaceTimeSlice:
-    """Space-time images of predicted occupancy ``occ`` and true occupancy ``gt`` (T, X, Y) along a corridor."""
+    """Space-time images of predicted occupancy ``occ`` and true occupancy ``gt`` along a corridor.
+
+    ``occ`` and ``gt`` are (T, X, Y).
+    """
     steps = tuple(steps) if steps is not None else horizon_steps(step_dt)
     bins, n = corridor_bins(corridor, grid, bin_m), corridor.n_bins(bin_m)
     pred = spacetime(occ, bins, steps, n) if occ is not None else None
@@ -283,7 +287,8 @@ def sample_lanes(dataset, index: int, include_intersection: bool = True) -> dict
     world_to_ego = dataset.layout.vehicle_lidar_to_world(spec.frame).inverse()
     lanes = dataset.layout.map(spec.map_name).lanes
     return {lane.id: _world_to_ego_xy(np.asarray(lane.centerline, np.float64)[:, :2], world_to_ego)
-            for lane in lanes if (include_intersection or not lane.is_intersection) and len(lane.centerline) >= 2}
+            for lane in lanes if (include_intersection or not lane.is_intersection)
+            and len(lane.centerline) >= 2}
 
 
 def sample_corridor(dataset, index: int, lane_id: str | None = None, anchor_xy=(0.0, 0.0),
@@ -298,7 +303,8 @@ def sample_corridor(dataset, index: int, lane_id: str | None = None, anchor_xy=(
     lanes = sample_lanes(dataset, index, include_intersection=include_intersection or lane_id is not None)
     spec = dataset.specs[index]
     if not lanes:
-        raise ValueError(f"sample {index} (vehicle frame {spec.frame}) has no map lanes (map {spec.map_name!r})")
+        raise ValueError(f"sample {index} (vehicle frame {spec.frame}) has no map lanes (map "
+                         f"{spec.map_name!r})")
     if lane_id is not None:
         if lane_id not in lanes:
             raise ValueError(f"lane {lane_id!r} is not in map {spec.map_name!r} (lanes: {sorted(lanes)})")
@@ -320,7 +326,8 @@ def rsu_only_boxes(dataset, index: int) -> np.ndarray:
     except FileNotFoundError:
         return np.zeros((0, 5))
     raw = [b for b in labels if b.type in DYNAMIC_CLASSES
-           and str(b.extra.get("veh_track_id", "-1")) == "-1" and str(b.extra.get("inf_track_id", "-1")) != "-1"]
+           and str(b.extra.get("veh_track_id", "-1")) == "-1"
+           and str(b.extra.get("inf_track_id", "-1")) != "-1"]
     boxes = boxes_to_ego(raw, to_ego)
     if not len(boxes):
         return boxes
@@ -486,7 +493,8 @@ def muted_comparison(runs: dict, masks, steps=None, threshold: float = IOU_THRES
     for region in ("corridor", "grid"):
         out[region] = {}
         for cond in ("full", "muted"):
-            counts = [sample_iou(runs, n, cond, masks[n] if region == "corridor" else everywhere, steps, threshold)
+            counts = [sample_iou(runs, n, cond, masks[n] if region == "corridor" else everywhere, steps,
+                                 threshold)
                       for n in range(len(masks))]
             out[region][cond] = pooled_iou([c[0] for c in counts], [c[1] for c in counts])
     return out

@@ -364,7 +364,10 @@ def evaluate_checkpoint(ckpt, data_root, split: str = "val", *, cfg: ModelConfig
 
 
 def preset_name(cfg: ModelConfig) -> str:
-    """The nearest preset and the fields that differ from it, e.g. ``"lite"`` or ``"lite, use_infra=False"``."""
+    """The nearest preset and the fields that differ from it.
+
+    E.g. ``"lite"`` or ``"lite, use_infra=False"``.
+    """
     def diff(name):
         ref = ModelConfig.preset(name)
         return [f"{f.name}={getattr(cfg, f.name)}" for f in dataclasses.fields(cfg)

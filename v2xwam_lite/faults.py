@@ -57,7 +57,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from .data.pair import pose_pair_geometry as pair_geometry
-from .data.samples import INFRA_MATCH_TOL, SPDDataset, _NO_TRACK, collate, image_tensor, nearest_frame
+from .data.samples import _NO_TRACK, INFRA_MATCH_TOL, SPDDataset, collate, image_tensor, nearest_frame
 from .data.spd_read import SIDE_DIRS
 from .evaluate import OCC_THRESHOLD, _json_safe, model_from_checkpoint, split_loader, table_markdown
 from .geometry import Transform3D, points_in_boxes_2d
@@ -180,12 +180,14 @@ def calibration_error(fault: Fault, rng: np.random.Generator) -> Transform3D:
         phi = rng.uniform(0.0, 2.0 * math.pi)
         return Transform3D.from_pose2d(fault.magnitude * math.cos(phi), fault.magnitude * math.sin(phi), 0.0)
     if fault.kind == "calib_deg":
-        return Transform3D.from_pose2d(0.0, 0.0, float(rng.choice([-1.0, 1.0])) * math.radians(fault.magnitude))
+        return Transform3D.from_pose2d(0.0, 0.0,
+                                       float(rng.choice([-1.0, 1.0])) * math.radians(fault.magnitude))
     return Transform3D.identity()
 
 
 # --------------------------------------------------------------------------- message faults
-def corrupt_codes(q: torch.Tensor, fraction: float, generator: torch.Generator, q_max: int = 127) -> torch.Tensor:
+def corrupt_codes(q: torch.Tensor, fraction: float, generator: torch.Generator,
+                  q_max: int = 127) -> torch.Tensor:
     """Replace exactly round(fraction C H W) random cells of each message by another legal code.
 
     Args:
@@ -295,7 +297,8 @@ class FaultyDataset(SPDDataset):
 
     def time_gap(self, spec) -> float:
         """dt of g_t: t_inf - t_veh, minus d for a (flagged) delay."""
-        dt = self.layout.timestamp("infrastructure", spec.infra) - self.layout.timestamp("vehicle", spec.frame)
+        dt = (self.layout.timestamp("infrastructure", spec.infra)
+              - self.layout.timestamp("vehicle", spec.frame))
         return dt - self.fault.magnitude if self.fault.kind == "delay" else dt
 
     def _infra_inputs(self, spec) -> dict:
@@ -313,7 +316,10 @@ class FaultyDataset(SPDDataset):
 
     # --- actor motion seen from the roadside
     def _boxes(self, frame: str) -> tuple[np.ndarray, list]:
-        """(M, 7) x, y, z, l, w, h, yaw roadside label boxes of a frame and their track ids (none without a file)."""
+        """(M, 7) x, y, z, l, w, h, yaw roadside label boxes of a frame and their track ids.
+
+        No boxes (M = 0) when the frame has no label file.
+        """
         if frame not in self._labels:
             rec = self.layout.infra.get(frame, {})
             path = self.root / SIDE_DIRS["infrastructure"] / str(rec.get("label_lidar_std_path", ""))
@@ -496,8 +502,8 @@ def fault_summary(result: dict) -> dict:
 FAULT_COLUMNS = (["Fault"] + [f"L2 {h} (m)" for h in ("1s", "2s", "3s", "Avg")]
                  + [f"Col. {h} (%)" for h in ("1s", "2s", "3s", "Avg")]
                  + [f"IoU {h} (%)" for h in ("1s", "2s", "3s", "Avg")]
-                 + ["dL2 vs clean", "dL2 vs ego", "dCol vs clean", "dCol vs ego", "dIoU vs clean", "dIoU vs ego",
-                    "kappa", "R_spa", "R"])
+                 + ["dL2 vs clean", "dL2 vs ego", "dCol vs clean", "dCol vs ego", "dIoU vs clean",
+                    "dIoU vs ego", "kappa", "R_spa", "R"])
 
 
 def fault_table(result: dict) -> dict:
@@ -524,8 +530,8 @@ def fault_markdown(result: dict) -> str:
     lines = [table_markdown(result["table"]),
              f"Clean run minus ego-only: L2 {c['l2_avg']:+.3f} m, collision {c['collision_avg']:+.3f} %, "
              f"IoU {c['iou_avg']:+.2f} points.",
-             f"Largest excess over ego-only: L2 {ex['l2_avg']:+.3f} m, collision {ex['collision_avg']:+.3f} %, "
-             f"IoU {-ex['iou_avg']:+.2f} points."]
+             f"Largest excess over ego-only: L2 {ex['l2_avg']:+.3f} m, collision {ex['collision_avg']:+.3f} "
+             f"%, IoU {-ex['iou_avg']:+.2f} points."]
     for w in s["worse_than_ego"]:
         parts = [f"L2 +{w['l2_avg']:.3f} m" if "l2_avg" in w else "", f"Col. +{w['collision_avg']:.3f} %"
                  if "collision_avg" in w else "", f"IoU -{w['iou_avg']:.2f}" if "iou_avg" in w else ""]

@@ -174,7 +174,10 @@ def progress_term(traj: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor,
 
 
 def smoothness_term(traj: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """Smoothness Mean||d^2 P||_1 + 1/4 Mean||d^3 P||_1 on [p_0 = 0, p_1..p_T] (in eq:planning_regularization)."""
+    """Smoothness Mean||d^2 P||_1 + 1/4 Mean||d^3 P||_1 (in eq:planning_regularization).
+
+    Differences are taken on [p_0 = 0, p_1..p_T].
+    """
     full = torch.cat([torch.zeros_like(traj[:, :1]), traj], dim=1)             # (B, T+1, 2)
     v = torch.cat([torch.ones_like(valid[:, :1]), valid], dim=1)               # (B, T+1)
     d2 = torch.diff(full, n=2, dim=1).abs().sum(-1)                            # (B, T-1)
@@ -185,7 +188,10 @@ def smoothness_term(traj: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
 
 
 def diversity_term(modes: torch.Tensor, jmax: int, margin: float) -> torch.Tensor:
-    """Mode diversity Mean_{m != n} [m_div - ||p^(m)_jmax - p^(n)_jmax||]_+ (in eq:planning_regularization)."""
+    """Mode diversity (in eq:planning_regularization).
+
+    Mean_{m != n} [m_div - ||p^(m)_jmax - p^(n)_jmax||]_+.
+    """
     ends = modes[:, :, jmax]                                                   # (B, K, 2)
     K = ends.shape[1]
     if K < 2:
@@ -309,7 +315,9 @@ def footprint_points(traj: torch.Tensor, lateral: tuple) -> torch.Tensor:
 
 def road_cost(traj: torch.Tensor, drivable: torch.Tensor, lateral: tuple = LossWeights.footprint_lateral,
               grid: BEVGrid | None = None) -> torch.Tensor:
-    """Off-road cost d_{b,tau,s}(P) = 1 - bilinear drivable value at the footprint points (used by eq:safety_loss).
+    """Off-road cost d_{b,tau,s}(P) (used by eq:safety_loss).
+
+    d = 1 - bilinear drivable value at the footprint points.
 
     Points outside the grid read 0 drivable (``grid_sample`` zero padding), i.e. count as off-road.
 
@@ -389,8 +397,8 @@ def _hard_mean(values: torch.Tensor, fraction: float) -> torch.Tensor | None:
 
 
 def hbce(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None,
-         hard_fraction: float = LossWeights.hbce_hard_fraction, pos_weight: float = LossWeights.hbce_pos_weight,
-         eps: float = LossWeights.eps) -> torch.Tensor:
+         hard_fraction: float = LossWeights.hbce_hard_fraction,
+         pos_weight: float = LossWeights.hbce_pos_weight, eps: float = LossWeights.eps) -> torch.Tensor:
     """Hard-pixel balanced binary cross-entropy HBCE (the first term of eq:occupancy_criterion).
 
     The paper names HBCE without defining it. Here, as the top-k segmentation loss of the BEV
@@ -501,7 +509,7 @@ def flow_loss(outputs: dict, batch: dict, weights: LossWeights = LossWeights()) 
     wv = batch["world_valid"].bool()[:, :, None, None]                         # (B, T, 1, 1)
     fv = batch["flow_valid"].bool()
     omega = time_weights(weights.flow_time_weights, pred.shape[1], "flow_time_weights", pred)
-    cells = (fv & wv).nonzero(as_tuple=True)                                   # Gamma: (b, t, x, y), each (n,)
+    cells = (fv & wv).nonzero(as_tuple=True)                                   # Gamma: b, t, x, y (n,)
     w = omega[cells[1]]                                                        # (n,)
     p_c, g_c = pred.movedim(2, -1)[cells], gt.movedim(2, -1)[cells]            # (n, 2) each
     den = w.sum() + weights.eps

@@ -20,8 +20,17 @@ import numpy as np
 import torch
 
 from .config import GridConfig
-from .geometry import (EGO_CENTER_AHEAD, EGO_LENGTH, EGO_WIDTH, BEVGrid, box_corners_2d, box_overlap_depth,
-                       ego_boxes, points_in_boxes_2d, wrap_angle)
+from .geometry import (
+    EGO_CENTER_AHEAD,
+    EGO_LENGTH,
+    EGO_WIDTH,
+    BEVGrid,
+    box_corners_2d,
+    box_overlap_depth,
+    ego_boxes,
+    points_in_boxes_2d,
+    wrap_angle,
+)
 
 DEFAULT_STEPS = (2, 4, 6)
 # The UniV2X / UniAD planning evaluation raster: 0.5 m cells over [-50, 50] m on both axes.
@@ -102,7 +111,8 @@ class L2Accumulator:
     def compute(self) -> dict:
         """dict 1s/2s/3s/avg (metres, cumulative mean) and per_step (list, metres)."""
         if self.err_sum is None:
-            return {**{horizon_label(s, self.dt): math.nan for s in self.steps}, "avg": math.nan, "per_step": []}
+            return {**{horizon_label(s, self.dt): math.nan for s in self.steps}, "avg": math.nan,
+                    "per_step": []}
         cum = _ratio(np.cumsum(self.err_sum), np.cumsum(self.count))            # (T,)
         out = _table({s: cum[s - 1] for s in self.steps}, self.steps, self.dt)
         out["per_step"] = _ratio(self.err_sum, self.count).tolist()
@@ -217,7 +227,8 @@ class CollisionAccumulator:
     def compute(self) -> dict:
         """dict 1s/2s/3s/avg and per_step, percent."""
         if self.sums is None:
-            return {**{horizon_label(s, self.dt): math.nan for s in self.steps}, "avg": math.nan, "per_step": []}
+            return {**{horizon_label(s, self.dt): math.nan for s in self.steps}, "avg": math.nan,
+                    "per_step": []}
         per_step = _ratio(self.sums["step_hits"], self.sums["step_den"], 100.0)
         if self.protocol == "ours":
             cum = _ratio(self.sums["cum_hits"], self.sums["cum_den"], 100.0)
@@ -279,7 +290,8 @@ class OccupiedIoUAccumulator:
 
     def compute(self) -> dict:
         """dict 1s/2s/3s/avg, percent (nan at a horizon without any occupied cell)."""
-        return _table({s: _ratio(self.inter[s], self.union[s], 100.0) for s in self.steps}, self.steps, self.dt)
+        return _table({s: _ratio(self.inter[s], self.union[s], 100.0) for s in self.steps}, self.steps,
+                      self.dt)
 
 
 def occupied_iou(pred_prob, gt, world_valid, threshold: float = 0.30, steps=DEFAULT_STEPS,
@@ -358,7 +370,8 @@ class MetricAccumulator:
 
     def __init__(self, steps=DEFAULT_STEPS, dt: float = 0.5, threshold: float = 0.30, hz: float = 2.0,
                  protocol: str = "ours"):
-        self.steps, self.dt, self.threshold, self.hz, self.protocol = tuple(steps), dt, threshold, hz, protocol
+        self.steps, self.dt, self.threshold, self.hz, self.protocol = (tuple(steps), dt, threshold, hz,
+                                                                       protocol)
         self.reset()
 
     def reset(self) -> None:

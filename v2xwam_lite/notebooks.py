@@ -31,7 +31,10 @@ def data_root() -> Path:
 
 
 def checkpoint_path(name: str = "lite_default.pt") -> Path:
-    """A shipped checkpoint in ``data_samples/checkpoints/``; ``V2XWAM_CHECKPOINT`` overrides the default one."""
+    """A shipped checkpoint in ``data_samples/checkpoints/``.
+
+    ``V2XWAM_CHECKPOINT`` overrides the default one.
+    """
     if name == "lite_default.pt" and os.environ.get("V2XWAM_CHECKPOINT"):
         return Path(os.environ["V2XWAM_CHECKPOINT"])
     return data_root() / "checkpoints" / name
@@ -152,7 +155,8 @@ def synth_meta() -> dict:
     """The simulator's ground-truth record ``synth_meta.json`` of ``data_root()``."""
     path = data_root() / "synth_meta.json"
     if not path.is_file():
-        raise FileNotFoundError(f"{path} does not exist: this folder was not written by v2xwam_lite.data.synth")
+        raise FileNotFoundError(f"{path} does not exist: this folder was not written by "
+                                "v2xwam_lite.data.synth")
     return json.loads(path.read_text())
 
 

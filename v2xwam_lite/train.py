@@ -36,8 +36,13 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset
 from tqdm.auto import tqdm
 
-from .checkpoint import (CHECKPOINT_FORMAT, atomic_torch_save, configs_from_checkpoint, load_checkpoint,
-                         load_model_state)
+from .checkpoint import (
+    CHECKPOINT_FORMAT,
+    atomic_torch_save,
+    configs_from_checkpoint,
+    load_checkpoint,
+    load_model_state,
+)
 from .config import AugmentConfig, LossWeights, ModelConfig, TrainConfig
 from .data import EmptySplitError, SPDDataset, collate
 from .data.augment import augment_batch
@@ -45,8 +50,17 @@ from .evaluate import joint_criterion, validation_metrics
 from .geometry import BEVGrid
 from .losses import total_loss
 from .model.wam import V2XWAM
-from .runtime import (ResumableSampler, barrier, init_distributed, move_batch, resolve_device,
-                      retain_freed_memory, rng_state, seed_everything, set_rng_state)
+from .runtime import (
+    ResumableSampler,
+    barrier,
+    init_distributed,
+    move_batch,
+    resolve_device,
+    retain_freed_memory,
+    rng_state,
+    seed_everything,
+    set_rng_state,
+)
 
 
 # --------------------------------------------------------------------------- lr schedule
@@ -247,7 +261,8 @@ class Trainer:
                  loss_weights: LossWeights = LossWeights(), device=None, bf16: bool = False,
                  checkpoint_every: int = 0, progress: bool | None = None, model: nn.Module | None = None,
                  loss_fn=None, collate_fn=None, augment_fn=None, evaluate_fn=None):
-        self.model_cfg, self.cfg, self.aug_cfg, self.loss_weights = model_cfg, train_cfg, aug_cfg, loss_weights
+        self.model_cfg, self.cfg, self.aug_cfg, self.loss_weights = (model_cfg, train_cfg, aug_cfg,
+                                                                     loss_weights)
         self.out_dir = Path(out_dir)
         self.checkpoint_every, self.bf16 = int(checkpoint_every), bool(bf16)
         self.dist = init_distributed(resolve_device(device).type)
@@ -456,7 +471,8 @@ class Trainer:
                 "validated_step": self.validated_step,
                 "world_size": self.dist.world_size, "rng": rng,
                 # the shuffle generator of epoch e is torch.Generator().manual_seed(seed + e)
-                "sampler": {"seed": self.cfg.seed, "epoch": self.epoch, "skip": self.pos * self.cfg.batch_size},
+                "sampler": {"seed": self.cfg.seed, "epoch": self.epoch,
+                            "skip": self.pos * self.cfg.batch_size},
                 "configs": {"model": self.model_cfg.to_dict(), "train": self.cfg.to_dict(),
                             "augment": self.aug_cfg.to_dict() if self.aug_cfg is not None else None,
                             "loss": self.loss_weights.to_dict()}}
@@ -485,7 +501,8 @@ class Trainer:
         self.optimizer.load_state_dict(ckpt["optimizer"])
         self.scheduler.load_state_dict(ckpt["scheduler"])
         self.step, self.epoch, self.pos = ckpt["step"], ckpt["epoch"], ckpt["pos"]
-        self.best, self.bad_epochs, self.baselines = ckpt["best_criterion"], ckpt["bad_epochs"], ckpt["baselines"]
+        self.best, self.bad_epochs, self.baselines = (ckpt["best_criterion"], ckpt["bad_epochs"],
+                                                      ckpt["baselines"])
         # a checkpoint written at an epoch's last step but before its validation must drop that
         # validation's row (a run killed in between validates again on resume)
         self.validated_step = ckpt.get("validated_step", self.step)

@@ -125,7 +125,8 @@ def pose_arrow(ax, x: float, y: float, yaw: float, length: float = 8.0, color: s
 def bev_overlay(ax, ego, infra, grid, title: str | None = None):
     """Two binary BEV maps (X, Y) as one colour image: ego blue, roadside red, both magenta."""
     e, i = (np.clip(as_numpy(m), 0, 1) for m in (ego, infra))
-    rgb = np.stack([1 - e * (1 - i) * 0.85, 1 - np.maximum(e, i) * 0.85, 1 - i * (1 - e) * 0.85], -1)  # (X, Y, 3)
+    rgb = np.stack([1 - e * (1 - i) * 0.85, 1 - np.maximum(e, i) * 0.85,
+                    1 - i * (1 - e) * 0.85], -1)  # (X, Y, 3)
     ax.imshow(np.clip(rgb, 0, 1), origin="lower", extent=bev_extent(grid), interpolation="nearest")
     bev_axes(ax, grid, title)
     return ax.figure
@@ -231,7 +232,8 @@ def trajectories(ax, *, gt=None, prelim=None, refined=None, modes=None, cv_prior
             _line(ax, m, "-", COLORS["modes"], "candidates" if k == 0 else None, lw=2.2 if sel else 0.9,
                   alpha=1.0 if sel else 0.5)
     for traj, style, key, label in ((cv_prior, "--", "cv", "constant-velocity prior"),
-                                    (gt, "o-", "gt", "ground truth"), (prelim, "s-", "prelim", "preliminary P(0)"),
+                                    (gt, "o-", "gt", "ground truth"),
+                                    (prelim, "s-", "prelim", "preliminary P(0)"),
                                     (refined, "^-", "refined", "refined plan")):
         if traj is not None:
             _line(ax, traj, style, COLORS[key], label, lw=1.2)
@@ -355,7 +357,7 @@ def reliability_map(ax, reliability, grid, infra_xy=None, title: str | None = "s
 
 
 def kappa_curve(ax, tau_c: float, dt_max: float = 1.5, dt_mark: float | None = None):
-    """Temporal confidence kappa = exp(-|dt| / tau_c) against the timestamp offset (eq:temporal_confidence)."""
+    """Temporal confidence kappa = exp(-|dt| / tau_c) against the time offset (eq:temporal_confidence)."""
     dt = np.linspace(-dt_max, dt_max, 301)
     ax.plot(dt, temporal_confidence(dt, tau_c), color="tab:blue", label=f"tau_c = {tau_c:.2f} s")
     if dt_mark is not None:
@@ -381,7 +383,8 @@ def rate_distortion_plot(ax, points, current=None, dense_bytes: float | None = N
     rows = list(points)
     for bits in sorted({r["bits"] for r in rows}):
         sel = sorted((r for r in rows if r["bits"] == bits), key=lambda r: r["bytes_per_s"])
-        ax.plot([r["bytes_per_s"] for r in sel], [r["rel_error"] for r in sel], "o-", ms=3, label=f"{bits} bit")
+        ax.plot([r["bytes_per_s"] for r in sel], [r["rel_error"] for r in sel], "o-", ms=3,
+                label=f"{bits} bit")
     if current is not None:
         ax.plot([current["bytes_per_s"]], [current["rel_error"]], "k*", ms=12, label="selected")
     if dense_bytes is not None:
@@ -487,9 +490,12 @@ def spacetime_panel(ax, view, values=None, title: str | None = None, vmax: float
     return ax.figure
 
 
-# --------------------------------------------------------------------- world model, transport, refinement, training
+# --------------------------------------------------------------- world model, transport, refinement, training
 def zoom_bev(ax, x: float, y: float, radius: float):
-    """Forward-up limits of a BEV Axes on the square of half-size ``radius`` metres around (x, y) (ego frame)."""
+    """Forward-up limits of a BEV Axes on the square of half-size ``radius`` metres around (x, y).
+
+    (x, y) is in the ego frame.
+    """
     ax.set_xlim(y + radius, y - radius)  # +y (left) on the left
     ax.set_ylim(x - radius, x + radius)
     return ax.figure
@@ -576,7 +582,7 @@ def occupancy_paths(axes, direct, transport, mixed, grid, steps, gt=None, dt: fl
 
 
 def mixing_weights(ax, mu, dt: float = 0.5):
-    """Per-horizon shares mu_tau (direct) and 1 - mu_tau (transported) as stacked bars (eq:occupancy_fusion)."""
+    """Per-horizon shares mu_tau (direct) and 1 - mu_tau (transported), stacked (eq:occupancy_fusion)."""
     m = as_numpy(mu).reshape(-1)
     t = dt * np.arange(1, len(m) + 1)
     ax.bar(t, m, width=0.8 * dt, color="tab:orange", label="mu (direct)")
@@ -588,8 +594,8 @@ def mixing_weights(ax, mu, dt: float = 0.5):
     return ax.figure
 
 
-def refinement_panel(ax, prelim, refined, grid, *, occ=None, gt=None, alt=None, alt_label: str = "alternative",
-                     margin: float = 6.0, title: str | None = None):
+def refinement_panel(ax, prelim, refined, grid, *, occ=None, gt=None, alt=None,
+                     alt_label: str = "alternative", margin: float = 6.0, title: str | None = None):
     """Preliminary and refined plans over a predicted occupancy, zoomed to the plans.
 
     Args:
@@ -627,8 +633,8 @@ def correction_profile(ax, delta, bound=None, dt: float = 0.5):
     return ax.figure
 
 
-LOSS_GROUPS = {"plan": ("plan_best", "plan_top", "plan_mode", "plan_act", "reg_tail", "reg_prog", "reg_smooth",
-                        "reg_div"),
+LOSS_GROUPS = {"plan": ("plan_best", "plan_top", "plan_mode", "plan_act", "reg_tail", "reg_prog",
+                        "reg_smooth", "reg_div"),
                "safe": ("safe_col", "safe_road"), "occ": ("occ_final", "occ_direct", "occ_present"),
                "flow": ("flow_reg", "flow_motion", "flow_bg")}
 LOSS_COLORS = {"plan": "tab:red", "safe": "tab:orange", "occ": "tab:blue", "flow": "tab:purple"}

@@ -23,8 +23,13 @@ from . import corridor as C
 from . import viz
 from .data.pair import temporal_confidence
 from .metrics import occupied_iou
-from .model.comm import (dense_message_nbytes, dequantize_symmetric, quantize_symmetric, rate_distortion,
-                         rate_distortion_table)
+from .model.comm import (
+    dense_message_nbytes,
+    dequantize_symmetric,
+    quantize_symmetric,
+    rate_distortion,
+    rate_distortion_table,
+)
 from .model.planner import action_sequence, horizon_fraction
 from .model.world import adaptive_deadzone, flow_shrinkage, warp_bev
 
@@ -110,7 +115,8 @@ def quantization_explorer(message: torch.Tensor, grid, hz: float = 2.0):
         ipywidgets VBox (attributes figure, readout, refresh, controls).
     """
     c_all = (message if message.dim() == 3 else message[0]).shape[0]
-    controls = {"bits": _int_slider("bits b", 8, 2, 8), "channels": _int_slider("channels sent", c_all, 1, c_all),
+    controls = {"bits": _int_slider("bits b", 8, 2, 8),
+                "channels": _int_slider("channels sent", c_all, 1, c_all),
                 "channel": _int_slider("channel shown", 0, 0, c_all - 1)}
 
     def draw(bits, channels, channel):
@@ -229,8 +235,8 @@ def corridor_comparison(corridor, grid, occ_full, occ_muted, gt, steps=None, wor
             "rsu_in_corridor": inside, "steps": steps}
 
 
-def draw_corridor_row(axes, corridor, lanes: dict, grid, occ_full, occ_muted, gt, steps=None, world_valid=None,
-                      rsu_boxes=None, step_dt: float = 0.5) -> dict:
+def draw_corridor_row(axes, corridor, lanes: dict, grid, occ_full, occ_muted, gt, steps=None,
+                      world_valid=None, rsu_boxes=None, step_dt: float = 0.5) -> dict:
     """One sample in three Axes: the corridor on the BEV, then the space-time slices muted and full.
 
     Args:
@@ -293,17 +299,18 @@ def corridor_explorer(dataset, runs: dict, grid, sample: int | None = None, lane
         cor = C.sample_corridor(dataset, index, lane or None)
         fig, info = corridor_figure(cor, C.sample_lanes(dataset, index), grid, runs["occ_full"][n],
                                     runs["occ_muted"][n], runs["gt"][n], steps=runs["steps"],
-                                    world_valid=runs["world_valid"][n], rsu_boxes=C.rsu_only_boxes(dataset, index),
-                                    step_dt=step_dt)
-        text = (f"sample {index}, lane {cor.lane_id}: corridor IoU {info['iou_full']:.2f} % with the message, "
-                f"{info['iou_muted']:.2f} % muted; roadside-only actors in the corridor now: "
+                                    world_valid=runs["world_valid"][n],
+                                    rsu_boxes=C.rsu_only_boxes(dataset, index), step_dt=step_dt)
+        text = (f"sample {index}, lane {cor.lane_id}: corridor IoU {info['iou_full']:.2f} % with the "
+                f"message, {info['iou_muted']:.2f} % muted; roadside-only actors in the corridor now: "
                 f"{info['rsu_in_corridor']}")
         return fig, text
 
     return _live(controls, draw)
 
 # --------------------------------------------------------------------------- ablation switches (Sec. 4.4)
-def ablation_figure(outputs: dict, variant: str, sample: dict, grid, step: int = 6, reference: str = "default",
+def ablation_figure(outputs: dict, variant: str, sample: dict, grid, step: int = 6,
+                    reference: str = "default",
                     threshold: float = 0.30, step_dt: float = 0.5) -> tuple[Figure, dict]:
     """Occupancy at one step for the reference and a variant, their difference, and the plans.
 
@@ -347,7 +354,7 @@ def ablation_explorer(outputs: dict, sample: dict, grid, reference: str = "defau
     return _live(controls, draw)
 
 
-# --------------------------------------------------------------------------- world model, transport, refinement
+# ------------------------------------------------------------------------- world model, transport, refinement
 def edit_plan(traj: torch.Tensor, speed_scale: float = 1.0, lateral_offset: float = 0.0) -> torch.Tensor:
     """An edited prospective plan p'_tau = s p_tau + h_tau [0, lateral_offset], h_tau = tau / T.
 
@@ -392,10 +399,14 @@ def world_features(world, scene: dict, traj: torch.Tensor) -> dict:
 
 
 def occupancy_change(base: torch.Tensor, edited: torch.Tensor, threshold: float = 0.30) -> dict:
-    """How much an occupancy map (X, Y) moved: total |dO| (cells), largest |dO|, occupied cells before/after."""
+    """How much an occupancy map (X, Y) moved.
+
+    Total |dO| (cells), largest |dO|, occupied cells before and after.
+    """
     diff = (edited - base).abs()
     return {"changed": float(diff.sum()), "max_change": float(diff.max()),
-            "occupied_before": int((base >= threshold).sum()), "occupied_after": int((edited >= threshold).sum())}
+            "occupied_before": int((base >= threshold).sum()),
+            "occupied_after": int((edited >= threshold).sum())}
 
 
 @torch.no_grad()
@@ -423,8 +434,8 @@ def action_world_figure(model, scene: dict, traj: torch.Tensor, grid, speed_scal
     return fig, stats
 
 
-def action_world_explorer(model, scene: dict, traj: torch.Tensor, grid, step: int = 6, gt=None, background=None,
-                          dt: float = 0.5):
+def action_world_explorer(model, scene: dict, traj: torch.Tensor, grid, step: int = 6, gt=None,
+                          background=None, dt: float = 0.5):
     """Widget: edit the prospective action (speed scale, lateral offset) and redraw the predicted occupancy.
 
     Args: as :func:`action_world_figure` (one sample); ``gt`` (T, X, Y) true occupancy, optional.
@@ -442,15 +453,16 @@ def action_world_explorer(model, scene: dict, traj: torch.Tensor, grid, step: in
         g = None if gt is None else gt[step - 1]
         fig, s = action_world_figure(model, scene, traj, grid, speed_scale, lateral_offset, step, base, g,
                                      background, dt)
-        text = (f"speed x{speed_scale:.2f}, lateral {lateral_offset:+.1f} m, at {step * dt:g} s: total |dO| = "
-                f"{s['changed']:.3f} cells, largest {s['max_change']:.4f}; occupied cells "
+        text = (f"speed x{speed_scale:.2f}, lateral {lateral_offset:+.1f} m, at {step * dt:g} s: total |dO| "
+                f"= {s['changed']:.3f} cells, largest {s['max_change']:.4f}; occupied cells "
                 f"{s['occupied_before']} -> {s['occupied_after']}")
         return fig, text
 
     return _live(controls, draw)
 
 
-def deadzone_figure(flow_raw, motion_conf, grid, d0: float, d_max: float, eps: float = 1e-6) -> tuple[Figure, dict]:
+def deadzone_figure(flow_raw, motion_conf, grid, d0: float, d_max: float,
+                    eps: float = 1e-6) -> tuple[Figure, dict]:
     """Raw flow, dead-zone and shrunk flow lengths of one horizon (eq:adaptive_deadzone, eq:flow_shrinkage).
 
     Args:
@@ -489,7 +501,8 @@ def deadzone_explorer(flow_raw, motion_conf, grid, d0: float = 0.05, d_max: floa
 
 def constant_flow(grid, dx: float, dy: float, batch: int = 1) -> torch.Tensor:
     """A constant metric flow field (batch, 2, X, Y): every cell moves by (dx, dy) metres."""
-    return torch.tensor([float(dx), float(dy)])[None, :, None, None].expand(batch, 2, *grid.shape).contiguous()
+    return (torch.tensor([float(dx), float(dy)])[None, :, None, None]
+            .expand(batch, 2, *grid.shape).contiguous())
 
 
 def field_centroid(field: torch.Tensor, grid) -> tuple[float, float]:
@@ -536,8 +549,8 @@ def refinement_bound(refiner, T: int) -> torch.Tensor:
 
 
 @torch.no_grad()
-def refinement_figure(model, scene: dict, plan: dict, grid, speed_scale: float = 1.0, lateral_offset: float = 0.0,
-                      step: int = 6, dt: float = 0.5) -> tuple[Figure, dict]:
+def refinement_figure(model, scene: dict, plan: dict, grid, speed_scale: float = 1.0,
+                      lateral_offset: float = 0.0, step: int = 6, dt: float = 0.5) -> tuple[Figure, dict]:
     """Refine an edited preliminary plan of one sample with the world it leads to (eq:trajectory_correction).
 
     The planning tokens q_{k*} stay those of the planner; the world tokens come from the world
@@ -574,7 +587,9 @@ def refinement_explorer(model, scene: dict, plan: dict, grid, step: int = 6, dt:
 
 # --------------------------------------------------------------------------- training
 def loss_balance_figure(parts: dict, world: float = 1.0, flow: float = 2.0) -> tuple[Figure, dict]:
-    """Shares of plan, safe, occupancy and flow in L = L_plan + L_safe + lambda_world (L_occ + lambda_flow L_flow).
+    """Shares of plan, safe, occupancy and flow in the total loss.
+
+    L = L_plan + L_safe + lambda_world (L_occ + lambda_flow L_flow).
 
     Args:
         parts: :func:`v2xwam_lite.losses.total_loss` parts (their groups do not depend on the two weights).

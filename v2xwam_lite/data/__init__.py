@@ -10,8 +10,8 @@ from .pcd import read_pcd, write_pcd
 from .spd_read import Box3D, CoopPair, Lane, MapData, SPDLayout
 from .spd_write import SPDWriter
 
-_LAZY = {"SPDDataset": "samples", "collate": "samples", "EmptySplitError": "samples", "points_to_bev": "raster",
-         "synthesize": "synth"}
+_LAZY = {"SPDDataset": "samples", "collate": "samples", "EmptySplitError": "samples",
+         "points_to_bev": "raster", "synthesize": "synth"}
 
 __all__ = ["read_pcd", "write_pcd", "SPDLayout", "SPDWriter", "Box3D", "Lane", "MapData", "CoopPair",
            *_LAZY]

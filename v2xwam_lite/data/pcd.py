@@ -264,7 +264,8 @@ def _ints(header: dict, key: str, path, default=None) -> list[int]:
     try:
         return [int(w) for w in header[key]]
     except ValueError:
-        raise ValueError(f"{path}: garbled PCD header ({key} {' '.join(header[key])!r} is not integers)") from None
+        raise ValueError(f"{path}: garbled PCD header "
+                         f"({key} {' '.join(header[key])!r} is not integers)") from None
 
 
 def _parse_fields(header: dict, path) -> tuple[list[str], np.dtype, list[int], int, str]:
@@ -307,7 +308,8 @@ def _decode_ascii(body: bytes, dtype: np.dtype, npts: int, path) -> dict[int, np
     except ValueError:
         raise ValueError(f"{path}: ascii PCD data holds a value that is not a number") from None
     if values.size < npts * ncol:
-        raise ValueError(f"{path}: truncated PCD: {values.size} ascii values for {npts} points x {ncol} columns")
+        raise ValueError(f"{path}: truncated PCD: {values.size} ascii values for {npts} points x {ncol} "
+                         "columns")
     table = values.reshape(npts, ncol)
     cols, c0 = {}, 0
     for k in range(len(dtype)):

@@ -308,7 +308,8 @@ class SPDDataset(Dataset):
 
     def _index(self) -> list[SampleSpec]:
         seqs = self.layout.sequences()
-        infra_seqs = {s: (f, self._times("infrastructure", f)) for s, f in self.layout.infra_sequences().items()}
+        infra_seqs = {s: (f, self._times("infrastructure", f))
+                      for s, f in self.layout.infra_sequences().items()}
         specs = []
         for seq in self.layout.split_sequences(self.split):
             frames = seqs[seq]
@@ -412,7 +413,8 @@ class SPDDataset(Dataset):
         poses = {f: self.to_ego(spec, f) for f in dict.fromkeys(spec.history + spec.state)}
         out = {"img_ego": image_tensor(lay.image("vehicle", spec.frame), self.img_size),
                "bev_ego": torch.stack([self._bev(self.points("vehicle", f), poses[f]) for f in spec.history]),
-               "ego_hist": torch.tensor(np.array([poses[f].t[:2] for f in spec.history]), dtype=torch.float32)}
+               "ego_hist": torch.tensor(np.array([poses[f].t[:2] for f in spec.history]),
+                                        dtype=torch.float32)}
         times = [lay.timestamp("vehicle", f) for f in spec.state]
         out["ego_state"] = torch.from_numpy(ego_state_from_poses(
             times, [poses[f].t[:2] for f in spec.state], [poses[f].yaw for f in spec.state]))
@@ -432,7 +434,8 @@ class SPDDataset(Dataset):
         bev = torch.zeros(H, 3, X, Y)
         for k, f in enumerate(spec.infra_history):
             if f is not None:
-                bev[k] = self._bev(self.points("infrastructure", f), lay.infra_to_vehicle(f, spec.frame, spec.offset))
+                bev[k] = self._bev(self.points("infrastructure", f),
+                                   lay.infra_to_vehicle(f, spec.frame, spec.offset))
         dt = lay.timestamp("infrastructure", spec.infra) - lay.timestamp("vehicle", spec.frame)
         g = pose_pair_geometry(lay.infra_to_vehicle(spec.infra, spec.frame, spec.offset), dt, self.tau_c)
         return {"img_inf": image_tensor(lay.image("infrastructure", spec.infra), S), "bev_inf": bev,
@@ -527,7 +530,8 @@ class SPDDataset(Dataset):
     def _agents_present(self, spec: SampleSpec, now: StepLabels | None) -> dict:
         """Present vehicle-class actors (M, 7) x, y, l, w, yaw, vx, vy; velocity from step t - dt."""
         if now is None:
-            return {"agents_present": torch.zeros(0, 7), "agents_present_valid": torch.zeros(0, dtype=torch.bool)}
+            return {"agents_present": torch.zeros(0, 7),
+                    "agents_present_valid": torch.zeros(0, dtype=torch.bool)}
         prev_frame = spec.state[-2]
         prev = self.step_labels(spec, prev_frame)
         dt = self.layout.timestamp("vehicle", spec.frame) - self.layout.timestamp("vehicle", prev_frame)
@@ -542,7 +546,8 @@ class SPDDataset(Dataset):
                 vel = (now.boxes[k, :2] - p0) / dt if p0 is not None and dt > 0 else np.zeros(2)
                 rows.append(np.concatenate([now.boxes[k], vel]))
         arr = np.array(rows, dtype=np.float32).reshape(-1, 7)
-        return {"agents_present": torch.from_numpy(arr), "agents_present_valid": torch.ones(len(arr), dtype=torch.bool)}
+        return {"agents_present": torch.from_numpy(arr),
+                "agents_present_valid": torch.ones(len(arr), dtype=torch.bool)}
 
     # --- one sample
     def meta(self, spec: SampleSpec) -> dict:

@@ -337,7 +337,8 @@ class SPDLayout:
             unfinished = any((self.root / d).is_dir() for d in (*SIDE_DIRS.values(), "cooperative"))
             hint = (" (it holds sensor folders without their data_info.json, which a writer writes last: "
                     "an interrupted or unfinished write; write it again)") if unfinished else ""
-            raise FileNotFoundError(f"{self.root} is not a V2X-Seq-SPD folder: missing {', '.join(missing)}{hint}")
+            raise FileNotFoundError(f"{self.root} is not a V2X-Seq-SPD folder: missing "
+                                    f"{', '.join(missing)}{hint}")
         self.vehicle = self._load_side("vehicle")
         self.infra = self._load_side("infrastructure")
         self.pairs = self._load_pairs()
@@ -397,7 +398,8 @@ class SPDLayout:
             where = f"{path}: entry {k} key 'system_error_offset"
             pair = CoopPair(str(rec["vehicle_frame"]), str(rec["infrastructure_frame"]),
                             str(rec["vehicle_sequence"]), str(rec["infrastructure_sequence"]),
-                            (finite_number(off["delta_x"], where + ".delta_x'"), finite_number(off["delta_y"], where + ".delta_y'")))
+                            (finite_number(off["delta_x"], where + ".delta_x'"),
+                             finite_number(off["delta_y"], where + ".delta_y'")))
             if pair.vehicle_frame in out:
                 raise ValueError(f"{path}: vehicle_frame {pair.vehicle_frame} is paired twice")
             out[pair.vehicle_frame] = pair

@@ -20,8 +20,17 @@ import numpy as np
 
 from ..geometry import Transform3D
 from .pcd import write_pcd
-from .spd_read import (DATA_INFO, SIDE_DIRS, SPLIT_FILE, Box3D, MapData, check_time_order, finite_array,
-                       finite_number, frame_key)
+from .spd_read import (
+    DATA_INFO,
+    SIDE_DIRS,
+    SPLIT_FILE,
+    Box3D,
+    MapData,
+    check_time_order,
+    finite_array,
+    finite_number,
+    frame_key,
+)
 
 _COOP_KEYS = ("from_side", "veh_pointcloud_timestamp", "inf_pointcloud_timestamp", "veh_frame_id",
               "inf_frame_id", "veh_track_id", "inf_track_id", "veh_token", "inf_token")
@@ -123,7 +132,8 @@ class SPDWriter:
             raise NotADirectoryError(f"{self.root} exists and is not a folder")
         if self.root.is_dir() and any(self.root.iterdir()):
             if not overwrite:
-                raise FileExistsError(f"{self.root} is not empty (pass overwrite=True to replace its SPD layout)")
+                raise FileExistsError(f"{self.root} is not empty (pass overwrite=True to replace its SPD "
+                                      "layout)")
             self._clear()
         self.root.mkdir(parents=True, exist_ok=True)
         self._vehicle: dict[str, dict] = {}
@@ -180,7 +190,8 @@ class SPDWriter:
         base = self._frame_files("vehicle-side", fid, points, image, pcd_data)
         _write_json(base / "calib" / "camera_intrinsic" / f"{fid}.json", intrinsic)
         _write_json(base / "calib" / "lidar_to_camera" / f"{fid}.json", _rt_json(lidar_to_camera))
-        _write_json(base / "calib" / "lidar_to_novatel" / f"{fid}.json", {"transform": _rt_json(lidar_to_novatel)})
+        _write_json(base / "calib" / "lidar_to_novatel" / f"{fid}.json",
+                    {"transform": _rt_json(lidar_to_novatel)})
         _write_json(base / "calib" / "novatel_to_world" / f"{fid}.json", _rt_json(novatel_to_world))
         self._labels(base, fid, "lidar", labels, "vehicle")
         self._vehicle[fid] = {
@@ -189,20 +200,23 @@ class SPDWriter:
             "calib_lidar_to_camera_path": f"calib/lidar_to_camera/{fid}.json",
             "calib_lidar_to_novatel_path": f"calib/lidar_to_novatel/{fid}.json",
             "calib_novatel_to_world_path": f"calib/novatel_to_world/{fid}.json",
-            "label_camera_std_path": f"label/camera/{fid}.json", "label_lidar_std_path": f"label/lidar/{fid}.json",
+            "label_camera_std_path": f"label/camera/{fid}.json",
+            "label_lidar_std_path": f"label/lidar/{fid}.json",
             "intersection_loc": str(intersection), "image_timestamp": str(int(image_timestamp_us)),
             "pointcloud_timestamp": str(int(pointcloud_timestamp_us)), "frame_id": fid,
             "start_frame_id": fid, "end_frame_id": fid, "num_frames": 1, "sequence_id": sequence_id}
 
     def add_infra_frame(self, frame_id, sequence_id, *, points, image, K, virtuallidar_to_camera: Transform3D,
                         virtuallidar_to_world: Transform3D, labels, image_timestamp_us: int,
-                        pointcloud_timestamp_us: int, intersection: str, pcd_data: str = "binary_compressed") -> None:
+                        pointcloud_timestamp_us: int, intersection: str,
+                        pcd_data: str = "binary_compressed") -> None:
         """Write one infrastructure frame and record it (labels go to label/virtuallidar and label/camera)."""
         self._new_frame(self._infra, frame_id, sequence_id, "infrastructure")
         fid, intrinsic = frame_id, self._intrinsic_json(K)
         base = self._frame_files("infrastructure-side", fid, points, image, pcd_data)
         _write_json(base / "calib" / "camera_intrinsic" / f"{fid}.json", intrinsic)
-        _write_json(base / "calib" / "virtuallidar_to_camera" / f"{fid}.json", _rt_json(virtuallidar_to_camera))
+        _write_json(base / "calib" / "virtuallidar_to_camera" / f"{fid}.json",
+                    _rt_json(virtuallidar_to_camera))
         _write_json(base / "calib" / "virtuallidar_to_world" / f"{fid}.json", _rt_json(virtuallidar_to_world))
         self._labels(base, fid, "virtuallidar", labels, "infrastructure")
         # one simulated roadside unit: camera/LiDAR identifiers are fixed strings
@@ -213,8 +227,9 @@ class SPDWriter:
             "calib_virtuallidar_to_world_path": f"calib/virtuallidar_to_world/{fid}.json",
             "label_camera_std_path": f"label/camera/{fid}.json",
             "label_lidar_std_path": f"label/virtuallidar/{fid}.json",
-            "intersection_loc": str(intersection), "camera_ip": "127_0_0_1", "camera_id": "0", "lidar_id": "0",
-            "image_timestamp": str(int(image_timestamp_us)), "pointcloud_timestamp": str(int(pointcloud_timestamp_us)),
+            "intersection_loc": str(intersection), "camera_ip": "127_0_0_1", "camera_id": "0",
+            "lidar_id": "0", "image_timestamp": str(int(image_timestamp_us)),
+            "pointcloud_timestamp": str(int(pointcloud_timestamp_us)),
             "frame_id": fid, "valid_frames_splits": [], "num_frames": 1, "sequence_id": sequence_id}
 
     def add_pair(self, vehicle_frame, infrastructure_frame, sequence_id, offset=(0.0, 0.0)) -> None:
@@ -248,8 +263,10 @@ class SPDWriter:
     def set_split(self, split: dict) -> None:
         """Sequence ids per split name, written as ``batch_split`` by :meth:`finalize`."""
         if not isinstance(split, dict):
-            raise ValueError(f"split must be a dict of split name -> sequence ids, got {type(split).__name__}")
-        self._split = {str(k): [_check_id(s, f"split {k!r} sequence id") for s in v] for k, v in split.items()}
+            raise ValueError("split must be a dict of split name -> sequence ids, "
+                             f"got {type(split).__name__}")
+        self._split = {str(k): [_check_id(s, f"split {k!r} sequence id") for s in v]
+                       for k, v in split.items()}
 
     # --- finalize
     def _coop_json(self, vf: str, boxes: list[Box3D]) -> list[dict]:
@@ -261,8 +278,8 @@ class SPDWriter:
         for k, b in enumerate(boxes):
             rec = _label_json(b, f"cooperative/{vf}/{k}/{b.type}/{b.track_id}")
             seen_by_vehicle = b.extra.get("from_side", "veh") != "inf"
-            defaults = {"from_side": "veh", "veh_pointcloud_timestamp": veh_ts, "inf_pointcloud_timestamp": inf_ts,
-                        "veh_frame_id": vf, "inf_frame_id": inf,
+            defaults = {"from_side": "veh", "veh_pointcloud_timestamp": veh_ts,
+                        "inf_pointcloud_timestamp": inf_ts, "veh_frame_id": vf, "inf_frame_id": inf,
                         "veh_track_id": rec["track_id"] if seen_by_vehicle else "-1", "inf_track_id": "-1",
                         "veh_token": rec["token"] if seen_by_vehicle else "-1", "inf_token": "-1"}
             for key in _COOP_KEYS:
@@ -291,7 +308,8 @@ class SPDWriter:
         """The split file: batch_split plus the frame lists of its sequences (real file schema)."""
         def frames(records, split_seqs):
             return sorted((f for f, r in records.items() if r["sequence_id"] in split_seqs), key=frame_key)
-        out = {"batch_split": self._split, "vehicle_split": {}, "infrastructure_split": {}, "cooperative_split": {}}
+        out = {"batch_split": self._split, "vehicle_split": {}, "infrastructure_split": {},
+               "cooperative_split": {}}
         for name, seqs in self._split.items():
             seqs = set(seqs)
             out["vehicle_split"][name] = frames(self._vehicle, seqs)

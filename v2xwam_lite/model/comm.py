@@ -191,7 +191,8 @@ class MessageDecoder(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.size = cfg.feat_size
-        self.net = nn.Sequential(conv_norm_act(cfg.msg_channels, cfg.bev_channels, 1), DWBlock(cfg.bev_channels))
+        self.net = nn.Sequential(conv_norm_act(cfg.msg_channels, cfg.bev_channels, 1),
+                                 DWBlock(cfg.bev_channels))
 
     def forward(self, msg: torch.Tensor) -> torch.Tensor:
         if tuple(msg.shape[-2:]) != tuple(self.size):

@@ -40,8 +40,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ..config import ModelConfig
-from .kernels import (channel_normalize, shifted_inner_products, space_to_depth,  # noqa: F401
-                      upsample_bilinear)
+from .kernels import channel_normalize, shifted_inner_products, space_to_depth, upsample_bilinear  # noqa: F401
 
 # upsample_bilinear is not used here: fusion.py takes it from here with the other shared blocks
 
@@ -176,8 +175,8 @@ class FrameEncoder(nn.Module):
 
     def __init__(self, c_in: int, channels: int, stride: int):
         super().__init__()
-        self.net = nn.Sequential(PatchConv(c_in, channels, stride), nn.GroupNorm(norm_groups(channels), channels),
-                                 nn.GELU())
+        self.net = nn.Sequential(PatchConv(c_in, channels, stride),
+                                 nn.GroupNorm(norm_groups(channels), channels), nn.GELU())
 
     def forward(self, frame: torch.Tensor) -> torch.Tensor:
         return self.net(frame)  # (B, Cu, h, w)
@@ -261,7 +260,8 @@ class ImageEncoder(nn.Module):
             raise ValueError(f"ModelConfig: img_size {cfg.img_size} must be divisible by 16")
         layers = [PatchConv(3, c, 4), nn.GroupNorm(norm_groups(c), c), nn.GELU()]
         for _ in range(2):
-            layers += [nn.Conv2d(c, c, 3, stride=2, padding=1, bias=False), nn.GroupNorm(norm_groups(c), c), nn.GELU()]
+            layers += [nn.Conv2d(c, c, 3, stride=2, padding=1, bias=False), nn.GroupNorm(norm_groups(c), c),
+                       nn.GELU()]
         self.cnn = nn.Sequential(*layers)
         self.proj = nn.Conv2d(c, cfg.bev_channels, 1)
         self.out_size = cfg.feat_size

@@ -22,8 +22,7 @@ import torch.nn.functional as F
 
 from ..config import GridConfig, ModelConfig
 from ..contract import KAPPA_INDEX
-from .encoder import (DWBlock, PatchConv, conv_norm_act, feature_stride, norm_groups,
-                      upsample_bilinear)
+from .encoder import DWBlock, PatchConv, conv_norm_act, feature_stride, norm_groups, upsample_bilinear
 
 
 # --------------------------------------------------------------------------- g_t as the model reads it

@@ -54,7 +54,8 @@ class SceneTokenizer(nn.Module):
         super().__init__()
         h, w = cfg.feat_size
         if h % cfg.token_patch or w % cfg.token_patch:
-            raise ValueError(f"ModelConfig: token_patch {cfg.token_patch} does not divide the feature size {h}x{w}")
+            raise ValueError(f"ModelConfig: token_patch {cfg.token_patch} does not divide the feature size "
+                             f"{h}x{w}")
         d = cfg.d_model
         self.patch = PatchConv(cfg.bev_channels, d, cfg.token_patch)
         self.register_buffer("centres", token_centres(cfg), persistent=False)  # (N_s, 2)
@@ -128,7 +129,8 @@ class SceneResampler(nn.Module):
         if cfg.d_model % cfg.heads:
             raise ValueError(f"ModelConfig: d_model {cfg.d_model} is not divisible by heads {cfg.heads}")
         self.queries = nn.Parameter(0.02 * torch.randn(cfg.n_latents, cfg.d_model))  # Z^(0)
-        self.blocks = nn.ModuleList(CrossAttentionBlock(cfg.d_model, cfg.heads) for _ in range(cfg.resampler_layers))
+        self.blocks = nn.ModuleList(CrossAttentionBlock(cfg.d_model, cfg.heads)
+                                    for _ in range(cfg.resampler_layers))
 
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
         """tokens T (B, N_t, d) -> Z (B, N_z, d)."""

@@ -28,8 +28,16 @@ from ..config import ModelConfig
 from ..contract import validate_batch  # the batch contract; importable from here as before
 from .comm import V2XChannel, config_message_nbytes
 from .encoder import AgentEncoder
-from .fusion import (HighResFeature, MapEncoder, SceneFusion, SpatialReliability, WorldFeature,
-                     effective_message, normalize_pair_geometry, pair_kappa)
+from .fusion import (
+    HighResFeature,
+    MapEncoder,
+    SceneFusion,
+    SpatialReliability,
+    WorldFeature,
+    effective_message,
+    normalize_pair_geometry,
+    pair_kappa,
+)
 from .latent import ConditionTokens, SceneResampler, SceneTokenizer
 from .planner import MultimodalPlanner
 from .refine import Refiner, route_gradient

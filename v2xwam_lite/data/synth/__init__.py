@@ -22,7 +22,15 @@ Determinism: scene ``i`` draws from ``np.random.default_rng([seed, i])`` and eac
 sensor noise from ``np.random.default_rng([seed, i, frame, side])``, so a keyframe-only
 folder holds byte-identical copies of the corresponding files of a full 10 Hz folder.
 """
-from .options import COMMANDS, FRAME_DT, JUNCTION_KINDS, KEYFRAME_STRIDE, META_FILE, SynthOptions, make_options
+from .options import (
+    COMMANDS,
+    FRAME_DT,
+    JUNCTION_KINDS,
+    KEYFRAME_STRIDE,
+    META_FILE,
+    SynthOptions,
+    make_options,
+)
 from .scene import synthesize
 
 __all__ = ["synthesize", "SynthOptions", "make_options", "COMMANDS", "JUNCTION_KINDS", "FRAME_DT",

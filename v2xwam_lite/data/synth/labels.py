@@ -92,7 +92,8 @@ def side_labels(scene: Scene, sensor_to_local: Transform3D, cam: Camera, idx: np
                  "alpha": _alpha(cam, boxes[k]) if box2d else 0.0,
                  "2d_box": box2d or {"xmin": 0.0, "ymin": 0.0, "xmax": 0.0, "ymax": 0.0}}
         yaw = float(wrap_angle(boxes[k, 6] - sensor_to_local.yaw))
-        out[int(i)] = Box3D(a.type, track_ids[i], *map(float, centre), a.l, a.w, a.h, yaw, token(int(i)), extra)
+        out[int(i)] = Box3D(a.type, track_ids[i], *map(float, centre), a.l, a.w, a.h, yaw, token(int(i)),
+                            extra)
     return out
 
 
@@ -119,7 +120,8 @@ def cooperative_labels(scene: Scene, veh: dict, inf: dict, ids: SceneIds, veh_to
         extra = {k: ref.extra[k] for k in ("truncated_state", "occluded_state", "alpha", "2d_box")}
         extra.update({"from_side": side, "veh_frame_id": frames[0], "inf_frame_id": frames[1],
                       "veh_pointcloud_timestamp": frames[2], "inf_pointcloud_timestamp": frames[3],
-                      "veh_track_id": vb.track_id if vb else "-1", "inf_track_id": ib.track_id if ib else "-1",
+                      "veh_track_id": vb.track_id if vb else "-1",
+                      "inf_track_id": ib.track_id if ib else "-1",
                       "veh_token": vb.token if vb else "-1", "inf_token": ib.token if ib else "-1"})
         rel_yaw = float(wrap_angle(yaw[i] - veh_to_local.yaw))
         out.append(Box3D(a.type, ids.coop[i], *map(float, centre), a.l, a.w, a.h, rel_yaw, ref.token, extra))

@@ -22,7 +22,8 @@ def ego_beam_dirs(opt: SynthOptions) -> np.ndarray:
     el = np.radians(np.linspace(*opt.ego_elevation_deg, opt.ego_beams))
     az = np.radians(np.arange(0.0, 360.0, opt.ego_az_step_deg))
     E, A = np.meshgrid(el, az, indexing="ij")
-    return np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(-1, 3).astype(np.float32)
+    return (np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1)
+            .reshape(-1, 3).astype(np.float32))
 
 
 def rsu_beam_dirs(opt: SynthOptions) -> np.ndarray:
@@ -36,7 +37,8 @@ def rsu_beam_dirs(opt: SynthOptions) -> np.ndarray:
     el = np.concatenate([-np.arctan(opt.rsu_height / ground), np.radians(np.linspace(-0.5, 3.0, n_up))])
     az = np.radians(np.arange(-opt.rsu_fov_deg / 2, opt.rsu_fov_deg / 2 + 1e-9, opt.rsu_az_step_deg))
     E, A = np.meshgrid(np.sort(el), az, indexing="ij")
-    return np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(-1, 3).astype(np.float32)
+    return (np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1)
+            .reshape(-1, 3).astype(np.float32))
 
 
 def ray_box_distances(origin: np.ndarray, dirs: np.ndarray, boxes: np.ndarray) -> np.ndarray:
@@ -84,7 +86,8 @@ def lidar_scan(origin: np.ndarray, yaw: float, dirs: np.ndarray, boxes: np.ndarr
     with np.errstate(divide="ignore"):
         t = np.where(world_dirs[:, 2] < -1e-6, -origin[2] / world_dirs[:, 2], np.inf).astype(np.float32)
     hit = np.full(len(dirs), -1, dtype=np.int64)
-    reach = np.hypot(boxes[:, 0] - origin[0], boxes[:, 1] - origin[1]) - np.hypot(boxes[:, 3], boxes[:, 4]) / 2
+    reach = (np.hypot(boxes[:, 0] - origin[0], boxes[:, 1] - origin[1])
+             - np.hypot(boxes[:, 3], boxes[:, 4]) / 2)
     near = np.flatnonzero(reach < max_range)
     if near.size:
         tb = ray_box_distances(origin, world_dirs, boxes[near])               # (B', R)

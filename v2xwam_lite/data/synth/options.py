@@ -36,7 +36,8 @@ class SynthOptions:
     # traffic
     traffic_density: float = 1.0      # scales every vehicle count and inflow rate
     max_pedestrians: int = 7
-    ego_gap_s: float = 4.0            # the expert does not claim the junction while a conflicting car is this close
+    ego_gap_s: float = 4.0            # the expert does not claim the junction
+                                      # while a conflicting car is this close
     # ego LiDAR (roof)
     ego_beams: int = 24               # sparse enough that a shipped subset stays small (~3.9k points)
     ego_elevation_deg: tuple = (-25.0, 10.0)
@@ -82,9 +83,11 @@ class SynthOptions:
             if not 0.0 <= float(getattr(self, name)) <= 1.0:
                 raise ValueError(f"synth option {name!r} must lie in [0, 1], got {getattr(self, name)!r}")
         if self.traffic_density < 0 or self.max_pedestrians < 0 or self.min_label_points < 0:
-            raise ValueError("synth options 'traffic_density', 'max_pedestrians', 'min_label_points' must be >= 0")
+            raise ValueError("synth options 'traffic_density', 'max_pedestrians', 'min_label_points' "
+                             "must be >= 0")
         if len(self.ego_elevation_deg) != 2 or not self.ego_elevation_deg[0] < self.ego_elevation_deg[1]:
-            raise ValueError(f"synth option 'ego_elevation_deg' must be (low, high), got {self.ego_elevation_deg!r}")
+            raise ValueError("synth option 'ego_elevation_deg' must be (low, high), got "
+                             f"{self.ego_elevation_deg!r}")
         if self.junction_half <= self.half_road:
             raise ValueError("synth option 'junction_half' must exceed lane_width + shoulder_width")
         if not float(self.pcd_crop_margin) >= 0:

@@ -44,7 +44,8 @@ def make_rig(j: Junction) -> Rig:
     """Beam patterns, mounting transforms, intrinsics and ground layers of a scene."""
     o = j.opt
     return Rig(ego_beam_dirs(o), rsu_beam_dirs(o),
-               Transform3D(np.eye(3), np.array([LIDAR_ON_NOVATEL[0], LIDAR_ON_NOVATEL[1], o.ego_lidar_height])),
+               Transform3D(np.eye(3), np.array([LIDAR_ON_NOVATEL[0], LIDAR_ON_NOVATEL[1],
+                                                o.ego_lidar_height])),
                camera_to_parent([0.7, 0.0, -0.35], 0.0, math.radians(3.0)),
                camera_to_parent([0.2, 0.0, 0.3], 0.0, math.radians(20.0)),
                intrinsics(o.image_width, o.image_height, o.ego_hfov_deg),

@@ -21,10 +21,27 @@ from .crop import CropPlan
 from .expert import Recording, ego_timing, lateness, simulate
 from .labels import SceneIds, actor_boxes, cooperative_labels, side_labels
 from .lidar import lidar_scan
-from .options import (COMMANDS, FRAME_DT, JUNCTION_KINDS, KEYFRAME_STRIDE, MAX_SCENES, META_FILE, SIM_TAIL,
-                      SynthOptions, make_options)
-from .rig import (Rig, calibration_errors, ego_lidar_pose, infra_time_offsets, make_rig, rsu_lidar_pose,
-                  scene_offset, written_infra_calib)
+from .options import (
+    COMMANDS,
+    FRAME_DT,
+    JUNCTION_KINDS,
+    KEYFRAME_STRIDE,
+    MAX_SCENES,
+    META_FILE,
+    SIM_TAIL,
+    SynthOptions,
+    make_options,
+)
+from .rig import (
+    Rig,
+    calibration_errors,
+    ego_lidar_pose,
+    infra_time_offsets,
+    make_rig,
+    rsu_lidar_pose,
+    scene_offset,
+    written_infra_calib,
+)
 from .traffic import Scene, sample_scene
 from .world import Junction, build_junction
 
@@ -70,8 +87,8 @@ def vehicle_frame(scene: Scene, rig: Rig, rec: Recording, t: float, rng, ids: Sc
     cam = Camera(rig.ego_K, (lidar @ rig.ego_cam_to_lidar).inverse(), o.image_width, o.image_height)
     labels = side_labels(scene, lidar, cam, idx, boxes, hits, o.ego_range, ids.veh,
                          lambda i: ids.token("veh", fid, i))
-    return {"points": pts, "image": render(cam, rig.layers, _solids(scene, idx, boxes, True)), "labels": labels,
-            "lidar_to_local": lidar, "state": state,
+    return {"points": pts, "image": render(cam, rig.layers, _solids(scene, idx, boxes, True)),
+            "labels": labels, "lidar_to_local": lidar, "state": state,
             "novatel_to_world": j.local_to_world @ Transform3D.from_pose2d(ex, ey, eyaw)}
 
 
@@ -84,8 +101,8 @@ def infra_frame(scene: Scene, rig: Rig, rec: Recording, t: float, rng, ids: Scen
     cam = Camera(rig.rsu_K, (lidar @ rig.rsu_cam_to_lidar).inverse(), o.image_width, o.image_height)
     labels = side_labels(scene, lidar, cam, idx, boxes, hits, o.rsu_range, ids.inf,
                          lambda i: ids.token("inf", fid, i))
-    return {"points": pts, "image": render(cam, rig.layers, _solids(scene, idx, boxes, False)), "labels": labels,
-            "true_to_world": j.local_to_world @ lidar}
+    return {"points": pts, "image": render(cam, rig.layers, _solids(scene, idx, boxes, False)),
+            "labels": labels, "true_to_world": j.local_to_world @ lidar}
 
 
 # --------------------------------------------------------------------------- scenes and splits
@@ -102,7 +119,8 @@ def assign_splits(plans: list, val_fraction: float, seed: int) -> dict[str, list
     n = len(plans)
     if not 0.0 <= val_fraction < 1.0:
         raise ValueError(f"val_fraction must lie in [0, 1), got {val_fraction!r}")
-    n_val = 0 if n < 2 or val_fraction == 0 else int(np.clip(round(val_fraction * n), 2 if n >= 8 else 1, n - 1))
+    n_val = 0 if n < 2 or val_fraction == 0 else int(np.clip(round(val_fraction * n), 2 if n >= 8 else 1,
+                                                             n - 1))
     order = list(np.random.default_rng([seed, 7919]).permutation(n))
     val: list[int] = []
     for _ in range(n_val):
@@ -114,7 +132,8 @@ def assign_splits(plans: list, val_fraction: float, seed: int) -> dict[str, list
             rest = [plans[k] for k in train if k != i]
             keeps = {p[0] for p in rest} >= {plans[k][0] for k in train} and \
                 {p[1] for p in rest} >= {plans[k][1] for k in train}
-            score = (plans[i][0] not in {plans[k][0] for k in val}) + (plans[i][1] not in {plans[k][1] for k in val})
+            score = ((plans[i][0] not in {plans[k][0] for k in val})
+                     + (plans[i][1] not in {plans[k][1] for k in val}))
             score += 10 * keeps
             if score > best_score:
                 best, best_score = i, score
@@ -289,9 +308,11 @@ def _scene_meta(scene: Scene, timing: dict, attempts: int, ids: SceneIds, pairs:
     actors = [{"index": a.index, "type": a.type, "behaviour": a.behaviour, "ego": a.is_ego,
                "veh_track_id": ids.veh[a.index], "inf_track_id": ids.inf[a.index],
                "coop_track_id": ids.coop[a.index]} for a in scene.actors]
-    return {"sequence": f"{scene.index:04d}", "intersection": j.name, "junction": j.kind, "command": scene.command,
+    return {"sequence": f"{scene.index:04d}", "intersection": j.name, "junction": j.kind,
+            "command": scene.command,
             "route": scene.variant, "ego_arm": scene.ego_arm, "arms": list(j.arms), "attempts": attempts,
-            "ego_enter_junction_s": finite(timing["enter_s"]), "ego_exit_junction_s": finite(timing["exit_s"]),
+            "ego_enter_junction_s": finite(timing["enter_s"]),
+            "ego_exit_junction_s": finite(timing["exit_s"]),
             "ego_stopped_s": finite(timing["stop_s"]), "actors": actors, "pairs": pairs}
 
 
@@ -353,7 +374,8 @@ def _summary(root: Path, metas: list, split: dict, stats: dict, seed: int) -> di
     crossed = sum(m["ego_enter_junction_s"] is not None for m in metas if m["route"] != "stop_before")
     return {"out_dir": str(root), "scenes": len(metas), "seed": int(seed),
             "vehicle_frames": sum(len(m["pairs"]) for m in metas),
-            "infrastructure_frames": sum(len(m["pairs"]) for m in metas), "pairs": sum(len(m["pairs"]) for m in metas),
+            "infrastructure_frames": sum(len(m["pairs"]) for m in metas),
+            "pairs": sum(len(m["pairs"]) for m in metas),
             "commands": count("command", all_idx), "junctions": count("junction", all_idx),
             "split": {k: [f"{i:04d}" for i in v] for k, v in split.items()},
             "split_commands": {k: count("command", v) for k, v in split.items()},
@@ -363,4 +385,5 @@ def _summary(root: Path, metas: list, split: dict, stats: dict, seed: int) -> di
                             "infrastructure": float(np.mean(stats["infra_points"]))},
             "bytes": _folder_bytes(root),
             "ego_timing": [{k: m[k] for k in ("sequence", "command", "route", "ego_enter_junction_s",
-                                               "ego_exit_junction_s", "ego_stopped_s", "attempts")} for m in metas]}
+                                               "ego_exit_junction_s", "ego_stopped_s", "attempts")}
+                           for m in metas]}

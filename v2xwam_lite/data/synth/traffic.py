@@ -40,7 +40,8 @@ _PARKED_MIX = (("Car", 0.6), ("Van", 0.2), ("Truck", 0.2))
 # (m/s^2), time headway (s), jam gap (m), lateral acceleration limit (m/s^2)
 _DRIVERS = {"Car": ((9.5, 13.0), 2.0, 2.0, 1.3, 2.0, 2.2), "Van": ((9.0, 12.0), 1.6, 2.0, 1.4, 2.0, 2.0),
             "Truck": ((8.0, 10.0), 1.0, 1.6, 1.8, 3.0, 1.5), "Bus": ((8.0, 10.0), 1.0, 1.6, 1.8, 3.0, 1.5),
-            "Cyclist": ((3.5, 5.5), 1.0, 1.5, 1.0, 1.5, 1.5), "Motorcyclist": ((8.0, 11.0), 2.0, 2.5, 1.0, 2.0, 2.5),
+            "Cyclist": ((3.5, 5.5), 1.0, 1.5, 1.0, 1.5, 1.5),
+            "Motorcyclist": ((8.0, 11.0), 2.0, 2.5, 1.0, 2.0, 2.5),
             "Ego": ((9.0, 11.0), 1.8, 2.0, 1.4, 2.0, 2.0)}
 
 
@@ -130,7 +131,8 @@ def _new_actor(rng, index: int, cls: str, behaviour: str, **kw) -> Actor:
     driver = (float(rng.uniform(*vmin_vmax)), *rest)
     if cls == "Pedestrian":
         driver = (float(rng.uniform(1.1, 1.6)), 0, 0, 0, 0, 0)
-    return Actor(index, cls, dims, behaviour, color, float(rng.uniform(*_CLASS_INTENSITY[cls])), driver=driver, **kw)
+    return Actor(index, cls, dims, behaviour, color, float(rng.uniform(*_CLASS_INTENSITY[cls])),
+                 driver=driver, **kw)
 
 
 def _overlaps(actors: list, x: float, y: float, yaw: float, l: float, w: float, margin: float) -> bool:
@@ -288,7 +290,8 @@ def _reserved(ego: Actor, opt: SynthOptions) -> list[Actor]:
     if ego.stop_s is None:
         return []
     x, y, yaw = ego.path.pose(ego.stop_s - 8.0)
-    return [Actor(-1, "Car", (34.0, 3.0, 1.5), "parked", (0, 0, 0), 0.0, pose0=(float(x), float(y), float(yaw)))]
+    return [Actor(-1, "Car", (34.0, 3.0, 1.5), "parked", (0, 0, 0), 0.0,
+                  pose0=(float(x), float(y), float(yaw)))]
 
 
 def _add_parked(rng, j: Junction, actors: list, density: float) -> None:
@@ -318,7 +321,8 @@ def _crossing_path(j: Junction, a: int, side: float, d_before: float, d_after: f
     """
     o = j.opt
     rc = sum(o.crosswalk_r) / 2 + rng.uniform(-1.4, 1.4)
-    q0, q1 = side * (o.half_road + 2.0 + rng.uniform(-1.2, 1.2)), -side * (o.half_road + 2.0 + rng.uniform(-1.2, 1.2))
+    q0, q1 = (side * (o.half_road + 2.0 + rng.uniform(-1.2, 1.2)),
+              -side * (o.half_road + 2.0 + rng.uniform(-1.2, 1.2)))
     return Polyline(arm_points(a, [rc + d_before, rc, rc, rc + d_after], [q0, q0, q1, q1]))
 
 
@@ -358,7 +362,10 @@ def _standing_pedestrian(rng, j: Junction, index: int, side: float) -> Actor:
 
 
 def _add_pedestrians(rng, j: Junction, actors: list, duration: float, ego_cross: list) -> None:
-    """Pedestrians: 60 % cross (the first one, often, where and when the ego crosses), 25 % walk, 15 % stand."""
+    """Pedestrians: 60 % cross, 25 % walk, 15 % stand.
+
+    The first crossing pedestrian often crosses where and when the ego does.
+    """
     o = j.opt
     for k in range(int(rng.integers(min(2, o.max_pedestrians), o.max_pedestrians + 1))):
         u, side = rng.random(), 1.0 if rng.random() < 0.5 else -1.0
@@ -423,7 +430,8 @@ def sample_scene(rng: np.random.Generator, index: int, junction: Junction, comma
     _add_inflow(rng, junction, actors, duration, density)
     m = junction.markers(ego.path)
     ego_cross = []
-    if m is not None and m.crossings:                 # the ego reaches a crosswalk about (s0 - s_wait) / 5 s later
+    if m is not None and m.crossings:                 # the ego reaches a crosswalk
+                                                      # about (s0 - s_wait) / 5 s later
         a, s0, _, _ = m.crossings[-1] if rng.random() < 0.5 else m.crossings[0]
         ego_cross = [(a, SIM_START + eta + (s0 - m.s_wait) / 5.0)]
     _add_pedestrians(rng, junction, actors, duration, ego_cross)
