@@ -157,18 +157,10 @@ def test_trained_dense_fusion_row_replaces_the_byte_cost_only_row():
             == ["Dense float32 fusion (trained, no INT8)"])
 
 
-def _with_univ2x(batch):
-    """The batch plus the UniV2X obstacle keys: its future agents, the present step a copy of the first."""
-    b = dict(batch)
-    b["agents_univ2x"] = torch.cat([batch["agents"][:, :1], batch["agents"]], 1)       # (B, T + 1, N, 5)
-    b["agents_univ2x_valid"] = torch.cat([batch["agents_valid"][:, :1], batch["agents_valid"]], 1)
-    return b
-
-
 def test_the_report_holds_the_univ2x_group_beside_ours(result, tmp_path):
     torch.manual_seed(0)
     model = V2XWAM(CFG)                            # the model and batches of the `result` fixture
-    loader = [_with_univ2x(random_batch(CFG, 2, torch.Generator().manual_seed(i))) for i in range(2)]
+    loader = [random_batch(CFG, 2, torch.Generator().manual_seed(i)) for i in range(2)]
     res = evaluate_model(model, loader, CFG, univ2x=True)
     for key, protocol in (("planning", UNIV2X_PLANNING), ("world", UNIV2X_WORLD)):
         table, default = res[key], result[key]
@@ -189,5 +181,6 @@ def test_the_report_holds_the_univ2x_group_beside_ours(result, tmp_path):
     assert set(payload["metrics"]["univ2x"]) == {"model", "cv", "hold", "extrapolate"}
     md = files["markdown"].read_text()
     assert md.count("UniV2X protocol: ") == 2 and md.count(PAPER_GROUP) == 2
+    without = {k: v for k, v in random_batch(CFG, 2).items() if not k.startswith("agents_univ2x")}
     with pytest.raises(ValueError, match="agents_univ2x"):
-        evaluate_model(model, [random_batch(CFG, 2)], CFG, univ2x=True)
+        evaluate_model(model, [without], CFG, univ2x=True)
