@@ -50,7 +50,8 @@ SHAPES_H4_T10 = {
     "traj_valid": (10,), "occ_present": (128, 128), "occ": (10, 128, 128), "world_valid": (10,),
     "flow": (10, 2, 128, 128), "flow_valid": (10, 128, 128), "agents": (10, 1, 5),
     "agents_valid": (10, 1), "agents_present": (1, 7), "agents_present_valid": (1,),
-    "agents_univ2x": (11, 1, 5), "agents_univ2x_valid": (11, 1)}
+    "agents_univ2x": (11, 1, 5), "agents_univ2x_valid": (11, 1), "occ_ego_seen": (10, 128, 128),
+    "occ_roadside_only": (10, 128, 128), "roadside_critical": ()}
 
 
 # --------------------------------------------------------------------------- the scene
@@ -177,7 +178,7 @@ def test_every_contract_key_and_shape(ds10):
         assert tuple(s[key].shape) == shape, key
     assert s["command"].dtype == torch.long
     for key in ("infra_valid", "traj_valid", "world_valid", "flow_valid", "agents_valid",
-                "agents_present_valid"):
+                "agents_present_valid", "occ_ego_seen", "occ_roadside_only", "roadside_critical"):
         assert s[key].dtype == torch.bool, key
     assert s["img_ego"].min() >= 0 and s["img_ego"].max() <= 1
     assert s["meta"]["sequence"] == "0000" and s["meta"]["vehicle_frame"] == "000015"
@@ -236,6 +237,15 @@ def test_occupancy_excludes_cone_and_ego_and_follows_actors(ds10):
         assert np.array_equal(s["occ"][tau - 1].numpy(), expected_occupancy(15, 15 + 5 * tau, g)), tau
     assert s["world_valid"].all()
     assert s["occ_present"][g.cell_index(0.0, 0.0)[:2]].item() == 0        # ego footprint empty
+
+
+def test_visibility_masks_and_roadside_critical_flag(ds10):
+    """Only the pole has LiDAR returns, so no actor is seen; the hidden pedestrian passes about 4.5 m
+    beside the ego's path (17 m ahead at frame 15), within the 10 m of a roadside-critical sample."""
+    s = sample_of(ds10, "000015")
+    assert s["occ"].sum() > 0
+    assert not s["occ_ego_seen"].any() and not s["occ_roadside_only"].any()
+    assert bool(s["roadside_critical"])
 
 
 def test_flow_is_actor_displacement_on_actor_cells(ds10):

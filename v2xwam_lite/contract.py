@@ -55,9 +55,13 @@ TARGETS = {
     # per track, gaps not filled (metrics.interpolate_track_gaps fills them)
     "agents_univ2x": (("T+1", "U", 5), "float"),
     "agents_univ2x_valid": (("T+1", "U"), "bool"),
+    "occ_ego_seen": (("T", "X", "Y"), "bool"),       # occ cells of actors the ego LiDAR sees now
+    "occ_roadside_only": (("T", "X", "Y"), "bool"),  # occ cells of actors only the roadside LiDAR sees now
+    "roadside_critical": ((), "bool"),              # an actor the ego cannot see now comes near its path
 }
-# read by the baselines and the UniV2X metrics, checked when present
-OPTIONAL_TARGETS = ("agents_present", "agents_present_valid", "agents_univ2x", "agents_univ2x_valid")
+# read by the baselines, the UniV2X metrics and the evaluation diagnostics, checked when present
+OPTIONAL_TARGETS = ("agents_present", "agents_present_valid", "agents_univ2x", "agents_univ2x_valid",
+                    "occ_ego_seen", "occ_roadside_only", "roadside_critical")
 
 # every key the model's forward returns (V2XWAM.forward), in its order; the same for every ablation
 OUTPUT_KEYS = (
@@ -217,7 +221,7 @@ def _random_inputs(cfg: ModelConfig, b: int, gen: torch.Generator) -> dict:
 
 
 def _random_targets(cfg: ModelConfig, b: int, n: int, valid_fraction: float, gen: torch.Generator) -> dict:
-    """Targets and masks: trajectory, occupancy, flow, future and present actors, UniV2X obstacle tracks."""
+    """Targets and masks: trajectory, occupancy and its visibility split, flow, actors, UniV2X tracks."""
     T, X, Y = cfg.horizon, cfg.grid.nx, cfg.grid.ny
     tau = torch.arange(1, T + 1, dtype=torch.float32) * cfg.step_dt
     traj = torch.stack([6.0 * tau.expand(b, T), 0.2 * _randn(gen, b, T)], dim=-1)  # (B, T, 2)
@@ -233,6 +237,12 @@ def _random_targets(cfg: ModelConfig, b: int, n: int, valid_fraction: float, gen
     # the same actors as UniV2X obstacle tracks: the present box, then the future ones
     out["agents_univ2x"] = torch.cat([present[:, None, :, :5], agents], dim=1)             # (B, T + 1, N, 5)
     out["agents_univ2x_valid"] = torch.cat([out["agents_present_valid"][:, None], out["agents_valid"]], dim=1)
+    # visibility split of occ, drawn from nothing (the generator is not advanced): even y columns seen
+    # by the ego, odd ones by the roadside unit only; no sample is roadside-critical
+    even = torch.arange(Y) % 2 == 0                                                        # (Y,)
+    out["occ_ego_seen"] = (out["occ"] > 0.5) & even
+    out["occ_roadside_only"] = (out["occ"] > 0.5) & ~even
+    out["roadside_critical"] = torch.zeros(b, dtype=torch.bool)
     return out
 
 

@@ -28,6 +28,7 @@ from . import baselines as B
 from .checkpoint import configs_from_checkpoint, load_checkpoint, load_model_state
 from .config import ModelConfig
 from .data import EmptySplitError, SPDDataset, collate
+from .diagnostics import DiagnosticsAccumulator, diagnostics_tables
 from .metrics import MetricAccumulator, UniV2XMetricAccumulator
 from .model.wam import V2XWAM
 from .runtime import move_batch, resolve_device
@@ -61,7 +62,8 @@ def _new_univ2x_accumulator(cfg: ModelConfig):
 def evaluate_model(model: nn.Module | None, loader: DataLoader, cfg: ModelConfig, *, device=None,
                    baselines: bool = True, dense_model: nn.Module | None = None,
                    max_batches: int | None = None, label: str = "V2X-WAM-lite (ours, EMA)",
-                   data_label: str = "synthetic benchmark", univ2x: bool = False) -> dict:
+                   data_label: str = "synthetic benchmark", univ2x: bool = False,
+                   diagnostics: bool = False) -> dict:
     """Score ``model`` (and the baselines) over ``loader`` and build the report tables.
 
     Args:
@@ -74,15 +76,21 @@ def evaluate_model(model: nn.Module | None, loader: DataLoader, cfg: ModelConfig
         label: row name of ``model``; data_label: what the data is, written in the titles.
         univ2x: also score every method under the UniV2X evaluation code (a second measured
             row group in both tables; the batches must carry ``agents_univ2x``).
+        diagnostics: also gather :class:`~v2xwam_lite.diagnostics.DiagnosticsAccumulator`'s
+            diagnostics of ``model`` (needs a model); the tables are unchanged.
     Returns:
         {"metrics": {name: metric dict}, "planning": table, "world": table, "samples": int}
         where a metric dict is :meth:`MetricAccumulator.compute`'s flat table (l2_1s .. l2_avg
         in m, collision_* in %, iou_* in %, epe_* in m, bytes_per_s) and a table is a dict
         (see :func:`planning_table`). Method names: model, dense, cv, hold, extrapolate. With
-        ``univ2x``, metrics["univ2x"] holds {name: :meth:`UniV2XMetricAccumulator.compute`}.
+        ``univ2x``, metrics["univ2x"] holds {name: :meth:`UniV2XMetricAccumulator.compute`}. With
+        ``diagnostics``, result["diagnostics"] holds :meth:`DiagnosticsAccumulator.compute`'s dict.
     """
+    if diagnostics and model is None:
+        raise ValueError("evaluate_model: diagnostics=True needs a model (got model=None)")
     device = _device_of(model, device)
-    scored = _score_loader(model, dense_model, loader, cfg, device, baselines, max_batches, univ2x)
+    scored = _score_loader(model, dense_model, loader, cfg, device, baselines, max_batches, univ2x,
+                           diagnostics)
     metrics = {name: acc.compute() for name, acc in scored["acc"].items()}
     if "dense" not in metrics:
         metrics["dense_bytes_only"] = {"bytes_per_s": B.dense_fusion_bytes_per_s(cfg)}
@@ -90,9 +98,12 @@ def evaluate_model(model: nn.Module | None, loader: DataLoader, cfg: ModelConfig
         metrics["univ2x"] = {name: acc.compute() for name, acc in scored["univ2x"].items()}
     names = {"model": label}
     titles = _titles(data_label, scored["samples"], univ2x)
-    return {"metrics": metrics, "samples": scored["samples"],
-            "planning": planning_table(metrics, names, titles["planning"]),
-            "world": world_table(metrics, names, titles["world"])}
+    result = {"metrics": metrics, "samples": scored["samples"],
+              "planning": planning_table(metrics, names, titles["planning"]),
+              "world": world_table(metrics, names, titles["world"])}
+    if diagnostics:
+        result["diagnostics"] = scored["diagnostics"].compute()
+    return result
 
 
 def validation_metrics(model: nn.Module, loader: DataLoader, cfg: ModelConfig, device=None,
@@ -132,12 +143,14 @@ def _device_of(model, device):
     return torch.device("cpu")
 
 
-def _score_loader(model, dense_model, loader, cfg, device, baselines, max_batches, univ2x=False) -> dict:
+def _score_loader(model, dense_model, loader, cfg, device, baselines, max_batches, univ2x=False,
+                  diagnostics=False) -> dict:
     """Run every scored method over the loader, feeding one accumulator per method (and protocol)."""
     names = ([] if model is None else ["model"]) + (["dense"] if dense_model is not None else [])
     names += ["cv", "hold", "extrapolate"] if baselines else []
     acc = {n: _new_accumulator(cfg) for n in names}
     acc_univ2x = {n: _new_univ2x_accumulator(cfg) for n in names} if univ2x else {}
+    diag = DiagnosticsAccumulator(cfg, threshold=OCC_THRESHOLD) if diagnostics else None
     for m in (model, dense_model):
         if m is not None:
             m.eval()
@@ -146,12 +159,15 @@ def _score_loader(model, dense_model, loader, cfg, device, baselines, max_batche
         if max_batches is not None and i >= max_batches:
             break
         batch = move_batch(batch, device)
-        for name, out in _method_outputs(model, dense_model, batch, cfg, baselines):
+        outputs = dict(_method_outputs(model, dense_model, batch, cfg, baselines))
+        for name, out in outputs.items():
             acc[name].update(out, batch)
             if univ2x:
                 acc_univ2x[name].update(out, batch)
+        if diag is not None:
+            diag.update(model, batch, outputs)
         samples += batch["traj"].shape[0]
-    return {"acc": acc, "univ2x": acc_univ2x, "samples": samples}
+    return {"acc": acc, "univ2x": acc_univ2x, "samples": samples, "diagnostics": diag}
 
 
 def _method_outputs(model, dense_model, batch, cfg, baselines):
@@ -282,14 +298,26 @@ def table_markdown(table: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def diagnostics_markdown(diag: dict) -> str:
+    """The "Diagnostics" section: a heading and :func:`~v2xwam_lite.diagnostics.diagnostics_tables`."""
+    return "## Diagnostics\n\n" + "\n".join(table_markdown(t) for t in diagnostics_tables(diag))
+
+
 def write_report(result: dict, out_dir, stem: str = "eval") -> dict:
-    """Write ``{stem}_tables.json`` and ``{stem}_tables.md`` in ``out_dir``; returns their paths."""
+    """Write ``{stem}_tables.json`` and ``{stem}_tables.md`` in ``out_dir``; returns their paths.
+
+    A result with "diagnostics" adds them to the JSON and a "Diagnostics" section to the Markdown.
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     js, md = out / f"{stem}_tables.json", out / f"{stem}_tables.md"
-    payload = {k: result[k] for k in ("planning", "world", "metrics", "samples")}
+    keys = ("planning", "world", "metrics", "samples", "diagnostics")
+    payload = {k: result[k] for k in keys if k in result}
     js.write_text(json.dumps(_json_safe(payload), indent=2))
-    md.write_text(table_markdown(result["planning"]) + "\n" + table_markdown(result["world"]))
+    text = table_markdown(result["planning"]) + "\n" + table_markdown(result["world"])
+    if "diagnostics" in result:
+        text += "\n" + diagnostics_markdown(result["diagnostics"])
+    md.write_text(text)
     return {"json": js, "markdown": md}
 
 
@@ -305,8 +333,11 @@ def _json_safe(x):
 
 
 def print_report(result: dict) -> None:
+    """Print Tables 2 and 3, then the "Diagnostics" section when the result has one."""
     print(table_markdown(result["planning"]))
     print(table_markdown(result["world"]))
+    if "diagnostics" in result:
+        print(diagnostics_markdown(result["diagnostics"]))
 
 
 # --------------------------------------------------------------------------- checkpoints
@@ -335,7 +366,7 @@ def evaluate_checkpoint(ckpt, data_root, split: str = "val", *, cfg: ModelConfig
                         dense_ckpt=None, device=None, batch_size: int = 8, num_workers: int = 0,
                         max_batches: int | None = None, out_dir=None, cache_dir=None,
                         data_label: str | None = None, verbose: bool = True, split_file=None,
-                        strict: bool = False) -> dict:
+                        strict: bool = False, diagnostics: bool = True) -> dict:
     """Evaluate a checkpoint's EMA weights on an SPD-layout folder and report Tables 2 and 3.
 
     Args:
@@ -345,6 +376,7 @@ def evaluate_checkpoint(ckpt, data_root, split: str = "val", *, cfg: ModelConfig
         out_dir: where to write ``eval_tables.json`` / ``.md`` (None: nothing written).
         data_label: what the data is, for the titles (default "synthetic benchmark (<folder>, <split>)").
         split_file, strict: how the folder is read (see :func:`split_loader`).
+        diagnostics: also report :mod:`v2xwam_lite.diagnostics` (printed, and written in the files).
     Returns:
         the :func:`evaluate_model` result, plus "files" when written.
     """
@@ -355,7 +387,7 @@ def evaluate_checkpoint(ckpt, data_root, split: str = "val", *, cfg: ModelConfig
     label = data_label or f"synthetic benchmark ({Path(data_root).name}, split {split!r})"
     result = evaluate_model(model, loader, cfg, device=dev, dense_model=dense, max_batches=max_batches,
                             data_label=label, label=f"V2X-WAM, {preset_name(cfg)} preset (ours, EMA)",
-                            univ2x=True)
+                            univ2x=True, diagnostics=diagnostics)
     if verbose:
         print_report(result)
     if out_dir is not None:

@@ -309,6 +309,43 @@ def occupied_iou(pred_prob, gt, world_valid, threshold: float = 0.30, steps=DEFA
     return OccupiedIoUAccumulator(steps, dt, threshold).update(pred_prob, gt, world_valid).compute()
 
 
+class SubsetIoUAccumulator:
+    """Occupied IoU (percent) on the cells of a subset of the actors, per horizon, over a split.
+
+    With P the predicted cells (prob >= threshold), G the ground-truth cells (> 0.5) and S the
+    subset's ground truth (the given subset mask within G), intersection and union are restricted
+    to S | (P & ~(G & ~S)): the subset's cells, and the predicted cells that are no other actor's
+    ground truth. So ``IoU_S = |P & S| / (|S| + |P & ~G|)``: a prediction on another actor's cells
+    counts neither way, a prediction on free cells counts against every subset, and with S = G it
+    is :class:`OccupiedIoUAccumulator`'s IoU. Sums run over the world-valid samples of each horizon.
+    """
+
+    def __init__(self, steps=DEFAULT_STEPS, dt: float = 0.5, threshold: float = 0.30):
+        self.steps, self.dt, self.threshold = tuple(steps), dt, threshold
+        self.inter = {s: 0.0 for s in self.steps}
+        self.union = {s: 0.0 for s in self.steps}
+
+    def update(self, pred_prob, gt, subset, world_valid) -> "SubsetIoUAccumulator":
+        """Add a batch. pred_prob, gt: (B, T, X, Y); subset: (B, T, X, Y) bool; world_valid: (B, T) bool."""
+        gt = _shape(gt, (None, None, None, None), "gt")
+        pred_prob = _shape(pred_prob, tuple(gt.shape), "pred_prob").to(gt.device)
+        subset = _shape(subset, tuple(gt.shape), "subset").bool().to(gt.device)
+        world_valid = _shape(world_valid, tuple(gt.shape[:2]), "world_valid").bool().to(gt.device)
+        _check_steps(self.steps, gt.shape[1])
+        for s in self.steps:
+            sel = world_valid[:, s - 1]                                        # (B,)
+            p, g = pred_prob[sel, s - 1] >= self.threshold, gt[sel, s - 1] > 0.5
+            own = subset[sel, s - 1] & g                                       # S
+            self.inter[s] += float((p & own).sum())
+            self.union[s] += float(own.sum() + (p & ~g).sum())
+        return self
+
+    def compute(self) -> dict:
+        """dict 1s/2s/3s/avg, percent (nan at a horizon whose restricted union is empty)."""
+        return _table({s: _ratio(self.inter[s], self.union[s], 100.0) for s in self.steps}, self.steps,
+                      self.dt)
+
+
 class FlowEPEAccumulator:
     """Dynamic flow end-point error per horizon (metres): error sums and cell counts over the split."""
 

@@ -20,6 +20,7 @@ from .config import ModelConfig
 from .data import SPDDataset, collate
 from .data.raster import box_id_raster
 from .data.samples import route_command
+from .data.visibility import above_ground, clouds_in_ego, ground_height  # noqa: F401  (notebook helpers)
 from .evaluate import model_from_checkpoint
 
 REPO = Path(__file__).resolve().parent.parent
@@ -125,30 +126,6 @@ def samples_by_command(cfg=None, commands=(1, 0, 2), splits=("val", "train")) ->
                 best = max(pool, key=lambda i: abs(end[i][1]) if c in (1, 2) else end[i][0])
                 found[c] = (split, best, ds[best])
     return {c: found[c] for c in commands if c in found}
-
-
-def clouds_in_ego(dataset, spec):
-    """Raw LiDAR clouds of a sample in its current ego frame: (ego (N, 4), RSU (M, 4) or None).
-
-    The RSU cloud goes through the calibration chain and the pair's system_error_offset
-    (``SPDLayout.infra_to_vehicle``), as in the sample builder.
-    """
-    layout = dataset.layout
-    ego = layout.points("vehicle", spec.frame)
-    if spec.infra is None:
-        return ego, None
-    to_ego = layout.infra_to_vehicle(spec.infra, spec.frame, spec.offset)
-    return ego, to_ego.apply(layout.points("infrastructure", spec.infra))
-
-
-def above_ground(points, ground: float, margin: float = 0.3):
-    """Points (N, >=3) more than ``margin`` metres above the ground height ``ground`` (ego-frame z)."""
-    return points[points[:, 2] > ground + margin]
-
-
-def ground_height(ego_points) -> float:
-    """Ground height in the ego frame: the 5th percentile of the ego cloud's z (most returns hit the road)."""
-    return float(np.percentile(ego_points[:, 2], 5))
 
 
 def synth_meta() -> dict:

@@ -30,7 +30,8 @@ from .model.comm import (
     rate_distortion,
     rate_distortion_table,
 )
-from .model.planner import action_sequence, horizon_fraction
+from .model.planner import action_sequence, edit_plan, horizon_fraction
+from .model.wam import world_under_plan
 from .model.world import adaptive_deadzone, flow_shrinkage, warp_bev
 
 if TYPE_CHECKING:
@@ -355,35 +356,6 @@ def ablation_explorer(outputs: dict, sample: dict, grid, reference: str = "defau
 
 
 # ------------------------------------------------------------------------- world model, transport, refinement
-def edit_plan(traj: torch.Tensor, speed_scale: float = 1.0, lateral_offset: float = 0.0) -> torch.Tensor:
-    """An edited prospective plan p'_tau = s p_tau + h_tau [0, lateral_offset], h_tau = tau / T.
-
-    ``speed_scale`` s stretches every waypoint along the plan (s = 0.5 covers half the distance in
-    the same time, 0 stands still); ``lateral_offset`` (metres, + left) grows linearly to its full
-    value at the last step, so the edited plan still starts at the ego origin.
-
-    Args:
-        traj: (..., T, 2) waypoints, metres.
-    Returns:
-        (..., T, 2) edited waypoints, metres.
-    """
-    h = horizon_fraction(traj.shape[-2], traj.device, traj.dtype)  # (T,)
-    return speed_scale * traj + torch.stack([torch.zeros_like(h), lateral_offset * h], dim=-1)  # (..., T, 2)
-
-
-def world_under_plan(model, scene: dict, traj: torch.Tensor) -> dict:
-    """f_world for a chosen plan: F^w, F^h, z_bar = mean_n z_n, the plan and its actions (eq:action_sequence).
-
-    ``V2XWAM.forward`` feeds the world model the same way with the planner's own P^(0).
-
-    Args:
-        model: a V2XWAM. scene: ``model.scene(batch)`` (keys Z, F_w, F_h). traj: (B, T, 2) metres.
-    Returns:
-        the world model's output dict (occ, flow, motion_conf, world_tokens, ...).
-    """
-    return model.world(scene["F_w"], scene["F_h"], scene["Z"].mean(dim=1), traj, action_sequence(traj))
-
-
 def world_features(world, scene: dict, traj: torch.Tensor) -> dict:
     """The world model's intermediate maps for a plan: ``WorldModel.features``, with the inputs of
     :func:`world_under_plan`.

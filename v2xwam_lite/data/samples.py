@@ -53,6 +53,7 @@ from ..geometry import BEVGrid, Transform3D, points_in_boxes_2d, wrap_angle
 from .pair import pose_pair_geometry
 from .raster import box_id_raster, drivable_raster, flow_targets, points_to_bev, rasterize_boxes
 from .spd_read import DATA_INFO, SIDE_DIRS, Box3D, SPDLayout
+from .visibility import actor_cells, clouds_in_ego, ground_height, hidden_actor_near_path, seen_by
 
 VEHICLE_CLASSES = ("Car", "Truck", "Van", "Bus")
 DYNAMIC_CLASSES = VEHICLE_CLASSES + ("Pedestrian", "Cyclist", "Tricyclist", "Motorcyclist", "Barrowlist")
@@ -67,7 +68,7 @@ INFRA_MATCH_TOL = 0.25
 FOLLOW, LEFT, RIGHT, STOP = 0, 1, 2, 3
 TURN_DEG = 35.0                         # heading change that makes a turn command
 STOP_DIST = 15.0                        # metres: a destination this close means stop
-CACHE_VERSION = 3                       # bump whenever the builder changes what a sample holds
+CACHE_VERSION = 4                       # bump whenever the builder changes what a sample holds
 _NO_TRACK = ("", "-1")
 
 
@@ -491,7 +492,9 @@ class SPDDataset(Dataset):
             (T,) bool, flow (T, 2, X, Y), flow_valid (T, X, Y) bool, agents (T, N, 5),
             agents_valid (T, N) bool, agents_present (M, 7), agents_present_valid (M,) bool,
             agents_univ2x (T + 1, N', 5) and agents_univ2x_valid (T + 1, N') bool: the boxes of
-            UNIV2X_CLASSES at steps 0 (present) .. T, one slot per track, gaps not filled.
+            UNIV2X_CLASSES at steps 0 (present) .. T, one slot per track, gaps not filled;
+            occ_ego_seen, occ_roadside_only (T, X, Y) bool and roadside_critical () bool
+            (:meth:`_visibility_targets`).
         """
         steps = [spec.frame] + spec.future
         labels = [self.step_labels(spec, f) for f in steps]
@@ -509,6 +512,53 @@ class SPDDataset(Dataset):
         out.update(self._agents_present(spec, labels[0]))
         univ2x = self._agents(labels, UNIV2X_CLASSES)
         out.update(agents_univ2x=univ2x["agents"], agents_univ2x_valid=univ2x["agents_valid"])
+        out.update(self._visibility_targets(spec, labels, traj))
+        return out
+
+    def _visibility_targets(self, spec: SampleSpec, labels: list, traj: np.ndarray) -> dict:
+        """Future occupancy split by who sees each actor now, and the roadside-critical flag.
+
+        An actor is seen by a LiDAR when its current cloud has returns in the actor's box
+        (:func:`~v2xwam_lite.data.visibility.seen_by`). Tracked actors of the present step are
+        matched to the future steps by track id (first of duplicates).
+
+        Returns:
+            occ_ego_seen (T, X, Y) bool: the ``occ`` cells (same box rasters, ego footprint
+            excluded) of actors the ego sees now; occ_roadside_only (T, X, Y) bool: those of actors
+            only the roadside unit sees now; roadside_critical () bool: an actor the ego does not
+            see now comes within ``CRITICAL_RADIUS`` of the true ego path (present, then ``traj``).
+        """
+        T, (X, Y), now = self.horizon, self.grid.shape, labels[0]
+        out = {"occ_ego_seen": torch.zeros(T, X, Y, dtype=torch.bool),
+               "occ_roadside_only": torch.zeros(T, X, Y, dtype=torch.bool),
+               "roadside_critical": torch.tensor(False)}
+        if now is None:
+            return out
+        ego_pts, rsu_pts = clouds_in_ego(self, spec)
+        ground = ground_height(ego_pts)
+        ego_seen, rsu_seen = (seen_by(p, now.boxes, ground) for p in (ego_pts, rsu_pts))
+        first = {}
+        for k, t in enumerate(now.tracks):
+            if t not in _NO_TRACK:
+                first.setdefault(t, k)
+        seen = {t for t, k in first.items() if ego_seen[k]}
+        rsu_only = {t for t, k in first.items() if rsu_seen[k] and not ego_seen[k]}
+        for tau, lab in enumerate(labels[1:]):
+            if lab is not None:
+                ids = box_id_raster(lab.boxes, self.grid)
+                ids[box_id_raster(lab.ego, self.grid) >= 0] = -1               # ego footprint excluded
+                out["occ_ego_seen"][tau] = torch.from_numpy(actor_cells(ids, lab.tracks, seen))
+                out["occ_roadside_only"][tau] = torch.from_numpy(actor_cells(ids, lab.tracks, rsu_only))
+        tracks = list(first)
+        centres, valid = np.zeros((len(labels), len(tracks), 2)), np.zeros((len(labels), len(tracks)), bool)
+        for s, lab in enumerate(labels):
+            where = {} if lab is None else {t: k for k, t in reversed(list(enumerate(lab.tracks)))}
+            for n, t in enumerate(tracks):
+                if t in where:                                                 # first of duplicates
+                    centres[s, n], valid[s, n] = lab.boxes[where[t], :2], True
+        hidden = np.array([t not in seen for t in tracks], dtype=bool)
+        path = np.concatenate([np.zeros((1, 2)), traj])                        # (T + 1, 2)
+        out["roadside_critical"] = torch.tensor(hidden_actor_near_path(centres, valid, hidden, path))
         return out
 
     def _agents(self, labels: list, classes: tuple = VEHICLE_CLASSES) -> dict:

@@ -61,6 +61,22 @@ def horizon_fraction(T: int, device=None, dtype=torch.float32) -> torch.Tensor:
     return torch.arange(1, T + 1, device=device, dtype=dtype) / T
 
 
+def edit_plan(traj: torch.Tensor, speed_scale: float = 1.0, lateral_offset: float = 0.0) -> torch.Tensor:
+    """An edited prospective plan p'_tau = s p_tau + h_tau [0, lateral_offset], h_tau = tau / T.
+
+    ``speed_scale`` s stretches every waypoint along the plan (s = 0.5 covers half the distance in
+    the same time, 0 stands still); ``lateral_offset`` (metres, + left) grows linearly to its full
+    value at the last step, so the edited plan still starts at the ego origin.
+
+    Args:
+        traj: (..., T, 2) waypoints, metres.
+    Returns:
+        (..., T, 2) edited waypoints, metres.
+    """
+    h = horizon_fraction(traj.shape[-2], traj.device, traj.dtype)  # (T,)
+    return speed_scale * traj + torch.stack([torch.zeros_like(h), lateral_offset * h], dim=-1)  # (..., T, 2)
+
+
 def mlp(d_in: int, d_hidden: int, d_out: int, zero_last: bool = False) -> nn.Sequential:
     """Two-layer GELU MLP; ``zero_last`` zero-initialises the output layer (weights and bias)."""
     net = nn.Sequential(nn.Linear(d_in, d_hidden), nn.GELU(), nn.Linear(d_hidden, d_out))

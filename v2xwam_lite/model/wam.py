@@ -39,7 +39,7 @@ from .fusion import (
     pair_kappa,
 )
 from .latent import ConditionTokens, SceneResampler, SceneTokenizer
-from .planner import MultimodalPlanner
+from .planner import MultimodalPlanner, action_sequence
 from .refine import Refiner, route_gradient
 from .world import WorldModel
 
@@ -182,3 +182,16 @@ class V2XWAM(nn.Module):
         plan.pop("queries")
         plan.pop("q_selected")
         return {**plan, **world, **ref, **scene}
+
+
+def world_under_plan(model, scene: dict, traj: torch.Tensor) -> dict:
+    """f_world for a chosen plan: F^w, F^h, z_bar = mean_n z_n, the plan and its actions (eq:action_sequence).
+
+    ``V2XWAM.forward`` feeds the world model the same way with the planner's own P^(0).
+
+    Args:
+        model: a V2XWAM. scene: ``model.scene(batch)`` (keys Z, F_w, F_h). traj: (B, T, 2) metres.
+    Returns:
+        the world model's output dict (occ, flow, motion_conf, world_tokens, ...).
+    """
+    return model.world(scene["F_w"], scene["F_h"], scene["Z"].mean(dim=1), traj, action_sequence(traj))
