@@ -17,10 +17,10 @@ import torch
 import torch.nn as nn
 
 from ..config import ModelConfig
+from ..contract import N_COMMANDS  # follow, left, right, stop
 from ..geometry import BEVGrid
 from .encoder import PatchConv, feature_stride
 
-N_COMMANDS = 4            # follow, left, right, stop
 N_FOURIER = 4             # not given in the paper; frequencies 1, 2, 4, 8 resolve a 16 x 16 token grid
 # Ego-state scales (vx, vy m/s; ax, ay m/s^2; yaw rate rad/s): not given in the paper; chosen so
 # urban values (16 m/s forward, 8 m/s lateral, 4 m/s^2, 1 rad/s) map to about unit size.
