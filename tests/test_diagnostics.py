@@ -14,10 +14,18 @@ from v2xwam_lite.config import ModelConfig
 from v2xwam_lite.contract import COMMANDS, random_batch, validate_targets
 from v2xwam_lite.data import SPDDataset, collate
 from v2xwam_lite.data.raster import rasterize_boxes
-from v2xwam_lite.data.visibility import actor_cells, hidden_actor_near_path, path_distance, seen_by
+from v2xwam_lite.data.visibility import (
+    actor_cells,
+    hidden_actor_near_path,
+    path_distance,
+    returns_in_boxes,
+    seen_by,
+)
 from v2xwam_lite.diagnostics import (
     DiagnosticsAccumulator,
     PlanningSplit,
+    perception_by_actor,
+    perception_tables,
     plan_region,
     present_box_occupancy,
 )
@@ -39,6 +47,8 @@ def test_seen_by_counts_returns_above_the_ground_inside_each_box():
     assert seen.tolist() == [True, False]
     assert seen_by(two, boxes, ground=0.0, min_points=2).tolist() == [False, True]
     assert seen_by(None, boxes, ground=0.0).tolist() == [False, False]
+    assert returns_in_boxes(np.concatenate([high, road, two]), boxes, ground=0.0).tolist() == [3, 2]
+    assert returns_in_boxes(high, boxes, ground=0.6).tolist() == [2, 0]      # 0.8 m is not above 0.6 + 0.3
 
 
 def test_path_distance_to_a_polyline():
@@ -254,3 +264,35 @@ def test_report_holds_the_diagnostics_section_only_when_on(loader, tmp_path, cap
     assert "## Diagnostics" in capsys.readouterr().out
     with pytest.raises(ValueError, match="needs a model"):
         evaluate_model(None, loader, CFG, diagnostics=True)
+
+
+# --------------------------------------------------------------------------- perception per actor
+class _Present(torch.nn.Module):
+    """Answers ``occ_present`` with the target (``perfect``) or with nothing, whatever the input."""
+
+    def __init__(self, cfg, perfect: bool):
+        super().__init__()
+        self.cfg, self.perfect, self.w = cfg, perfect, torch.nn.Parameter(torch.zeros(()))
+
+    def forward(self, batch):
+        occ = batch["occ_present"]
+        return {"occ_present": occ if self.perfect else torch.zeros_like(occ)}
+
+
+@pytest.mark.parametrize("perfect", [True, False])
+def test_perception_by_actor_of_a_perfect_and_of_a_blind_output(visibility_samples, perfect):
+    ds, _ = visibility_samples
+    loader = torch.utils.data.DataLoader(ds, batch_size=4, shuffle=False, collate_fn=collate)
+    res = perception_by_actor(_Present(CFG, perfect), loader, max_batches=2)
+    assert res["actors"] > 0
+    counted = sum(v["actors"] for v in res["by_returns"]["total"].values())
+    assert counted == res["actors"] == sum(v["actors"] for v in res["by_distance"].values())
+    recalls = [v["recall"] for v in res["by_distance"].values() if v["actors"]]
+    ious = [v["iou"] for v in res["by_distance"].values() if v["cells"]]
+    assert recalls and ious
+    assert all(r == (100.0 if perfect else 0.0) for r in recalls + ious)
+    tables = perception_tables(res)
+    assert "returns" in tables[0]["title"] and len(tables[1]["groups"][0]["rows"]) == len(res["by_distance"])
+    table_markdown(tables[0])
+    with pytest.raises(ValueError, match="unshuffled"):
+        perception_by_actor(_Present(CFG, perfect), torch.utils.data.DataLoader(ds, shuffle=True))

@@ -18,7 +18,11 @@ occupancy numbers beside the present actors extrapolated by velocity (:mod:`v2xw
    cells within 10 m of the preliminary plan when the world model and what follows it are re-run
    with that plan's speed scaled (:func:`~v2xwam_lite.model.planner.edit_plan` x0.5 and x1.5).
 
-:class:`DiagnosticsAccumulator` gathers them batch by batch (float64 sums, independent of batch
+8. on request (``evaluate --by-actor``), present-frame perception per actor: the recall of each
+   labelled actor's cells against the LiDAR returns inside its box and against its distance
+   (:func:`perception_by_actor`, a second pass over the split that reads the raw clouds).
+
+:class:`DiagnosticsAccumulator` gathers items 1-7 batch by batch (float64 sums, independent of batch
 size), ``compute()`` gives a JSON-safe dict (NaN where nothing was counted) and
 :func:`diagnostics_tables` the report tables.
 """
@@ -32,7 +36,7 @@ from .config import ModelConfig
 from .contract import COMMANDS
 from .data.raster import box_id_raster
 from .data.samples import EGO_LENGTH, EGO_WIDTH
-from .data.visibility import CRITICAL_RADIUS, path_distance
+from .data.visibility import CRITICAL_RADIUS, clouds_in_ego, ground_height, path_distance, returns_in_boxes
 from .geometry import BEVGrid
 from .metrics import (
     CollisionAccumulator,
@@ -43,6 +47,7 @@ from .metrics import (
 )
 from .model.planner import edit_plan
 from .model.wam import world_under_plan
+from .runtime import move_batch
 
 SPEED_SCALES = (0.5, 1.5)      # plan speed factors of the action-sensitivity check
 SENSITIVITY_RADIUS = 10.0      # metres around the preliminary plan where the occupancy change is measured
@@ -291,5 +296,119 @@ def sensitivity_table(diag: dict) -> dict:
 
 def diagnostics_tables(diag: dict) -> list:
     """The report tables of :meth:`DiagnosticsAccumulator.compute`'s dict, in report order."""
-    return [planning_diagnostics_table(diag), world_diagnostics_table(diag), mode_table(diag),
-            sensitivity_table(diag)]
+    tables = [planning_diagnostics_table(diag), world_diagnostics_table(diag), mode_table(diag),
+              sensitivity_table(diag)]
+    if "perception_by_actor" in diag:
+        tables += perception_tables(diag["perception_by_actor"])
+    return tables
+
+
+# --------------------------------------------------------------------------- perception per actor
+RETURN_BINS = (0, 1, 3, 10, 30, 100)        # left edges of the LiDAR-return bins; the last is open
+DISTANCE_BINS = (0, 10, 20, 30, 50, 80)     # left edges of the distance bins, metres; the last is open
+
+
+def _bin_labels(edges, unit: str = "") -> list:
+    """``"0"``, ``"1-2"``, ``"3-9"``, ... ``"100+"`` for integer edges; ``"0-10 m"``, ... for distances."""
+    out = []
+    for lo, hi in zip(edges, list(edges[1:]) + [None]):
+        if hi is None:
+            out.append(f"{lo}+{unit}")
+        elif not unit and hi == lo + 1:
+            out.append(f"{lo}")
+        else:
+            out.append(f"{lo}-{hi - 1 if not unit else hi}{unit}")
+    return out
+
+
+@torch.no_grad()
+def perception_by_actor(model, loader, threshold: float = 0.30, device=None, max_batches=None) -> dict:
+    """Present-frame perception of each labelled actor against its LiDAR returns and its distance.
+
+    For every actor of the present step (the boxes of the ``occ_present`` target, ego footprint
+    cleared), its *recall* is the share of its cells where the model's ``occ_present`` is at least
+    ``threshold``. Its returns are the points of the current ego and roadside clouds (ego frame, the
+    roadside cloud through the calibration chain) inside its footprint and above the ground
+    (:func:`~v2xwam_lite.data.visibility.returns_in_boxes`), its distance that of its centre from
+    the ego. The IoU per distance ring counts each cell by the distance of its centre.
+
+    Args:
+        model: a V2XWAM in eval mode. loader: an unshuffled DataLoader over an
+            :class:`~v2xwam_lite.data.SPDDataset` (sample ``i`` is ``loader.dataset.specs[i]``).
+    Returns:
+        {"threshold", "actors", "by_returns": {"total" | "ego" | "roadside": {bin: {"actors",
+        "recall"}}}, "by_distance": {bin: {"actors", "recall", "iou", "cells"}}}: recall and IoU in
+        percent (NaN where a bin is empty).
+    """
+    dataset = loader.dataset
+    if not isinstance(loader.sampler, torch.utils.data.SequentialSampler) or not hasattr(dataset, "specs"):
+        raise ValueError("perception_by_actor needs an unshuffled loader over an SPDDataset")
+    grid = BEVGrid(model.cfg.grid)
+    cx, cy = grid.cell_centers_np()
+    cell_dist = np.hypot(cx, cy)
+    rows, rings = [], np.zeros((len(DISTANCE_BINS), 3))                   # tp, fp, fn per ring
+    ring_of_cell = np.digitize(cell_dist, DISTANCE_BINS) - 1
+    index = 0
+    dev = device or next(model.parameters()).device
+    for b, batch in enumerate(loader):
+        if max_batches is not None and b >= max_batches:
+            break
+        pred = (model(move_batch(batch, dev))["occ_present"] >= threshold).cpu().numpy()   # (B, X, Y)
+        gt = batch["occ_present"].numpy() > 0.5
+        for k in range(len(pred)):
+            spec = dataset.specs[index]
+            index += 1
+            for stat, mask in ((0, pred[k] & gt[k]), (1, pred[k] & ~gt[k]), (2, ~pred[k] & gt[k])):
+                rings[:, stat] += np.bincount(ring_of_cell[mask], minlength=len(DISTANCE_BINS))
+            now = dataset.step_labels(spec, spec.frame)
+            if now is None or not len(now.boxes):
+                continue
+            ids = box_id_raster(now.boxes, grid)
+            ids[box_id_raster(now.ego, grid) >= 0] = -1
+            ego_pts, rsu_pts = clouds_in_ego(dataset, spec)
+            ground = ground_height(ego_pts)
+            n_ego, n_rsu = (returns_in_boxes(p, now.boxes, ground) for p in (ego_pts, rsu_pts))
+            for a in range(len(now.boxes)):
+                cells = ids == a
+                if cells.any():
+                    rows.append((n_ego[a], n_rsu[a], float(np.hypot(*now.boxes[a, :2])),
+                                 float(pred[k][cells].mean())))
+    arr = np.array(rows, dtype=np.float64).reshape(-1, 4)
+
+    def binned(values, edges, recall):
+        which = np.digitize(values, edges) - 1
+        return [(int((which == i).sum()), 100.0 * float(recall[which == i].mean()) if (which == i).any()
+                 else float("nan")) for i in range(len(edges))]
+
+    by_returns = {}
+    for name, values in (("total", arr[:, 0] + arr[:, 1]), ("ego", arr[:, 0]), ("roadside", arr[:, 1])):
+        by_returns[name] = {label: {"actors": n, "recall": r} for label, (n, r)
+                            in zip(_bin_labels(RETURN_BINS), binned(values, RETURN_BINS, arr[:, 3]))}
+    by_distance = {}
+    for i, (label, (n, r)) in enumerate(zip(_bin_labels(DISTANCE_BINS, " m"),
+                                            binned(arr[:, 2], DISTANCE_BINS, arr[:, 3]))):
+        tp, fp, fn = rings[i]
+        iou = 100.0 * tp / (tp + fp + fn) if tp + fp + fn else float("nan")
+        by_distance[label] = {"actors": n, "recall": r, "iou": float(iou), "cells": int(tp + fn)}
+    return {"threshold": threshold, "actors": len(arr), "by_returns": by_returns, "by_distance": by_distance}
+
+
+def perception_tables(result: dict) -> list:
+    """The :func:`perception_by_actor` result as two report tables: by LiDAR returns, by distance."""
+    thr, by = result["threshold"], result["by_returns"]
+    cols = ["Returns in the box"] + [f"{w} ({name})" for name in ("ego + roadside", "ego", "roadside")
+                                     for w in ("actors", "recall %")]
+    rows = [{"method": label, "values": [v for name in ("total", "ego", "roadside")
+                                         for v in (by[name][label]["actors"], by[name][label]["recall"])]}
+            for label in by["total"]]
+    returns = {"title": f"Diagnostics -- present-frame recall per actor (occ_present >= {thr:.2f}) by the "
+                        "LiDAR returns in its box", "columns": cols,
+               "groups": [{"name": f"{result['actors']} actors", "rows": rows}]}
+    cols = ["Distance from the ego", "actors", "recall % per actor", "ground-truth cells",
+            "IoU % of the ring"]
+    rows = [{"method": label, "values": [v["actors"], v["recall"], v["cells"], v["iou"]]}
+            for label, v in result["by_distance"].items()]
+    distance = {"title": f"Diagnostics -- present-frame perception by distance (occ_present >= {thr:.2f})",
+                "columns": cols,
+                "groups": [{"name": "actors by their centre, cells by theirs", "rows": rows}]}
+    return [returns, distance]

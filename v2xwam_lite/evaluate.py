@@ -28,7 +28,7 @@ from . import baselines as B
 from .checkpoint import configs_from_checkpoint, load_checkpoint, load_model_state
 from .config import ModelConfig
 from .data import EmptySplitError, SPDDataset, collate
-from .diagnostics import DiagnosticsAccumulator, diagnostics_tables
+from .diagnostics import DiagnosticsAccumulator, diagnostics_tables, perception_by_actor
 from .metrics import MetricAccumulator, UniV2XMetricAccumulator
 from .model.wam import V2XWAM
 from .runtime import move_batch, resolve_device
@@ -280,6 +280,8 @@ def _measured_group(title: str) -> str:
 def _fmt(v, column: str) -> str:
     if v is None:
         return "--"
+    if isinstance(v, int):
+        return f"{v:,d}"
     if "B/s" in column:
         return f"{v:,.0f}"
     return f"{v:.2f}"
@@ -366,7 +368,7 @@ def evaluate_checkpoint(ckpt, data_root, split: str = "val", *, cfg: ModelConfig
                         dense_ckpt=None, device=None, batch_size: int = 8, num_workers: int = 0,
                         max_batches: int | None = None, out_dir=None, cache_dir=None,
                         data_label: str | None = None, verbose: bool = True, split_file=None,
-                        strict: bool = False, diagnostics: bool = True) -> dict:
+                        strict: bool = False, diagnostics: bool = True, by_actor: bool = False) -> dict:
     """Evaluate a checkpoint's EMA weights on an SPD-layout folder and report Tables 2 and 3.
 
     Args:
@@ -377,6 +379,9 @@ def evaluate_checkpoint(ckpt, data_root, split: str = "val", *, cfg: ModelConfig
         data_label: what the data is, for the titles (default "synthetic benchmark (<folder>, <split>)").
         split_file, strict: how the folder is read (see :func:`split_loader`).
         diagnostics: also report :mod:`v2xwam_lite.diagnostics` (printed, and written in the files).
+        by_actor: with ``diagnostics``, add the present-frame perception per actor by LiDAR returns
+            and by distance (:func:`~v2xwam_lite.diagnostics.perception_by_actor`: a second pass
+            that reads the raw clouds).
     Returns:
         the :func:`evaluate_model` result, plus "files" when written.
     """
@@ -388,6 +393,9 @@ def evaluate_checkpoint(ckpt, data_root, split: str = "val", *, cfg: ModelConfig
     result = evaluate_model(model, loader, cfg, device=dev, dense_model=dense, max_batches=max_batches,
                             data_label=label, label=f"V2X-WAM, {preset_name(cfg)} preset (ours, EMA)",
                             univ2x=True, diagnostics=diagnostics)
+    if diagnostics and by_actor:
+        result["diagnostics"]["perception_by_actor"] = perception_by_actor(model, loader, device=dev,
+                                                                           max_batches=max_batches)
     if verbose:
         print_report(result)
     if out_dir is not None:

@@ -55,12 +55,24 @@ def seen_by(points, boxes, ground: float, min_points: int = MIN_POINTS,
     Returns:
         (N,) bool.
     """
+    return returns_in_boxes(points, boxes, ground, margin) >= min_points
+
+
+def returns_in_boxes(points, boxes, ground: float, margin: float = GROUND_MARGIN) -> np.ndarray:
+    """Per box: how many returns of the cloud lie above the ground inside its footprint?
+
+    Args:
+        points: (P, >=3) cloud in the ego frame, metres, or None (no cloud: no returns).
+        boxes: (N, 5) x, y, length, width, yaw in the ego frame. ground: ground height, metres.
+    Returns:
+        (N,) int64.
+    """
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 5)
     if points is None or len(boxes) == 0:
-        return np.zeros(len(boxes), dtype=bool)
+        return np.zeros(len(boxes), dtype=np.int64)
     p = above_ground(np.asarray(points), ground, margin)
     inside = points_in_boxes_2d(p[:, 0].astype(np.float64), p[:, 1].astype(np.float64), *boxes.T)  # (P, N)
-    return inside.sum(0) >= min_points
+    return inside.sum(0).astype(np.int64)
 
 
 def path_distance(xy, path) -> np.ndarray:
