@@ -16,20 +16,7 @@ import time
 from pathlib import Path
 
 from v2xwam_lite.data.synth import synthesize
-
-
-def _parse_options(items: list[str]) -> dict:
-    """``name=value`` pairs -> keyword options (numbers parsed, tuples as comma lists)."""
-    out = {}
-    for item in items:
-        name, _, value = item.partition("=")
-        if not value:
-            raise SystemExit(f"--option needs name=value, got {item!r}")
-        parts = [float(v) if v.replace(".", "", 1).lstrip("-").isdigit() else v for v in value.split(",")]
-        parsed = tuple(parts) if len(parts) > 1 else parts[0]
-        out[name] = (int(parsed) if isinstance(parsed, float) and parsed.is_integer()
-                     and "." not in value else parsed)
-    return out
+from v2xwam_lite.data.synth.options import parse_options
 
 
 def _bytes_by_folder(root: Path) -> dict[str, int]:
@@ -51,7 +38,7 @@ def main() -> None:
                     help="write every 10 Hz frame, not only 2 Hz keyframes")
     ap.add_argument("--option", action="append", default=[], help="a SynthOptions field as name=value")
     args = ap.parse_args()
-    options = _parse_options(args.option)
+    options = parse_options(args.option)
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "spd"
         t0, c0 = time.perf_counter(), time.process_time()

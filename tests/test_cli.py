@@ -82,6 +82,17 @@ def test_bad_override_and_unwritable_output(tmp_path, capsys):
     assert "nonsense" in _one_error_line(capsys)
     assert main(["synth", "--out", str(tmp_path / "file" / "sub")]) == 2
     assert "output folder" in _one_error_line(capsys)
+    assert main(["synth", "--out", str(tmp_path / "s"), "--option", "ego_beams=many"]) == 2
+    assert "'ego_beams': cannot read 'many' as int" in _one_error_line(capsys)
+
+
+def test_synth_option_reaches_the_simulator(tmp_path, capsys):
+    out = tmp_path / "spd"
+    assert main(["synth", "--out", str(out), "--scenes", "1", "--duration", "7", "--no-progress",
+                 "--option", "ego_beams=6", "--option", "rsu_beams=6", "--option", "image_width=48",
+                 "--option", "image_height=27", "--option", "ego_dense_band_deg=-6,1"]) == 0
+    recorded = json.loads((out / "synth_meta.json").read_text())["options"]
+    assert recorded["ego_beams"] == 6 and recorded["ego_dense_band_deg"] == [-6.0, 1.0]
 
 
 def test_module_entry_point_exits_2_without_traceback():

@@ -203,6 +203,35 @@ def test_building_hides_a_car_from_the_ego_but_not_from_the_rsu():
     assert hits_on_car(rsu, lidar.rsu_beam_dirs(opt), [car, block]) > 10
 
 
+def test_ego_beams_crowd_into_the_dense_band():
+    even = lidar.ego_beam_elevations(options.SynthOptions(ego_beams=8))
+    assert np.allclose(even, np.linspace(-25.0, 10.0, 8))
+    opt = options.SynthOptions(ego_beams=32, ego_dense_fraction=0.6, ego_dense_band_deg=(-8.0, 2.0))
+    el = lidar.ego_beam_elevations(opt)
+    assert len(el) == 32 and np.all(np.diff(el) > 0)
+    assert el[0] == -25.0 and el[-1] == 10.0                                 # the field keeps its ends
+    band = (el >= -8.0) & (el <= 2.0)
+    assert band.sum() == round(0.6 * 32)
+    assert np.allclose(np.diff(el[band]), 10.0 / (band.sum() - 1))           # evenly inside the band
+    below, above = (el < -8.0).sum(), (el > 2.0).sum()
+    assert below + above == 32 - band.sum() and below == round((32 - band.sum()) * 17 / 25)
+    assert lidar.ego_beam_dirs(opt).shape == (32 * 180, 3)
+
+
+def test_parse_options_types_each_value_by_its_field():
+    parsed = options.parse_options(["ego_beams=32", "rsu_az_step_deg=0.5", "ego_dense_band_deg=-6,2",
+                                    "pcd_crop=true", "pcd_data=binary"])
+    assert parsed == {"ego_beams": 32, "rsu_az_step_deg": 0.5, "ego_dense_band_deg": (-6.0, 2.0),
+                      "pcd_crop": True, "pcd_data": "binary"}
+    assert isinstance(parsed["ego_beams"], int)
+    with pytest.raises(ValueError, match="'ego_bems' is unknown"):
+        options.parse_options(["ego_bems=3"])
+    with pytest.raises(ValueError, match="'ego_beams': cannot read '3.5' as int"):
+        options.parse_options(["ego_beams=3.5"])
+    with pytest.raises(ValueError, match="expected name=value"):
+        options.parse_options(["ego_beams"])
+
+
 def test_ray_box_distances_closed_form():
     origin = np.zeros(3)
     dirs = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], dtype=np.float32)
@@ -313,6 +342,10 @@ def test_bad_options_raise_naming_the_key(tmp_path):
         synth.synthesize(tmp_path / "c", scenes=1, pcd_precision="half")
     with pytest.raises(ValueError, match="pcd_crop_margin"):
         synth.synthesize(tmp_path / "d", scenes=1, pcd_crop=True, pcd_crop_margin=-1.0)
+    with pytest.raises(ValueError, match="ego_dense_band_deg"):
+        synth.synthesize(tmp_path / "e", scenes=1, ego_dense_band_deg=(-30.0, 2.0))
+    with pytest.raises(ValueError, match="ego_dense_fraction"):
+        synth.synthesize(tmp_path / "f", scenes=1, ego_dense_fraction=1.5)
 
 
 # --------------------------------------------------------------------------- crop

@@ -258,7 +258,7 @@ def cmd_evaluate(args) -> int:
     res = _guarded(evaluate_checkpoint, ckpt, data, args.split, cfg=cfg, dense_ckpt=args.dense_ckpt,
                    device=_device(args.device), batch_size=args.batch_size, max_batches=args.max_batches,
                    out_dir=out, cache_dir=args.cache_dir, data_label=args.data_label,
-                   split_file=args.split_file, strict=args.strict)
+                   split_file=args.split_file, strict=args.strict, by_actor=args.by_actor)
     print(f"tables: {res['files']['markdown']}, {res['files']['json']}")
     if not args.no_figures:
         _figure(ckpt, cfg, data, args.split, out, args.cache_dir, args.figure_fallback, args.split_file)
@@ -336,12 +336,15 @@ def cmd_synth(args) -> int:
     if args.scenes < 1:
         raise UserError(f"--scenes must be at least 1, got {args.scenes}")
     from .data.synth import synthesize
+    from .data.synth.options import parse_options
 
     try:
+        options = parse_options(args.option)
         summary = synthesize(out, scenes=args.scenes, seed=args.seed, duration_s=args.duration,
                              keyframes_only=not args.all_frames, overwrite=args.overwrite,
                              progress=_progress(args) is not False, val_fraction=args.val_fraction,
-                             pcd_crop=args.pcd_crop, pcd_crop_margin=args.pcd_crop_margin)
+                             **{"pcd_crop": args.pcd_crop, "pcd_crop_margin": args.pcd_crop_margin,
+                                **options})
     except (FileExistsError, PermissionError, ValueError) as e:
         raise UserError(f"{_first_line(e)}") from None
     print(f"wrote {summary.get('scenes', args.scenes)} synthetic scenes (seed {args.seed}) in the "
@@ -472,6 +475,9 @@ def _add_evaluate(sub):
                    help="fail on the first missing calibration, cloud, image or label file, naming it "
                         "(default: skip its sample and name the first few in the dataset summary)")
     p.add_argument("--no-figures", action="store_true", help="skip the qualitative figure")
+    p.add_argument("--by-actor", action="store_true",
+                   help="add present-frame perception per actor by LiDAR returns in its box and by distance "
+                        "(a second pass that reads the raw clouds)")
     p.add_argument("--figure-fallback", default=None, metavar="SPLIT",
                    help="take turn directions missing from --split from this split for the figure "
                         "(e.g. train)")
@@ -524,6 +530,9 @@ def _add_synth(sub):
     p.add_argument("--pcd-crop-margin", type=float, default=15.0,
                    help="metres kept around the BEV grid with --pcd-crop (default 15: enough for the "
                         "default calibration and delay faults)")
+    p.add_argument("--option", action="append", default=[], metavar="NAME=VALUE",
+                   help="any simulator setting (a SynthOptions field, e.g. rsu_az_step_deg=0.5; tuples as "
+                        "comma lists); repeatable")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (also: TQDM_DISABLE=1)")
     p.set_defaults(func=cmd_synth)
 

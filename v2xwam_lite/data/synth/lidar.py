@@ -17,9 +17,29 @@ from .world import Junction
 _GROUND_INTENSITY = ((12.0, 3.0), (30.0, 5.0), (160.0, 20.0))   # asphalt, pavement, paint: mean, sigma
 
 
+def ego_beam_elevations(opt: SynthOptions) -> np.ndarray:
+    """(ego_beams,) elevations of the roof LiDAR's beams, degrees, ascending.
+
+    ``ego_dense_fraction`` of the beams lie evenly in ``ego_dense_band_deg`` (as in rotating
+    LiDARs whose channels crowd around the horizon, where distant actors are); the rest lie evenly
+    over the remainder of ``ego_elevation_deg``, shared below and above the band by angular extent.
+    With fraction 0 the beams are spaced evenly over the whole field.
+    """
+    low, high = opt.ego_elevation_deg
+    n_band = int(round(opt.ego_dense_fraction * opt.ego_beams))
+    if n_band == 0:
+        return np.linspace(low, high, opt.ego_beams)
+    band_lo, band_hi = opt.ego_dense_band_deg
+    n_out = opt.ego_beams - n_band
+    n_below = int(round(n_out * (band_lo - low) / max((band_lo - low) + (high - band_hi), 1e-9)))
+    below = np.linspace(low, band_lo, n_below, endpoint=False)
+    above = np.linspace(high, band_hi, n_out - n_below, endpoint=False)[::-1]
+    return np.concatenate([below, np.linspace(band_lo, band_hi, n_band), above])
+
+
 def ego_beam_dirs(opt: SynthOptions) -> np.ndarray:
     """(R, 3) float32 unit ray directions of the roof LiDAR in its own frame (x forward)."""
-    el = np.radians(np.linspace(*opt.ego_elevation_deg, opt.ego_beams))
+    el = np.radians(ego_beam_elevations(opt))
     az = np.radians(np.arange(0.0, 360.0, opt.ego_az_step_deg))
     E, A = np.meshgrid(el, az, indexing="ij")
     return (np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1)

@@ -41,6 +41,8 @@ class SynthOptions:
     # ego LiDAR (roof)
     ego_beams: int = 24               # sparse enough that a shipped subset stays small (~3.9k points)
     ego_elevation_deg: tuple = (-25.0, 10.0)
+    ego_dense_band_deg: tuple = (-8.0, 2.0)   # where the channels crowd (lidar.ego_beam_elevations)
+    ego_dense_fraction: float = 0.0           # share of the beams inside that band; 0: evenly spaced
     ego_az_step_deg: float = 2.0
     ego_range: float = 90.0
     ego_lidar_height: float = 1.8
@@ -79,7 +81,8 @@ class SynthOptions:
         for name in ("ego_beams", "rsu_beams", "image_width", "image_height", "attempts"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"synth option {name!r} must be >= 1, got {getattr(self, name)!r}")
-        for name in ("dropout", "stale_fraction", "calib_error_fraction", "offset_fraction"):
+        for name in ("dropout", "ego_dense_fraction", "stale_fraction", "calib_error_fraction",
+                     "offset_fraction"):
             if not 0.0 <= float(getattr(self, name)) <= 1.0:
                 raise ValueError(f"synth option {name!r} must lie in [0, 1], got {getattr(self, name)!r}")
         if self.traffic_density < 0 or self.max_pedestrians < 0 or self.min_label_points < 0:
@@ -88,6 +91,11 @@ class SynthOptions:
         if len(self.ego_elevation_deg) != 2 or not self.ego_elevation_deg[0] < self.ego_elevation_deg[1]:
             raise ValueError("synth option 'ego_elevation_deg' must be (low, high), got "
                              f"{self.ego_elevation_deg!r}")
+        lo, hi = self.ego_dense_band_deg if len(self.ego_dense_band_deg) == 2 else (1.0, 0.0)
+        if not self.ego_elevation_deg[0] <= lo < hi <= self.ego_elevation_deg[1]:
+            raise ValueError("synth option 'ego_dense_band_deg' must be (low, high) inside "
+                             "ego_elevation_deg, "
+                             f"got {self.ego_dense_band_deg!r}")
         if self.junction_half <= self.half_road:
             raise ValueError("synth option 'junction_half' must exceed lane_width + shoulder_width")
         if not float(self.pcd_crop_margin) >= 0:
@@ -131,3 +139,32 @@ def make_options(**options) -> SynthOptions:
     if unknown:
         raise ValueError(f"synthesize: unknown option(s) {unknown}; known options are {sorted(known)}")
     return SynthOptions(**{k: tuple(v) if isinstance(v, list) else v for k, v in options.items()})
+
+
+def parse_options(items) -> dict:
+    """``"name=value"`` strings -> :class:`SynthOptions` keywords, each value of its field's type.
+
+    Tuples are written as comma lists (``ego_elevation_deg=-25,10``), booleans as true/false.
+    An unknown name or a value that does not parse raises ValueError naming it.
+    """
+    defaults = {f.name: f.default for f in fields(SynthOptions)}
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or not value:
+            raise ValueError(f"synth option {item!r}: expected name=value")
+        if name not in defaults:
+            raise ValueError(f"synth option {name!r} is unknown; known options are {sorted(defaults)}")
+        kind = type(defaults[name])
+        try:
+            if kind is tuple:
+                out[name] = tuple(float(v) for v in value.split(","))
+            elif kind is bool:
+                if value.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError(value)
+                out[name] = value.lower() in ("true", "1")
+            else:
+                out[name] = kind(value)
+        except ValueError:
+            raise ValueError(f"synth option {name!r}: cannot read {value!r} as {kind.__name__}") from None
+    return out
