@@ -9,6 +9,15 @@ The lite preset is timed twice, first with the C library's default allocation an
 
     python benchmarks/train_throughput.py                 # lite batch 8, paper batch 2, 3 steps each
     python benchmarks/train_throughput.py --steps 5 --json out.json
+    python benchmarks/train_throughput.py --speed-options --widths 1 2 4 [--compile]
+
+``--speed-options`` times the lite step at each width of the sizing study (``benchmarks/sizing.py``:
+the narrow widths of ``ModelConfig.lite()`` times 1, 2, 4) in float32, under bfloat16 autocast
+(float32 master weights), with the model and its BEV inputs in channels-last layout, and, with
+``--compile``, after ``torch.compile`` (its warm-up reported apart), each as a ratio to float32
+measured in the same run, and each step's FLOP/s as a fraction of both a float32 (2048^2) and a
+bfloat16 (1024^2) matmul. The losses of the first float32 and bfloat16 steps are printed side by
+side.
 
 Timings on a shared machine are noisy; the matmul reference is taken in the same run so the
 fraction is comparable across machines.
@@ -33,9 +42,9 @@ from v2xwam_lite.runtime import move_batch, retain_freed_memory
 from v2xwam_lite.train import build_optimizer
 
 
-def matmul_flops_per_s(n: int = 2048, repeats: int = 5, device="cpu") -> float:
-    """FLOP/s of an n x n float32 matmul (2 n^3 FLOPs), best of ``repeats``."""
-    a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
+def matmul_flops_per_s(n: int = 2048, repeats: int = 5, device="cpu", dtype=torch.float32) -> float:
+    """FLOP/s of an n x n matmul in ``dtype`` (2 n^3 FLOPs), best of ``repeats``."""
+    a, b = torch.randn(n, n, device=device, dtype=dtype), torch.randn(n, n, device=device, dtype=dtype)
     a @ b  # warm-up
     best = float("inf")
     for _ in range(repeats):
@@ -47,14 +56,26 @@ def matmul_flops_per_s(n: int = 2048, repeats: int = 5, device="cpu") -> float:
     return 2 * n ** 3 / best
 
 
-def make_step(cfg: ModelConfig, batch: dict):
-    """A closure running one full training step of a fresh model on ``batch``."""
+def make_step(cfg: ModelConfig, batch: dict, variant: str = "fp32"):
+    """A closure running one full training step of a fresh model on ``batch``.
+
+    ``variant``: "fp32"; "bf16" (bfloat16 autocast of forward and loss, float32 weights);
+    "channels_last" (model and BEV inputs in channels-last layout); "compile" (``torch.compile``).
+    """
+    torch.manual_seed(0)
     model = V2XWAM(cfg).to(batch["bev_ego"].device)
     opt = build_optimizer(model, TrainConfig())
     grid = BEVGrid(cfg.grid)
+    if variant == "channels_last":
+        model = model.to(memory_format=torch.channels_last)
+        batch = {k: v.contiguous(memory_format=torch.channels_last) if k.startswith("bev") and v.dim() == 4
+                 else v for k, v in batch.items()}
+    forward = torch.compile(model) if variant == "compile" else model
+    autocast = variant == "bf16"
 
     def step():
-        loss, _ = total_loss(model(batch), batch, grid=grid)
+        with torch.autocast(batch["bev_ego"].device.type, dtype=torch.bfloat16, enabled=autocast):
+            loss, _ = total_loss(forward(batch), batch, grid=grid)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(model.parameters(), 2.0)
@@ -84,6 +105,41 @@ def measure(name: str, batch_size: int, steps: int, device, peak: float) -> dict
             "fraction_of_matmul": flops / sec / peak, "params": sum(p.numel() for p in model.parameters())}
 
 
+def speed_options(widths, variants, batch_size: int, steps: int, device, peaks: dict) -> list[dict]:
+    """Median step time of every variant at every width, with its ratio to float32 (same run)."""
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).parent))
+    from sizing import lite_width
+
+    rows = []
+    for w in widths:
+        cfg = lite_width(w)
+        batch = move_batch(random_batch(cfg, batch_size, agents=4, valid_fraction=1.0), device)
+        flops = step_flops(V2XWAM(cfg).to(device), cfg, batch_size)
+        base = None
+        for v in variants:
+            model, step = make_step(cfg, batch, v)
+            t = time.perf_counter()
+            first = float(step())                      # warm-up; for compile, the compilation
+            warm = time.perf_counter() - t
+            times = []
+            for _ in range(steps):
+                t = time.perf_counter()
+                step()
+                times.append(time.perf_counter() - t)
+            sec = sorted(times)[len(times) // 2]
+            base = sec if v == "fp32" else base
+            row = {"width": w, "variant": v, "step_s": sec, "warmup_s": warm, "first_loss": first,
+                   "vs_fp32": (base / sec) if base else float("nan"), "gflop_per_step": flops / 1e9,
+                   **{f"fraction_of_{k}_matmul": flops / sec / p for k, p in peaks.items()}}
+            rows.append(row)
+            print(f"x{w} {v:13} {sec:.3f} s/step ({row['vs_fp32']:.2f}x fp32 speed), warm-up {warm:.1f} s, "
+                  f"first loss {first:.5f}, {100 * row['fraction_of_fp32_matmul']:.1f}% of the fp32 and "
+                  f"{100 * row['fraction_of_bf16_matmul']:.1f}% of the bf16 matmul", flush=True)
+    return rows
+
+
 def profile_step(batch_size: int, device, rows: int = 15) -> str:
     """torch.profiler table of one lite training step, sorted by self CPU time."""
     cfg = ModelConfig.lite()
@@ -106,13 +162,31 @@ def main(argv=None) -> dict:
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--no-paper", action="store_true", help="skip the paper preset")
     p.add_argument("--json", default=None, help="write the numbers to this file")
+    p.add_argument("--speed-options", action="store_true",
+                   help="time float32, bf16 autocast and channels-last (and --compile) at each --widths")
+    p.add_argument("--widths", type=int, nargs="+", default=[1, 2, 4], help="sizing widths (--speed-options)")
+    p.add_argument("--compile", action="store_true", help="also time torch.compile (minutes of warm-up)")
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     peak = matmul_flops_per_s(device=device)
-    print(f"device {device}, {torch.get_num_threads()} threads; "
-          f"2048^2 float32 matmul: {peak / 1e9:.1f} GFLOP/s")
+    # 1024^2 for bfloat16: a CPU without bfloat16 units (no AMX or AVX512-BF16) emulates it ~50x slower
+    peak_bf16 = matmul_flops_per_s(1024, 3, device=device, dtype=torch.bfloat16)
+    print(f"device {device} ({torch.backends.cpu.get_cpu_capability()}), {torch.get_num_threads()} threads; "
+          f"matmul: 2048^2 float32 {peak / 1e9:.1f} GFLOP/s, 1024^2 bfloat16 {peak_bf16 / 1e9:.1f} GFLOP/s "
+          f"({peak_bf16 / peak:.2f}x)")
+    if args.speed_options:
+        retain_freed_memory()                          # as the trainer runs on CPU
+        variants = ["fp32", "bf16", "channels_last"] + (["compile"] if args.compile else [])
+        rows = speed_options(args.widths, variants, args.lite_batch, args.steps, device,
+                             {"fp32": peak, "bf16": peak_bf16})
+        result = {"matmul_gflop_s": peak / 1e9, "matmul_bf16_gflop_s": peak_bf16 / 1e9,
+                  "threads": torch.get_num_threads(), "speed_options": rows}
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump(result, f, indent=2)
+        return result
     default_alloc = measure("lite", args.lite_batch, args.steps, device, peak)
     retained = retain_freed_memory()
     runs = [("lite", args.lite_batch)] + ([] if args.no_paper else [("paper", args.paper_batch)])

@@ -184,3 +184,17 @@ def test_pose_arrow_points_along_the_heading():
     viz.pose_arrow(ax, 10.0, 5.0, np.pi / 2, length=8.0)  # heading +y: to the left
     arrow = ax.texts[-1]
     assert np.allclose(arrow.xy, (13.0, 10.0)) and np.allclose(arrow.xyann, (5.0, 10.0))
+
+
+def test_sizing_figure_draws_each_run_against_its_training_hours():
+    runs = [{"width": w, "seed": s, "step_s": 0.5 * w,
+             "val": [{"step": 100, "criterion": 2.0, "l2_avg": 1.0, "iou_avg": 10.0},
+                     {"step": 200, "criterion": 1.5 + 0.1 * s, "l2_avg": 0.8, "iou_avg": 20.0 + w}]}
+            for w in (1, 2) for s in (0, 1)]
+    fig = viz.sizing_figure(runs)
+    curves = fig.axes[0].get_lines()
+    assert isinstance(fig, Figure) and len(fig.axes) == 3 and len(curves) == 4
+    x2_s1 = curves[3]
+    assert np.allclose(x2_s1.get_xdata(), [100 * 1.0 / 3600, 200 * 1.0 / 3600])      # step x 1.0 s/step
+    assert np.allclose(x2_s1.get_ydata(), [2.0, 1.6])
+    assert [line.get_ydata()[0] for line in fig.axes[2].get_lines()] == [21.0, 21.0, 22.0, 22.0]

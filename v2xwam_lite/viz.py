@@ -791,6 +791,38 @@ def fault_curves_figure(curves: dict):
     return fig
 
 
+def sizing_figure(runs: list[dict]):
+    """A new Figure of a sizing study at fixed compute (``benchmarks/sizing.py`` results).
+
+    Left: the joint validation criterion against training hours (step x calibrated step time),
+    one line per run, colour by width, line style by seed. Middle and right: L2 and IoU at the
+    last validation against the width, one dot per seed.
+    """
+    fig = Figure(figsize=(13, 3.8))
+    axes = fig.subplots(1, 3)
+    widths = sorted({r["width"] for r in runs})
+    colors = {w: f"C{i}" for i, w in enumerate(widths)}
+    seeds = sorted({r["seed"] for r in runs})
+    for r in runs:
+        hours = [v["step"] * r["step_s"] / 3600 for v in r["val"]]
+        style = ("-", "--", ":")[seeds.index(r["seed"]) % 3]
+        axes[0].plot(hours, [v["criterion"] for v in r["val"]], "o", ls=style,
+                     color=colors[r["width"]], ms=3, label=f"x{r['width']} seed {r['seed']}")
+        for ax, key in ((axes[1], "l2_avg"), (axes[2], "iou_avg")):
+            ax.plot(widths.index(r["width"]), r["val"][-1][key], "o", color=colors[r["width"]])
+    axes[0].set_xlabel("training time (h, fixed budget)")
+    axes[0].set_ylabel("joint criterion (lower is better)")
+    axes[0].legend(fontsize=7)
+    for ax, name in ((axes[1], "val L2 avg (m)"), (axes[2], "val IoU avg (%)")):
+        ax.set_xticks(range(len(widths)))
+        ax.set_xticklabels([f"x{w}" for w in widths])
+        ax.set_xlabel("width of the narrow parts")
+        ax.set_ylabel(name)
+    fig.suptitle("Sizing at fixed compute (synthetic benchmark, not the paper's data)", fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
 # --------------------------------------------------------------------------- widget figures
 # Each builds a fresh Figure (no pyplot state, so nothing leaks into later notebook cells) from
 # values :mod:`v2xwam_lite.widgets` computes, and returns it.
