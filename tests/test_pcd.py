@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from v2xwam_lite.data import read_pcd, write_pcd
+from v2xwam_lite.data import pcd, read_pcd, write_pcd
 from v2xwam_lite.data.pcd import lzf_compress, lzf_decompress
 
 DATA_SAMPLES = Path(__file__).resolve().parents[1] / "data_samples"
@@ -49,6 +49,7 @@ def test_lzf_round_trip(kind):
             "short": b"ab", "empty": b""}[kind]
     packed = lzf_compress(data)
     assert lzf_decompress(packed, len(data)) == data
+    assert pcd._fast_lzf_decompress(packed, len(data)) == data          # the C decoder, when present
     if kind == "random":  # incompressible: literal runs cost 1 control byte per 32 bytes
         assert len(packed) <= len(data) + len(data) // 32 + 1
     if kind == "repetitive":
@@ -62,6 +63,10 @@ def test_lzf_rejects_corrupt_streams():
         lzf_decompress(bytes([5, 1, 2]))
     with pytest.raises(ValueError, match="expected 4"):
         lzf_decompress(bytes([2, 1, 2, 3]), expected_size=4)
+    for stream, size, message in ((bytes([0, 97, 32, 5]), 8, "before the start"),
+                                  (bytes([2, 1, 2, 3]), 4, "expected 4")):
+        with pytest.raises(ValueError, match=message):                  # the same faults named either way
+            pcd._fast_lzf_decompress(stream, size)
 
 
 # --------------------------------------------------------------------------- PCD round trips
