@@ -242,3 +242,17 @@ def test_retain_freed_memory_takes_effect_under_glibc():
         assert result is True
     else:
         assert result is False
+
+
+def test_bf16_autocast_loss_stays_within_tolerance_of_float32():
+    """The forward and loss of ``--bf16`` (bfloat16 autocast, float32 weights) track the float32 step."""
+    from v2xwam_lite.losses import total_loss
+
+    torch.manual_seed(0)
+    model = V2XWAM(CFG).train()
+    batch = random_batch(CFG, 2, torch.Generator().manual_seed(3))
+    full, _ = total_loss(model(batch), batch)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        half, parts = total_loss(model(batch), batch)
+    assert all(p.dtype == torch.float32 for p in model.parameters())           # master weights stay float32
+    assert torch.isfinite(half) and half.item() == pytest.approx(full.item(), rel=1e-2)
