@@ -63,7 +63,7 @@ def run_one(args, factor: int, seed: int, steps: int, step_s: float, out: Path) 
         return json.loads(done.read_text())
     cfg = lite_width(factor)
     train_cfg = TrainConfig.lite().replace(lr=args.lr, seed=seed, max_steps=steps, epochs=10_000,
-                                           patience=10_000)
+                                           patience=10_000, num_workers=args.num_workers)
     resume = out / "last.pt" if (out / "last.pt").is_file() else None
     t = time.perf_counter()
     summary = train(args.data, out, cfg, train_cfg, cache_dir=args.cache_dir, resume=resume,
@@ -110,6 +110,8 @@ def main(argv=None) -> None:
     ap.add_argument("--minutes", type=float, default=20.0, help="training budget per run (default 20)")
     ap.add_argument("--lr", type=float, default=2e-3)
     ap.add_argument("--calib-steps", type=int, default=12)
+    ap.add_argument("--num-workers", type=int, default=1,
+                    help="DataLoader workers (default 1: reading cached samples overlaps the step)")
     ap.add_argument("--only", default=None, help="run only this width:seed (e.g. 2:0), then report")
     ap.add_argument("--json", default=None)
     ap.add_argument("--plot", default=None)
