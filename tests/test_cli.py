@@ -16,7 +16,7 @@ from v2xwam_lite.cli import build_parser, main
 from v2xwam_lite.data.spd_read import SPLIT_FILE
 from v2xwam_lite.model.wam import V2XWAM
 
-SUBCOMMANDS = ("demo", "train", "evaluate", "synth", "info", "notebooks", "ablate")
+SUBCOMMANDS = ("demo", "train", "evaluate", "synth", "info", "notebooks", "ablate", "drive")
 
 
 @pytest.mark.parametrize("name", SUBCOMMANDS)

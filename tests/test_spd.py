@@ -339,6 +339,26 @@ def test_writer_rejects_backwards_timestamps(tmp_path):
     assert not (tmp_path / "out/vehicle-side/data_info.json").exists()
 
 
+@pytest.mark.parametrize("keep", [True, False])
+def test_finalize_again_rewrites_cooperative_labels_unless_told_to_forget_them(tmp_path, keep):
+    root = tmp_path / "out"
+    w = SPDWriter(root)
+    kw = dict(points=np.zeros((1, 4)), image=np.zeros((4, 4, 3), np.uint8), K=np.eye(3),
+              lidar_to_camera=Transform3D.identity(), lidar_to_novatel=Transform3D.identity(),
+              novatel_to_world=Transform3D.identity(), labels=[], intersection="", pcd_data="ascii")
+    box = Box3D("Car", "000001", 5.0, 0.0, -1.0, 4.5, 1.8, 1.5, 0.0)
+    first = root / "cooperative/label/000001.json"
+    for k, fid in enumerate(["000001", "000002"]):      # a folder that grows frame by frame
+        w.add_vehicle_frame(fid, "0000", image_timestamp_us=T0 + 100_000 * k,
+                            pointcloud_timestamp_us=T0 + 100_000 * k, **kw)
+        w.add_cooperative_labels(fid, [box])
+        w.finalize(keep_cooperative=keep)
+        if k == 0:
+            first.write_text("[]")                      # marks whether the next finalize rewrites it
+    assert (first.read_text() == "[]") != keep
+    assert [b.track_id for b in SPDLayout(root).labels("cooperative", "000002")] == ["000001"]
+
+
 # --------------------------------------------------------------------------- bad input
 def test_not_an_spd_folder(tmp_path):
     with pytest.raises(FileNotFoundError) as err:

@@ -309,6 +309,17 @@ def test_same_seed_gives_the_same_bytes(synth_dir, tmp_path):
     assert (again / rel).read_bytes() != _other_seed(tmp_path)
 
 
+def test_build_scene_start_returns_the_chosen_attempt_before_its_simulation():
+    opt = options.make_options()
+    _, rec, timing, attempts = scene.build_scene(3, 1, 8.0, opt)
+    start, rec_s, timing_s, attempts_s = scene.build_scene(3, 1, 8.0, opt, start=True)
+    assert attempts == attempts_s > 1 and timing == timing_s      # same draws, re-sampled at least once
+    again = expert.simulate(start, 8.0 + options.SIM_TAIL)         # the start state runs to the same log
+    for name in ("x", "y", "yaw", "v", "alive", "ego_s"):
+        np.testing.assert_array_equal(getattr(rec_s, name), getattr(rec, name))
+        np.testing.assert_array_equal(getattr(again, name), getattr(rec, name))
+
+
 def _other_seed(tmp_path):
     synth.synthesize(tmp_path / "seed4", scenes=1, seed=4, duration_s=1.0, progress=False, **FAST)
     return (tmp_path / "seed4" / "vehicle-side/velodyne/000000.pcd").read_bytes()

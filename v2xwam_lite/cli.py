@@ -1,4 +1,4 @@
-"""Command line: ``python -m v2xwam_lite demo | train | evaluate | synth | info`` (also ``v2xwam-lite``).
+"""Command line: ``python -m v2xwam_lite demo | train | evaluate | synth | info | drive`` (``v2xwam-lite``).
 
 Every subcommand explains its options with ``--help``. ``--data`` accepts any folder in the
 V2X-Seq-SPD layout (the shipped ``data_samples/``, one made by ``synth``, or the real
@@ -593,6 +593,88 @@ def cmd_ablate(args) -> int:
     return 0
 
 
+def _drive_checkpoint(path, flag: str) -> Path:
+    """A checkpoint for ``drive`` that exists and loads; else a one-line UserError naming it and ``flag``."""
+    p = Path(path)
+    if not p.is_file():
+        raise UserError(f"{flag} {p}: checkpoint does not exist; pass a best.pt or last.pt written by train")
+    try:
+        load_checkpoint(p)
+    except (FileNotFoundError, ValueError) as e:
+        raise UserError(f"{flag} {p}: {_first_line(e)}") from None
+    return p
+
+
+def cmd_drive(args) -> int:
+    from .closedloop import TAKEOVER_S, default_policies, run_table
+    from .data.synth.options import parse_options
+    from .notebooks import checkpoint_path
+
+    ckpt = _drive_checkpoint(args.ckpt or checkpoint_path(), "--ckpt")
+    ego_only = _drive_checkpoint(args.ego_only_ckpt, "--ego-only-ckpt") if args.ego_only_ckpt else None
+    for name in ("episodes", "workers"):
+        if getattr(args, name) < 1:
+            raise UserError(f"--{name} must be at least 1, got {getattr(args, name)}")
+    if not args.duration >= 2 * TAKEOVER_S:
+        raise UserError(f"--duration must be at least {2 * TAKEOVER_S:g} s, got {args.duration}")
+    out = _writable_dir(args.out)
+    _device(args.device)
+    try:
+        options = parse_options(args.option)
+    except ValueError as e:
+        raise UserError(_first_line(e)) from None
+    t0 = time.perf_counter()
+    policies = _guarded(default_policies, ckpt, ego_only, device=args.device)
+    result = _guarded(run_table, policies, episodes=args.episodes, seed=args.seed, duration=args.duration,
+                      options=options, out_dir=out, replay=not args.no_replay, workers=args.workers,
+                      progress=_progress(args) is not False)
+    print(result["markdown"])
+    if ego_only is None:
+        print("(no --ego-only-ckpt: the ego-only twin row is left out)")
+    if "replay" in result:
+        print(f"replay of scene {result['replay']['scene']} (outcome gap {result['replay']['gap']:.2f})")
+    if args.json:
+        Path(args.json).write_text((out / "closed_loop.json").read_text())
+    print(f"files: {', '.join(result['files'] + ([args.json] if args.json else []))}\n"
+          f"total time {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+def _add_drive(sub):
+    p = sub.add_parser("drive", help="closed-loop driving in the simulator: the model drives, traffic reacts",
+                       description="Replace the ego's expert with a policy on held-out simulator scenes and "
+                                   "let the traffic react: the model with and without the roadside message, "
+                                   "the ego-only twin, constant velocity and the privileged expert, one "
+                                   "20 s episode each per scene. Writes closed_loop.md/.json (collision, "
+                                   "off-road, route completion, time to clear the junction, progress, jerk, "
+                                   "lateral acceleration, open-loop L2; 95% bootstrap intervals over "
+                                   "episodes) and a BEV replay GIF of the scene where the message changes "
+                                   "the outcome most.")
+    p.add_argument("--ckpt", default=None,
+                   help="checkpoint of the model rows (default: data_samples/checkpoints/lite_default.pt "
+                        "or $V2XWAM_CHECKPOINT)")
+    p.add_argument("--ego-only-ckpt", default=None,
+                   help="checkpoint of the ego-only twin (use_infra=false) for its row "
+                        "(default: that row is left out)")
+    p.add_argument("--episodes", type=int, default=24,
+                   help="held-out scenes, one episode per policy each (default 24: three of every junction "
+                        "kind x command)")
+    p.add_argument("--seed", type=int, default=101,
+                   help="synth seed of the held-out scenes (default 101; training used 0, 1 and 11)")
+    p.add_argument("--duration", type=float, default=20.0, help="seconds per episode (default 20)")
+    p.add_argument("--option", action="append", default=[], metavar="NAME=VALUE",
+                   help="simulator setting of the scenes (a SynthOptions field, as in synth --option); "
+                        "repeatable")
+    p.add_argument("--workers", type=int, default=1,
+                   help="processes running scenes in parallel, one thread each (default 1)")
+    p.add_argument("--device", default=None, help="cpu, cuda or cuda:N for the models (default: CPU)")
+    p.add_argument("--out", default="runs/drive", help="output folder (default: runs/drive)")
+    p.add_argument("--json", default=None, help="also copy the results JSON to this file")
+    p.add_argument("--no-replay", action="store_true", help="skip the BEV replay GIF and PNG")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (also: TQDM_DISABLE=1)")
+    p.set_defaults(func=cmd_drive)
+
+
 def _add_ablate(sub):
     p = sub.add_parser("ablate", help="retrain the Table 4 ablations and write their table",
                        description="Retrain the full model and the six Table 4 variants (paper Sec. 4.4) "
@@ -619,9 +701,10 @@ def _add_ablate(sub):
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="v2xwam-lite", description="V2X-WAM lite: train, evaluate and inspect the model.")
     sub = parser.add_subparsers(dest="command", required=True,
-                                metavar="{demo,train,evaluate,synth,info,notebooks,ablate}",
+                                metavar="{demo,train,evaluate,synth,info,notebooks,ablate,drive}",
                                 parser_class=_Parser)
-    for add in (_add_demo, _add_train, _add_evaluate, _add_synth, _add_info, _add_notebooks, _add_ablate):
+    for add in (_add_demo, _add_train, _add_evaluate, _add_synth, _add_info, _add_notebooks, _add_ablate,
+                _add_drive):
         add(sub)
     return parser
 

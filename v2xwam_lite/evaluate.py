@@ -315,7 +315,7 @@ def write_report(result: dict, out_dir, stem: str = "eval") -> dict:
     js, md = out / f"{stem}_tables.json", out / f"{stem}_tables.md"
     keys = ("planning", "world", "metrics", "samples", "diagnostics")
     payload = {k: result[k] for k in keys if k in result}
-    js.write_text(json.dumps(_json_safe(payload), indent=2))
+    js.write_text(json.dumps(json_safe(payload), indent=2))
     text = table_markdown(result["planning"]) + "\n" + table_markdown(result["world"])
     if "diagnostics" in result:
         text += "\n" + diagnostics_markdown(result["diagnostics"])
@@ -323,12 +323,12 @@ def write_report(result: dict, out_dir, stem: str = "eval") -> dict:
     return {"json": js, "markdown": md}
 
 
-def _json_safe(x):
+def json_safe(x):
     """NaN/inf (a metric without any valid sample) become null, so the file is strict JSON."""
     if isinstance(x, dict):
-        return {k: _json_safe(v) for k, v in x.items()}
+        return {k: json_safe(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
+        return [json_safe(v) for v in x]
     if isinstance(x, float) and not math.isfinite(x):
         return None
     return x

@@ -59,7 +59,7 @@ from torch.utils.data import DataLoader
 from .data.pair import pose_pair_geometry as pair_geometry
 from .data.samples import _NO_TRACK, INFRA_MATCH_TOL, SPDDataset, collate, image_tensor, nearest_frame
 from .data.spd_read import SIDE_DIRS
-from .evaluate import OCC_THRESHOLD, _json_safe, model_from_checkpoint, split_loader, table_markdown
+from .evaluate import OCC_THRESHOLD, json_safe, model_from_checkpoint, split_loader, table_markdown
 from .geometry import Transform3D, points_in_boxes_2d
 from .metrics import MetricAccumulator
 from .runtime import move_batch, resolve_device
@@ -547,7 +547,7 @@ def write_fault_report(result: dict, out_dir, stem: str = "faults") -> dict:
     js, md, png = out / f"{stem}_tables.json", out / f"{stem}_tables.md", out / "fault_curves.png"
     payload = {k: result[k] for k in ("rows", "summary", "samples", "table") if k in result}
     payload.update({k: result[k] for k in ("checkpoint", "data") if k in result})
-    js.write_text(json.dumps(_json_safe(payload), indent=2))
+    js.write_text(json.dumps(json_safe(payload), indent=2))
     md.write_text(fault_markdown(result))
     plot_fault_curves(result, png)
     return {"json": js, "markdown": md, "plot": png}

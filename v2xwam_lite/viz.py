@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from matplotlib.animation import PillowWriter
 from matplotlib.figure import Figure
 from matplotlib.patches import Polygon
 
@@ -1045,3 +1046,85 @@ def loss_share_figure(sums: dict, shares: dict, total: float, title: str) -> Fig
     ax[1].set_title(f"total {total:.3f}", fontsize=9)
     fig.tight_layout()
     return fig
+
+
+# --------------------------------------------------------------------------- closed-loop replay
+REPLAY_COLORS = {"ego": "tab:blue", "roadside": "tab:red", "none": "0.55"}
+REPLAY_LABELS = {"none": "not seen", "ego": "seen by the ego LiDAR", "roadside": "seen only by the roadside"}
+
+
+def closed_loop_frame(ax, frame: dict, grid, view=(-20.0, 60.0, -40.0, 40.0)):
+    """One frame of a closed-loop replay in the ego frame, forward up.
+
+    Draws the input's drivable area (grey), the predicted occupancy of the next 3 s (purple, its
+    probability as opacity), the actors coloured by who sees them (filled red: only the roadside
+    unit), the path driven so far and the plan the ego follows.
+
+    Args:
+        frame: a ``closedloop.replay_frame`` dict (t, plan, occ, drivable, boxes, seen, path, name,
+            optional event).
+        grid: the BEV grid of ``occ`` and ``drivable``.
+        view: (x_min, x_max, y_min, y_max) metres shown.
+    Returns:
+        the Figure.
+    """
+    g = _grid(grid)
+    if frame.get("drivable") is not None:
+        bev_image(ax, frame["drivable"], g, cmap="Greys", vmin=0.0, vmax=4.0, labels=False)
+    if frame.get("occ") is not None:
+        occ = as_numpy(frame["occ"])
+        bev_image(ax, occ, g, cmap="Purples", vmin=0.0, vmax=1.0, alpha=np.clip(occ, 0.0, 0.85), labels=False)
+    bev_axes(ax, g, labels=False)
+    boxes, seen = as_numpy(frame["boxes"]).reshape(-1, 5), np.asarray(frame["seen"])
+    for kind in ("none", "ego", "roadside"):
+        if (seen == kind).any():
+            boxes_bev(ax, boxes[seen == kind], color=REPLAY_COLORS[kind], lw=1.0, fill=kind == "roadside",
+                      label=REPLAY_LABELS[kind])
+    path = as_numpy(frame["path"]).reshape(-1, 2)
+    ax.plot(path[:, 1], path[:, 0], "-", color="0.25", lw=1.0, label="driven")
+    if frame.get("plan") is not None:
+        _line(ax, frame["plan"], "^-", COLORS["refined"], "plan", lw=1.2)
+    ego_marker(ax)
+    ax.set_xlim(view[3], view[2])
+    ax.set_ylim(view[0], view[1])
+    event = f" - {frame['event']}" if frame.get("event") else ""
+    ax.set_title(f"{frame['name']}, t = {frame['t']:.1f} s{event}", fontsize=9)
+    ax.legend(loc="lower left", fontsize=6)
+    return ax.figure
+
+
+def _replay_axes(n: int) -> tuple[Figure, np.ndarray]:
+    """A figure of ``n`` side-by-side replay panels and its (n,) axes."""
+    fig = Figure(figsize=(4.6 * n, 5.0))
+    return fig, np.atleast_1d(fig.subplots(1, n))
+
+
+def closed_loop_frame_figure(frames: list[dict], grid) -> Figure:
+    """Side-by-side replay frames (e.g. the same scene with and without the roadside message)."""
+    fig, axes = _replay_axes(len(frames))
+    for ax, frame in zip(axes, frames):
+        closed_loop_frame(ax, frame, grid)
+    fig.tight_layout()
+    return fig
+
+
+def save_replay_gif(panels: list[list[dict]], grid, path, fps: float = 2.0, dpi: int = 80):
+    """Write an animated GIF of closed-loop replays, one panel per episode (matplotlib's PillowWriter).
+
+    Args:
+        panels: per panel, its replay frames in time order; a shorter episode (one that ended in a
+            collision) holds its last frame.
+        fps: frames per second (2: real time at the 2 Hz keyframes).
+    Returns:
+        the path written.
+    """
+    fig, axes = _replay_axes(len(panels))
+    writer = PillowWriter(fps=fps)
+    with writer.saving(fig, str(path), dpi):
+        for i in range(max(len(frames) for frames in panels)):
+            for ax, frames in zip(axes, panels):
+                ax.clear()
+                closed_loop_frame(ax, frames[min(i, len(frames) - 1)], grid)
+            fig.tight_layout()
+            writer.grab_frame()
+    return path

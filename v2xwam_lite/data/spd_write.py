@@ -318,8 +318,14 @@ class SPDWriter:
                 (v for v, p in self._pairs.items() if p["vehicle_sequence"] in seqs), key=frame_key)
         return out
 
-    def finalize(self) -> None:
-        """Write cooperative labels, the split file, then the three data_info.json files (last, atomic)."""
+    def finalize(self, keep_cooperative: bool = True) -> None:
+        """Write cooperative labels, the split file, then the three data_info.json files (last, atomic).
+
+        A writer may be finalized again after adding more frames (a folder that grows keyframe by
+        keyframe, as in closed-loop driving); every cooperative label file it holds is then written
+        again. ``keep_cooperative`` False forgets the cooperative labels once written, so that each
+        label file is written once instead of at every call.
+        """
         for what, frames in (("pair", self._pairs), ("cooperative labels", self._coop)):
             unknown = sorted(set(frames) - set(self._vehicle), key=frame_key)
             if unknown:
@@ -328,6 +334,8 @@ class SPDWriter:
         check_time_order(self._infra, str(self.root / DATA_INFO["infrastructure"]))
         for vf, boxes in self._coop.items():
             _write_json(self.root / "cooperative" / "label" / f"{vf}.json", self._coop_json(vf, boxes))
+        if not keep_cooperative:
+            self._coop.clear()
         if self._split is not None:
             _write_json(self.root / SPLIT_FILE, self._split_json())
         pairs = [self._pairs[v] for v in sorted(self._pairs, key=frame_key)]

@@ -181,8 +181,12 @@ def _walk(p: Actor, snap: _Snapshot, t: float, dt: float) -> None:
     p.s = min(p.s + p.v * dt, p.path.length)
 
 
-def _activate(actors: list, t: float) -> None:
-    """Inflow vehicles appear at their lane start when it is free (else half a second later)."""
+def activate_inflow(actors: list, t: float) -> None:
+    """Inflow vehicles appear at their lane start when it is free (else half a second later).
+
+    Called once per step before the actors' state is recorded (:func:`simulate`, and the
+    closed-loop world, which steps the same traffic around a free ego).
+    """
     for a in actors:
         if a.behaviour != "drive" or a.appeared or a.done or t < a.appear:
             continue
@@ -194,7 +198,13 @@ def _activate(actors: list, t: float) -> None:
             a.appeared = True
 
 
-def _step(j: Junction, actors: list, t: float, dt: float) -> None:
+def step_traffic(j: Junction, actors: list, t: float, dt: float) -> None:
+    """One simulator step of ``dt`` at time ``t``, moving the actors in place.
+
+    Every live actor's acceleration comes from one snapshot of all of them, then all move: vehicles
+    update their junction claims and permissions and follow the IDM with the give-way and yielding
+    rules; pedestrians walk unless blocked.
+    """
     live = [a for a in actors if a.alive()]
     snap = _Snapshot(live)
     drivers = [a for a in live if a.behaviour == "drive"]
@@ -258,12 +268,12 @@ def simulate(scene: Scene, t_end: float, dt: float = FRAME_DT) -> Recording:
                     np.zeros(n))
     for k in range(n):
         t = SIM_START + k * dt
-        _activate(scene.actors, t)
+        activate_inflow(scene.actors, t)
         for i, a in enumerate(scene.actors):
             rec.x[i, k], rec.y[i, k], rec.yaw[i, k] = a.pose()
             rec.v[i, k], rec.alive[i, k] = a.v, a.alive()
         rec.ego_s[k] = scene.actors[0].s
-        _step(scene.junction, scene.actors, t, dt)
+        step_traffic(scene.junction, scene.actors, t, dt)
     return rec
 
 

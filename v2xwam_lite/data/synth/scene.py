@@ -6,6 +6,7 @@ calibration error (ground truth for notebooks and tests; the reader ignores it).
 """
 from __future__ import annotations
 
+import copy
 import json
 import math
 from dataclasses import dataclass, fields
@@ -141,8 +142,12 @@ def assign_splits(plans: list, val_fraction: float, seed: int) -> dict[str, list
     return {"train": sorted(i for i in range(n) if i not in val), "val": sorted(int(i) for i in val)}
 
 
-def build_scene(seed: int, index: int, duration: float, opt: SynthOptions):
+def build_scene(seed: int, index: int, duration: float, opt: SynthOptions, start: bool = False):
     """Junction, actors and traffic recording of scene ``index`` (re-sampled until the ego is on time).
+
+    ``simulate`` moves the actors of the scene it runs. With ``start`` the scene returned is a copy
+    of the chosen attempt taken before its simulation, its state at SIM_START (where closed-loop
+    driving starts), instead of its state at the end of the recording; the draws are the same.
 
     Returns:
         (scene, recording, ego timing dict, attempts used).
@@ -154,11 +159,12 @@ def build_scene(seed: int, index: int, duration: float, opt: SynthOptions):
     for attempt in range(opt.attempts):
         density = opt.traffic_density * 0.7 ** attempt
         scene = sample_scene(rng, index, junction, command, duration, density)
+        kept = copy.deepcopy(scene) if start else scene
         rec = simulate(scene, duration + SIM_TAIL)
         timing = ego_timing(scene, rec)
         late = lateness(scene, timing)
         if best is None or late < best[0]:
-            best = (late, scene, rec, timing, attempt + 1)
+            best = (late, kept, rec, timing, attempt + 1)
         if late == 0.0:
             break
     return best[1], best[2], best[3], best[4]
@@ -200,7 +206,7 @@ def _pair_meta(vfid: str, ifid: str, dt: float, offset, err) -> dict:
 def _pair_draws(timing: SceneTiming, seed: int, index: int, k: int) -> tuple:
     """(frame generator, vehicle and infra point-cloud timestamps (us), system_error_offset (m)) of pair k.
 
-    The generator goes on to draw the image timestamps in :func:`_write_pair`.
+    The generator goes on to draw the image timestamps in :func:`write_pair`.
     """
     t, dt = k * FRAME_DT, float(timing.dts[k])
     fr_rng = np.random.default_rng([seed, index, k])
@@ -212,8 +218,13 @@ def _pair_draws(timing: SceneTiming, seed: int, index: int, k: int) -> tuple:
 
 
 @dataclass
-class _SceneRun:
-    """What every pair of one scene is simulated and written with (``crop`` None: whole clouds)."""
+class SceneRun:
+    """What every pair of one scene is simulated and written with (``crop`` None: whole clouds).
+
+    ``rec`` holds the actors' states the sensors are simulated from: the scene's recording in
+    :func:`synthesize`, the states driven so far in closed-loop driving (which replaces it as the
+    episode goes on).
+    """
 
     scene: Scene
     rec: Recording
@@ -222,6 +233,21 @@ class _SceneRun:
     timing: SceneTiming
     seed: int
     crop: CropPlan | None
+
+    @staticmethod
+    def of(scene: Scene, rec: Recording, seed: int, crop: bool = True) -> SceneRun:
+        """The run of a scene as :func:`synthesize` writes it: timing draws, track ids, rig, crop plan.
+
+        The timing draws and track ids come from generators of their own, so they never shift the
+        traffic. The crop plan (``pcd_crop`` option) needs the ego poses of every frame of ``rec``;
+        ``crop`` False leaves it out (closed-loop driving, whose later frames are not driven yet).
+        """
+        j = scene.junction
+        timing = SceneTiming.draw(seed, scene.index, int(round(scene.duration / FRAME_DT)), j.opt)
+        ids = SceneIds.make(np.random.default_rng([seed, 2_000_003 + scene.index]), seed, scene.index,
+                            len(scene.actors))
+        plan = crop_plan(scene, rec, timing, seed) if crop and j.opt.pcd_crop else None
+        return SceneRun(scene, rec, make_rig(j), ids, timing, seed, plan)
 
 
 def crop_plan(scene: Scene, rec: Recording, timing: SceneTiming, seed: int) -> CropPlan:
@@ -237,8 +263,12 @@ def crop_plan(scene: Scene, rec: Recording, timing: SceneTiming, seed: int) -> C
                     float(o.pcd_crop_margin))
 
 
-def _write_pair(writer: SPDWriter, run: _SceneRun, k: int, fids: tuple[str, str]) -> tuple[dict, int, int]:
+def write_pair(writer: SPDWriter, run: SceneRun, k: int, fids: tuple[str, str]) -> tuple[dict, int, int]:
     """Simulate and write vehicle frame k, its infra partner, the pair and its cooperative labels.
+
+    Frame k is the scene's 10 Hz frame index (its draws and time offsets); ``fids`` are the
+    (vehicle, infrastructure) frame ids written. The cooperative labels are handed to ``writer``,
+    which writes them at its next :meth:`~v2xwam_lite.data.spd_write.SPDWriter.finalize`.
 
     Returns:
         (pair metadata, vehicle points written, infrastructure points written).
@@ -280,24 +310,19 @@ def _write_scene(writer: SPDWriter, scene: Scene, rec: Recording, seed: int, key
     Vehicle frame ids are the 10 Hz frame counter; infra ids live in their own space
     (offset by 3 and a gap of 7 per scene), like the real dataset's separate numbering.
     """
-    j = scene.junction
-    n10 = int(round(scene.duration / FRAME_DT))
-    timing = SceneTiming.draw(seed, scene.index, n10, j.opt)
-    ids = SceneIds.make(np.random.default_rng([seed, 2_000_003 + scene.index]), seed, scene.index,
-                        len(scene.actors))
-    crop = crop_plan(scene, rec, timing, seed) if j.opt.pcd_crop else None
-    run = _SceneRun(scene, rec, make_rig(j), ids, timing, seed, crop)
+    run = SceneRun.of(scene, rec, seed)
+    j, n10 = scene.junction, len(run.timing.dts)
     writer.add_map(j.name, j.map_data())
     meta = []
     for k in range(0, n10, KEYFRAME_STRIDE if keyframes_only else 1):
         fids = (f"{counters.vehicle + k:06d}", f"{counters.infra + k + 3:06d}")
-        pair, n_veh, n_inf = _write_pair(writer, run, k, fids)
+        pair, n_veh, n_inf = write_pair(writer, run, k, fids)
         meta.append(pair)
         stats["vehicle_points"].append(n_veh)
         stats["infra_points"].append(n_inf)
     counters.vehicle += n10
     counters.infra += n10 + 7
-    return meta, ids
+    return meta, run.ids
 
 
 def _scene_meta(scene: Scene, timing: dict, attempts: int, ids: SceneIds, pairs: list) -> dict:
