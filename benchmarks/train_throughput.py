@@ -13,11 +13,11 @@ The lite preset is timed twice, first with the C library's default allocation an
 
 ``--speed-options`` times the lite step at each width of the sizing study (``benchmarks/sizing.py``:
 the narrow widths of ``ModelConfig.lite()`` times 1, 2, 4) in float32, under bfloat16 autocast
-(float32 master weights), with the model and its BEV inputs in channels-last layout, and, with
-``--compile``, after ``torch.compile`` (its warm-up reported apart), each as a ratio to float32
-measured in the same run, and each step's FLOP/s as a fraction of both a float32 (2048^2) and a
-bfloat16 (1024^2) matmul. The losses of the first float32 and bfloat16 steps are printed side by
-side.
+(float32 master weights), with the model and its BEV inputs in channels-last layout, with
+subnormal floats flushed to zero, and, with ``--compile``, after ``torch.compile`` (its warm-up
+reported apart), each as a ratio to float32 measured in the same run, and each step's FLOP/s as a
+fraction of both a float32 (2048^2) and a bfloat16 (1024^2) matmul. The losses of the first
+float32 and bfloat16 steps are printed side by side.
 
 Timings on a shared machine are noisy; the matmul reference is taken in the same run so the
 fraction is comparable across machines.
@@ -60,8 +60,10 @@ def make_step(cfg: ModelConfig, batch: dict, variant: str = "fp32"):
     """A closure running one full training step of a fresh model on ``batch``.
 
     ``variant``: "fp32"; "bf16" (bfloat16 autocast of forward and loss, float32 weights);
-    "channels_last" (model and BEV inputs in channels-last layout); "compile" (``torch.compile``).
+    "channels_last" (model and BEV inputs in channels-last layout); "flush_denormal" (float32 with
+    subnormal numbers flushed to zero, ``torch.set_flush_denormal``); "compile" (``torch.compile``).
     """
+    torch.set_flush_denormal(variant == "flush_denormal")
     torch.manual_seed(0)
     model = V2XWAM(cfg).to(batch["bev_ego"].device)
     opt = build_optimizer(model, TrainConfig())
@@ -178,7 +180,7 @@ def main(argv=None) -> dict:
           f"({peak_bf16 / peak:.2f}x)")
     if args.speed_options:
         retain_freed_memory()                          # as the trainer runs on CPU
-        variants = ["fp32", "bf16", "channels_last"] + (["compile"] if args.compile else [])
+        variants = ["fp32", "bf16", "channels_last", "flush_denormal"] + (["compile"] if args.compile else [])
         rows = speed_options(args.widths, variants, args.lite_batch, args.steps, device,
                              {"fp32": peak, "bf16": peak_bf16})
         result = {"matmul_gflop_s": peak / 1e9, "matmul_bf16_gflop_s": peak_bf16 / 1e9,
