@@ -121,6 +121,39 @@ def test_train_then_evaluate_on_a_synthetic_spd_folder(spd_folder, tmp_path, cap
     assert "tensors differ" in _one_error_line(capsys)
 
 
+def test_demo_evaluates_a_default_and_its_ego_only_twin(spd_folder, tmp_path, capsys):
+    runs = {}
+    for name, extra in (("v2x", []), ("ego", ["--set", "use_infra=false"])):
+        runs[name] = tmp_path / name
+        assert main(["train", "--data", str(spd_folder), "--preset", "tiny", "--out", str(runs[name]),
+                     "--max-steps", "2", "--batch-size", "2", "--val-split", "", "--no-progress",
+                     *extra]) == 0
+    v2x, ego = runs["v2x"] / "last.pt", runs["ego"] / "last.pt"
+    capsys.readouterr()
+    out = tmp_path / "demo"
+    assert main(["demo", "--data", str(spd_folder), "--ckpt", str(v2x), "--ego-ckpt", str(ego), "--preset",
+                 "tiny", "--steps", "2", "--batch-size", "2", "--out", str(out), "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    lead = [line for line in printed.splitlines() if not line.startswith("SPDDataset(")][0]
+    assert lead.startswith("The trained default (last.pt, 2 steps) and its ego-only twin (last.pt, 2 steps)")
+    assert "V2X vs ego-only" in printed and "IoU gain of the message" in printed
+    assert "short run: 2 steps of batch 2 from scratch" in printed
+    names = {p.name for p in out.iterdir()}
+    assert {"eval_tables.md", "eval_ego_only_tables.md", "targets_tables.json", "targets_tables.md",
+            "qualitative.png", "short_run_loss.png", "short_run"} <= names
+    targets = json.loads((out / "targets_tables.json").read_text())["targets"]
+    assert len(targets) == 12 and all(isinstance(t["met"], bool) for t in targets)
+    rows = json.loads((out / "targets_tables.json").read_text())["contrast"]["groups"][0]["rows"]
+    assert [r["method"].split(" (")[0] for r in rows[:2]] == ["V2X-WAM", "V2X-WAM ego-only twin"]
+    # a twin that is not ego-only, or whose config differs in more than use_infra: one line, exit 2
+    assert main(["demo", "--data", str(spd_folder), "--ckpt", str(v2x), "--ego-ckpt", str(v2x),
+                 "--out", str(tmp_path / "bad"), "--no-progress"]) == 2
+    assert "not an ego-only model" in _one_error_line(capsys)
+    assert main(["evaluate", "--data", str(spd_folder), "--ckpt", str(v2x), "--ego-ckpt", str(ego),
+                 "--out", str(tmp_path / "ev"), "--no-figures", "--by-actor"]) == 2
+    assert "does not combine" in _one_error_line(capsys)
+
+
 def test_split_without_samples(spd_folder, tmp_path, capsys):
     assert main(["train", "--data", str(spd_folder), "--train-split", "test", "--out", str(tmp_path)]) == 2
     assert "test" in _one_error_line(capsys)

@@ -28,6 +28,8 @@ from v2xwam_lite.diagnostics import (
     perception_tables,
     plan_region,
     present_box_occupancy,
+    target_checks,
+    targets_table,
 )
 from v2xwam_lite.evaluate import evaluate_model, print_report, table_markdown, write_report
 from v2xwam_lite.geometry import BEVGrid
@@ -296,3 +298,51 @@ def test_perception_by_actor_of_a_perfect_and_of_a_blind_output(visibility_sampl
     table_markdown(tables[0])
     with pytest.raises(ValueError, match="unshuffled"):
         perception_by_actor(_Present(CFG, perfect), torch.utils.data.DataLoader(ds, shuffle=True))
+
+
+def _result(l2, col, iou, cv_l2=1.0, cv_col=1.0, hold=30.0, extrap=50.0, left=(0.5, 1.0), right=(0.5, 1.0),
+            crit=(0.5, 0.0), refined=0.4, prelim=0.5, share=(40.0, 30.0, 20.0, 10.0, 0.0, 0.0)):
+    """An evaluate_model result (metrics and diagnostics) holding only what target_checks reads."""
+    def plan(l2_avg, col_avg=0.0):
+        return {"l2_avg": l2_avg, "collision_avg": col_avg}
+
+    return {"metrics": {"model": {**plan(l2, col), "iou_avg": iou}, "cv": plan(cv_l2, cv_col),
+                        "hold": {"iou_avg": hold}, "extrapolate": {"iou_avg": extrap}},
+            "diagnostics": {"by_command": {c: {"samples": n, "model": plan(v[0]), "cv": plan(v[1])}
+                                           for c, n, v in (("left", 4, left), ("right", 0, right))},
+                            "roadside_critical": {"samples": 3, "model": plan(*crit)},
+                            "refinement": {"refined": plan(refined), "preliminary": plan(prelim)},
+                            "mode_usage": {"samples": 10, "share": list(share)}}}
+
+
+def test_target_checks_compare_each_number_with_its_reference():
+    v2x = _result(0.5, 0.2, 41.0)
+    ego = _result(0.49, 0.2, 35.0, crit=(0.6, 0.0))
+    checks = {c["target"].split(" (")[0]: c for c in target_checks(v2x, ego)}
+    assert checks["avg L2 / constant velocity"]["measured"] == pytest.approx(0.5)
+    assert checks["avg L2 / constant velocity"]["met"]                 # 0.5 <= 0.6
+    assert checks["avg L2 / constant velocity, command 'left'"]["met"]
+    right = checks["avg L2 / constant velocity, command 'right'"]       # no right-turn sample: nan, not met
+    assert math.isnan(right["measured"]) and not right["met"]
+    assert checks["collision rate"]["met"]                             # 0.2 <= 1.0
+    assert checks["occupied IoU"]["met"] and checks["occupied IoU"]["reference"] == 30.0
+    assert checks["moonshot: occupied IoU"]["met"]                     # 41 >= 0.8 x 50
+    assert checks["IoU gain of the message"]["measured"] == pytest.approx(6.0)
+    assert checks["IoU gain of the message"]["met"]
+    assert checks["avg L2 cost of the message"]["measured"] == pytest.approx(0.01)
+    assert checks["avg L2 cost of the message"]["met"]                 # +0.01 m <= +0.02 m
+    assert checks["roadside-critical avg L2"]["met"]                   # 0.5 < 0.6
+    assert checks["roadside-critical collision rate"]["met"]           # both 0: nothing to improve
+    assert checks["refined avg L2"]["met"]
+    assert checks["modes selected on >= 5 % of samples"]["measured"] == 4
+    # the same default against a twin that sees more, with one mode only and a worse refinement
+    worse = _result(0.7, 2.0, 20.0, refined=0.6, share=(100.0, 0, 0, 0, 0, 0), crit=(0.5, 1.0))
+    met = {c["target"].split(" (")[0]: c["met"] for c in target_checks(worse, ego)}
+    assert not any(met[k] for k in ("avg L2 / constant velocity", "collision rate", "occupied IoU",
+                                    "IoU gain of the message", "avg L2 cost of the message",
+                                    "roadside-critical collision rate", "refined avg L2",
+                                    "modes selected on >= 5 % of samples"))
+    # without a twin, the message targets are left out
+    assert len(target_checks(v2x)) == len(target_checks(v2x, ego)) - 4
+    table = table_markdown(targets_table(target_checks(v2x, ego), "targets"))
+    assert "| yes |" in table and "met" in table.splitlines()[4]

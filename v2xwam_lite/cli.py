@@ -31,7 +31,13 @@ from .checkpoint import (
 from .config import AugmentConfig, ModelConfig, TrainConfig
 from .contract import random_batch
 from .data import EmptySplitError, SPDLayout
-from .evaluate import evaluate_checkpoint, model_from_checkpoint, qualitative_panels, split_loader
+from .evaluate import (
+    evaluate_checkpoint,
+    model_from_checkpoint,
+    qualitative_panels,
+    split_loader,
+    table_markdown,
+)
 from .geometry import BEVGrid
 from .losses import total_loss
 from .model.comm import config_message_nbytes
@@ -51,6 +57,7 @@ PRESETS = ("paper", "lite", "tiny")
 # figure; 295 s wall on 2 cores shared with other work). 24 steps leave a margin under 5 minutes.
 DEMO_STEPS = 24
 DEMO_BATCH = 4
+EGO_TWIN = "lite_default_ego_only.pt"  # the shipped default's ego-only twin (use_infra=False)
 
 
 class UserError(Exception):
@@ -255,6 +262,19 @@ def cmd_evaluate(args) -> int:
     out = _writable_dir(args.out or ckpt.parent)
     if getattr(args, "faults", False):
         return _evaluate_faults(args, ckpt, cfg, data, out)
+    if getattr(args, "ego_ckpt", None):
+        if args.dense_ckpt or args.by_actor or args.set or args.preset:
+            raise UserError("--ego-ckpt scores both checkpoints with their stored configs; it does not "
+                            "combine with --dense-ckpt, --by-actor, --preset or --set")
+        _check_fits(Path(args.ego_ckpt), None)
+        res = _guarded(_twins, ckpt, args.ego_ckpt, data, args.split, device=_device(args.device),
+                       batch_size=args.batch_size, max_batches=args.max_batches, out_dir=out,
+                       cache_dir=args.cache_dir, data_label=args.data_label, split_file=args.split_file,
+                       strict=args.strict)
+        print("tables: " + ", ".join(str(f["markdown"]) for f in res["files"].values()))
+        if not args.no_figures:
+            _figure(ckpt, cfg, data, args.split, out, args.cache_dir, args.figure_fallback, args.split_file)
+        return 0
     res = _guarded(evaluate_checkpoint, ckpt, data, args.split, cfg=cfg, dense_ckpt=args.dense_ckpt,
                    device=_device(args.device), batch_size=args.batch_size, max_batches=args.max_batches,
                    out_dir=out, cache_dir=args.cache_dir, data_label=args.data_label,
@@ -299,33 +319,78 @@ def _figure(ckpt, cfg, data, split, out: Path, cache_dir, fallback_split=None, s
 
 
 def cmd_demo(args) -> int:
-    from .notebooks import data_root
+    from .notebooks import checkpoint_path, data_root
+    from .viz import save_qualitative_figure
 
     data = _check_data(args.data or data_root(), "train", args.split_file)
     _check_data(data, "val", args.split_file)
     out = _writable_dir(args.out or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S"))
-    cfg = _preset(args.preset, args.set)
-    # a short run: the recipe with the EMA warm-up, whatever the preset
-    train_cfg = TrainConfig.lite().replace(batch_size=args.batch_size, max_steps=args.steps, log_every=5,
-                                           seed=args.seed)
+    ckpts = [Path(args.ckpt or checkpoint_path()), Path(args.ego_ckpt or checkpoint_path(EGO_TWIN))]
+    for c in ckpts:
+        _check_fits(c, None)
     t0 = time.perf_counter()
-    _device(args.device)
+    dev = _device(args.device)
     with tempfile.TemporaryDirectory(prefix="v2xwam-demo-cache-") as cache:  # ~5 MB per sample, removed after
-        summary = _guarded(train, data, out, cfg, train_cfg, device=args.device, progress=_progress(args),
-                           cache_dir=cache, split_file=args.split_file)
-        summary.pop("trainer")
-        print(f"trained {summary['step']} steps in {time.perf_counter() - t0:.0f} s")
-        ev = argparse.Namespace(ckpt=str(out / "best.pt"), data=str(data), split="val", out=str(out),
-                                preset=None, set=[], dense_ckpt=None, device=args.device,
-                                batch_size=args.batch_size, max_batches=None, cache_dir=cache,
-                                no_figures=False, data_label=None, figure_fallback="train",
-                                split_file=args.split_file, strict=False)
-        cmd_evaluate(ev)
-    print(f"run folder: {out}\n  checkpoints: best.pt, last.pt\n"
-          "  logs: train_log.csv/.jsonl, val_log.csv/.jsonl\n"
-          f"  tables: eval_tables.md, eval_tables.json\n  figure: qualitative.png\n"
-          f"  total time {time.perf_counter() - t0:.0f} s")
+        # 1. the trained default and its ego-only twin on the val split
+        res = _guarded(_twins, *ckpts, data, "val", device=dev, batch_size=args.batch_size, out_dir=out,
+                       cache_dir=cache, verbose=False, split_file=args.split_file)
+        steps = [_load_ckpt(c)["step"] for c in ckpts]
+        print(f"The trained default ({ckpts[0].name}, {steps[0]:,d} steps) and its ego-only twin "
+              f"({ckpts[1].name}, {steps[1]:,d} steps) on the val split of {data}:\n")
+        print(table_markdown(res["contrast"]))
+        print(table_markdown(res["targets_table"]))
+        # 2. a Fig. 4-like figure: left turn, straight, right turn; with and without the message
+        rows = []
+        for c, label in zip(ckpts, ("V2X-WAM", "ego-only twin")):
+            model, cfg = model_from_checkpoint(c, None, dev)
+            val = split_loader(data, cfg, "val", cache_dir=cache, split_file=args.split_file).dataset
+            train_set = split_loader(data, cfg, "train", cache_dir=cache, split_file=args.split_file).dataset
+            rows.append((label, qualitative_panels(model, val, fallback=train_set)))
+        fig = save_qualitative_figure(None, BEVGrid(cfg.grid), out / "qualitative.png",
+                                      step=cfg.report_steps[-1], dt=cfg.step_dt, rows=rows)
+        print(f"figure: {fig}" if fig else "figure: no left/straight/right sample in this data")
+        t1 = time.perf_counter()
+        print(f"evaluated in {t1 - t0:.0f} s\n")
+        # 3. a short training run from scratch, to show the loop and its loss curve
+        cfg = _preset(args.preset, args.set)
+        train_cfg = TrainConfig.lite().replace(batch_size=args.batch_size, max_steps=args.steps, log_every=2,
+                                               seed=args.seed)
+        summary = _guarded(train, data, out / "short_run", cfg, train_cfg, device=args.device, val_split="",
+                           progress=_progress(args), cache_dir=cache, split_file=args.split_file)
+        rows = summary.pop("trainer").train_log.rows()
+        curve = _loss_curve(rows, out / "short_run_loss.png")
+        print(f"short run: {summary['step']} steps of batch {args.batch_size} from scratch in "
+              f"{time.perf_counter() - t1:.0f} s, training loss {rows[0]['loss']:.2f} -> "
+              f"{rows[-1]['loss']:.2f} (plot: {curve}). It shows the training loop; the trained model is the "
+              "one above.")
+    print(f"run folder: {out}\n  tables: eval_tables.md (default), eval_ego_only_tables.md, "
+          f"targets_tables.md (and .json)\n  figures: qualitative.png, short_run_loss.png\n"
+          f"  short run: short_run/ (last.pt, train_log.csv)\n  total time {time.perf_counter() - t0:.0f} s")
     return 0
+
+
+def _twins(ckpt, ego_ckpt, *args, **kw):
+    """:func:`~v2xwam_lite.evaluate.evaluate_twins`; a checkpoint that is not the twin is a UserError."""
+    from .evaluate import evaluate_twins
+
+    try:
+        return evaluate_twins(ckpt, ego_ckpt, *args, **kw)
+    except ValueError as e:
+        raise UserError(f"--ego-ckpt: {_first_line(e)}") from None
+
+
+def _loss_curve(rows: list[dict], path: Path) -> Path:
+    from matplotlib.figure import Figure
+
+    from .viz import training_curves
+
+    fig = Figure(figsize=(5.0, 3.2))
+    ax = fig.subplots()
+    training_curves(ax, rows, keys=("loss",))
+    ax.set_title("short run from scratch: training loss", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    return path
 
 
 def cmd_synth(args) -> int:
@@ -469,6 +534,10 @@ def _add_evaluate(sub):
     p.add_argument("--out", default=None, help="folder for the tables and figure (default: the checkpoint's)")
     p.add_argument("--dense-ckpt", default=None,
                    help="checkpoint of a dense_fusion=true model for the dense row")
+    p.add_argument("--ego-ckpt", default=None,
+                   help="also evaluate this ego-only twin of --ckpt (use_infra=false, otherwise the same "
+                        "config) on the same samples: adds the V2X vs ego-only table and the targets "
+                        "(targets_tables.md/.json, eval_ego_only_tables.md/.json)")
     p.add_argument("--batch-size", type=int, default=8, help="evaluation batch size (default 8)")
     p.add_argument("--max-batches", type=int, default=None, help="evaluate only the first N batches")
     p.add_argument("--strict", action="store_true",
@@ -496,17 +565,25 @@ def _add_evaluate(sub):
 
 def _add_demo(sub):
     p = sub.add_parser("demo",
-                       help="train, evaluate and plot the lite model on data_samples in a few minutes",
-                       description="Train the lite model for a short fixed budget on the shipped "
-                                   "data_samples (or --data), evaluate it, and write a run folder with the "
-                                   "log, checkpoints, tables and a figure.")
+                       help="evaluate the trained default and its ego-only twin, and train a short run, "
+                            "on data_samples in a few minutes",
+                       description="Evaluate the shipped default (lite_default.pt) and its ego-only twin "
+                                   "(lite_default_ego_only.pt) on the val split of data_samples (or --data): "
+                                   "the V2X vs ego-only table, the targets, a figure of a left-turn, a "
+                                   "straight and a right-turn sample for both; then train a short run from "
+                                   "scratch and plot its loss. Everything goes into one run folder.")
     _common(p, data_help="V2X-Seq-SPD layout folder (default: data_samples or $V2XWAM_DATA)")
-    _model_opts(p)
+    _model_opts(p, "lite; of the short run")
     p.set_defaults(preset="lite")
+    p.add_argument("--ckpt", default=None,
+                   help="the default to evaluate (default: data_samples/checkpoints/lite_default.pt)")
+    p.add_argument("--ego-ckpt", default=None,
+                   help=f"its ego-only twin (default: data_samples/checkpoints/{EGO_TWIN})")
     p.add_argument("--out", default=None, help="run folder (default: runs/demo-<timestamp>)")
-    p.add_argument("--steps", type=int, default=DEMO_STEPS, help=f"training steps (default {DEMO_STEPS})")
+    p.add_argument("--steps", type=int, default=DEMO_STEPS,
+                   help=f"steps of the short run (default {DEMO_STEPS})")
     p.add_argument("--batch-size", type=int, default=DEMO_BATCH, help=f"batch size (default {DEMO_BATCH})")
-    p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the short run (default 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (also: TQDM_DISABLE=1)")
     p.set_defaults(func=cmd_demo)
 

@@ -28,6 +28,8 @@ size), ``compute()`` gives a JSON-safe dict (NaN where nothing was counted) and
 """
 from __future__ import annotations
 
+import operator
+
 import numpy as np
 import torch
 
@@ -412,3 +414,81 @@ def perception_tables(result: dict) -> list:
                 "columns": cols,
                 "groups": [{"name": "actors by their centre, cells by theirs", "rows": rows}]}
     return [returns, distance]
+
+
+# --------------------------------------------------------------------------- targets
+L2_RATIO_TARGET = 0.6       # model avg L2 at most this share of the constant-velocity planner's
+IOU_GAIN_TARGET = 5.0       # points of occupied IoU the roadside message adds (default vs. ego-only twin)
+L2_SLACK_TARGET = 0.02      # metres of avg L2 the message may cost at most
+MODE_SHARE_TARGET = 5.0     # a mode counts as used when selected on at least this share of samples (%)
+MODES_USED_TARGET = 3
+EXTRAP_MOONSHOT = 0.8       # the moonshot: occupied IoU at least this share of velocity extrapolation's
+
+
+RULES = {"<=": operator.le, ">=": operator.ge, "<": operator.lt}
+
+
+def _check(name: str, measured, reference: float, rule: str, met: bool | None = None) -> dict:
+    """One target: ``measured <rule> reference`` (nan never meets it), unless ``met`` is given."""
+    measured = measured if isinstance(measured, int) else float(measured)
+    met = RULES[rule](measured, reference) if met is None else met
+    return {"target": name, "measured": measured, "reference": float(reference), "rule": rule,
+            "met": bool(met)}
+
+
+def target_checks(v2x: dict, ego_only: dict | None = None) -> list[dict]:
+    """The trained default's targets, each measured against its reference on one split.
+
+    Args:
+        v2x: :func:`~v2xwam_lite.evaluate.evaluate_model` result of the default (with diagnostics).
+        ego_only: the same for its ego-only twin (``use_infra=False``) on the same split; without
+            it the message targets are left out.
+    Returns:
+        [{"target", "measured", "reference", "rule", "met"}]. L2 in m, collision and IoU in %.
+        A comparison on an empty subset (e.g. no right-turn sample) is nan and not met. A
+        "better collision rate" on roadside-critical samples counts as met when both are 0:
+        there is nothing to improve on.
+    """
+    m, d = v2x["metrics"], v2x["diagnostics"]
+    model, cv = m["model"], m["cv"]
+    checks = [_check("avg L2 / constant velocity", model["l2_avg"] / cv["l2_avg"], L2_RATIO_TARGET, "<=")]
+    for c in ("left", "right"):
+        split = d["by_command"][c]
+        ratio = split["model"]["l2_avg"] / split["cv"]["l2_avg"] if split["samples"] else float("nan")
+        checks.append(_check(f"avg L2 / constant velocity, command {c!r} ({split['samples']} samples)",
+                             ratio, L2_RATIO_TARGET, "<="))
+    checks += [_check("collision rate (%) vs constant velocity", model["collision_avg"],
+                      cv["collision_avg"], "<="),
+               _check("occupied IoU (%) vs present occupancy held", model["iou_avg"], m["hold"]["iou_avg"],
+                      ">="),
+               _check(f"moonshot: occupied IoU (%) vs {EXTRAP_MOONSHOT:g} x velocity extrapolation",
+                      model["iou_avg"], EXTRAP_MOONSHOT * m["extrapolate"]["iou_avg"], ">=")]
+    if ego_only is not None:
+        ego = ego_only["metrics"]["model"]
+        crit, crit_ego = d["roadside_critical"], ego_only["diagnostics"]["roadside_critical"]
+        col, col_ego = crit["model"]["collision_avg"], crit_ego["model"]["collision_avg"]
+        where = f"vs ego-only ({crit['samples']} samples)"
+        checks += [_check("IoU gain of the message (points, default - ego-only)",
+                          model["iou_avg"] - ego["iou_avg"], IOU_GAIN_TARGET, ">="),
+                   _check("avg L2 cost of the message (m, default - ego-only)",
+                          model["l2_avg"] - ego["l2_avg"], L2_SLACK_TARGET, "<="),
+                   _check(f"roadside-critical avg L2 (m) {where}", crit["model"]["l2_avg"],
+                          crit_ego["model"]["l2_avg"], "<"),
+                   _check(f"roadside-critical collision rate (%) {where}", col, col_ego, "<",
+                          met=col < col_ego or col == col_ego == 0.0)]
+    ref = d["refinement"]
+    used = sum(s >= MODE_SHARE_TARGET for s in d["mode_usage"]["share"])
+    checks += [_check("refined avg L2 (m) vs preliminary", ref["refined"]["l2_avg"],
+                      ref["preliminary"]["l2_avg"], "<="),
+               _check(f"modes selected on >= {MODE_SHARE_TARGET:g} % of samples", used, MODES_USED_TARGET,
+                      ">=")]
+    return checks
+
+
+def targets_table(checks: list[dict], title: str) -> dict:
+    """:func:`target_checks` as a report table (measured, the rule, its reference, met)."""
+    rows = [{"method": c["target"], "values": [c["measured"], c["rule"], c["reference"],
+                                               "yes" if c["met"] else "no"]} for c in checks]
+    met = sum(c["met"] for c in checks)
+    return {"title": title, "columns": ["Target", "measured", "rule", "reference", "met"],
+            "groups": [{"name": f"{met} of {len(checks)} met", "rows": rows}]}

@@ -728,26 +728,44 @@ def plot_plan_and_occupancy(ax, sample: dict, outputs: dict, grid, step: int = 6
     return ax.figure
 
 
-def save_qualitative_figure(panels, grid, path, step: int = 6, dt: float = 0.5):
-    """The panels side by side, one :func:`plot_plan_and_occupancy` each, written as a PNG.
+def qualitative_figure(rows, grid, step: int = 6, dt: float = 0.5) -> Figure:
+    """Rows of :func:`plot_plan_and_occupancy` panels, one row per model, like the paper's Fig. 4.
+
+    Args:
+        rows: [(label, panels)]: ``panels`` as :func:`v2xwam_lite.evaluate.qualitative_panels`
+            returns them, ``label`` (e.g. the model's name) heads each panel of its row ("" for none).
+        grid: the BEVGrid. step, dt: as in :func:`plot_plan_and_occupancy`.
+    """
+    ncols = max(len(p) for _, p in rows)
+    fig = Figure(figsize=(4.2 * ncols, 5.0 * len(rows)))  # no pyplot state: nothing is shown or kept open
+    axes = fig.subplots(len(rows), ncols, squeeze=False)
+    for ax_row, (label, panels) in zip(axes, rows):
+        for ax, (sample, outputs, note) in zip(ax_row, panels):
+            plot_plan_and_occupancy(ax, sample, outputs, grid, step=step, dt=dt)
+            ax.set_title((f"{label}\n" if label else "") + ax.get_title() + note, fontsize=9)
+        for ax in ax_row[len(panels):]:
+            ax.set_visible(False)
+    fig.tight_layout()
+    return fig
+
+
+def save_qualitative_figure(panels, grid, path, step: int = 6, dt: float = 0.5, rows=None):
+    """:func:`qualitative_figure` of one row of panels (or of ``rows``), written as a PNG.
 
     Args:
         panels: [(sample, outputs, note)] of :func:`v2xwam_lite.evaluate.qualitative_panels`; the
             note is appended to the panel's title.
         grid: the BEVGrid. step, dt: as in :func:`plot_plan_and_occupancy`.
         path: PNG file to write.
+        rows: instead of ``panels``, [(label, panels)] drawn one row each.
     Returns:
-        ``path``, or None (nothing written) when ``panels`` is empty.
+        ``path``, or None (nothing written) when there is no panel.
     """
-    if not panels:
+    rows = rows if rows is not None else [("", panels)]
+    rows = [(label, p) for label, p in rows if p]
+    if not rows:
         return None
-    fig = Figure(figsize=(4.2 * len(panels), 5.0))  # no pyplot state: nothing is shown or kept open
-    axes = fig.subplots(1, len(panels), squeeze=False)
-    for ax, (sample, outputs, note) in zip(axes[0], panels):
-        plot_plan_and_occupancy(ax, sample, outputs, grid, step=step, dt=dt)
-        ax.set_title(ax.get_title() + note, fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    qualitative_figure(rows, grid, step=step, dt=dt).savefig(path, dpi=110)
     return path
 
 
