@@ -121,7 +121,7 @@ def test_train_then_evaluate_on_a_synthetic_spd_folder(spd_folder, tmp_path, cap
     assert "tensors differ" in _one_error_line(capsys)
 
 
-def test_demo_evaluates_a_default_and_its_ego_only_twin(spd_folder, tmp_path, capsys):
+def test_demo_evaluates_a_default_and_its_ego_only_twin(spd_folder, tmp_path, capsys, monkeypatch):
     runs = {}
     for name, extra in (("v2x", []), ("ego", ["--set", "use_infra=false"])):
         runs[name] = tmp_path / name
@@ -145,6 +145,13 @@ def test_demo_evaluates_a_default_and_its_ego_only_twin(spd_folder, tmp_path, ca
     assert len(targets) == 12 and all(isinstance(t["met"], bool) for t in targets)
     rows = json.loads((out / "targets_tables.json").read_text())["contrast"]["groups"][0]["rows"]
     assert [r["method"].split(" (")[0] for r in rows[:2]] == ["V2X-WAM", "V2X-WAM ego-only twin"]
+    # without a twin in the data folder's checkpoints/, the default is scored alone
+    monkeypatch.setenv("V2XWAM_DATA", str(spd_folder))
+    assert main(["demo", "--ckpt", str(v2x), "--preset", "tiny", "--steps", "1", "--batch-size", "2",
+                 "--out", str(tmp_path / "alone"), "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    assert "no ego-only twin at" in printed and "ego-only twin (ours" not in printed
+    assert not (tmp_path / "alone" / "eval_ego_only_tables.md").exists()
     # a twin that is not ego-only, or whose config differs in more than use_infra: one line, exit 2
     assert main(["demo", "--data", str(spd_folder), "--ckpt", str(v2x), "--ego-ckpt", str(v2x),
                  "--out", str(tmp_path / "bad"), "--no-progress"]) == 2

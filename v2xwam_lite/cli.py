@@ -326,17 +326,21 @@ def cmd_demo(args) -> int:
     _check_data(data, "val", args.split_file)
     out = _writable_dir(args.out or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S"))
     ckpts = [Path(args.ckpt or checkpoint_path()), Path(args.ego_ckpt or checkpoint_path(EGO_TWIN))]
+    if args.ego_ckpt is None and not ckpts[1].is_file():
+        print(f"no ego-only twin at {ckpts[1]}: the V2X vs ego-only contrast is left out")
+        ckpts = ckpts[:1]
     for c in ckpts:
         _check_fits(c, None)
     t0 = time.perf_counter()
     dev = _device(args.device)
     with tempfile.TemporaryDirectory(prefix="v2xwam-demo-cache-") as cache:  # ~5 MB per sample, removed after
         # 1. the trained default and its ego-only twin on the val split
-        res = _guarded(_twins, *ckpts, data, "val", device=dev, batch_size=args.batch_size, out_dir=out,
-                       cache_dir=cache, verbose=False, split_file=args.split_file)
-        steps = [_load_ckpt(c)["step"] for c in ckpts]
-        print(f"The trained default ({ckpts[0].name}, {steps[0]:,d} steps) and its ego-only twin "
-              f"({ckpts[1].name}, {steps[1]:,d} steps) on the val split of {data}:\n")
+        res = _guarded(_twins, ckpts[0], ckpts[1] if len(ckpts) > 1 else None, data, "val", device=dev,
+                       batch_size=args.batch_size, out_dir=out, cache_dir=cache, verbose=False,
+                       split_file=args.split_file)
+        names = [f"{c.name}, {_load_ckpt(c)['step']:,d} steps" for c in ckpts]
+        print(f"The trained default ({names[0]})" + (f" and its ego-only twin ({names[1]})" if len(names) > 1
+                                                     else "") + f" on the val split of {data}:\n")
         print(table_markdown(res["contrast"]))
         print(table_markdown(res["targets_table"]))
         # 2. a Fig. 4-like figure: left turn, straight, right turn; with and without the message

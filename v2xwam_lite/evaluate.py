@@ -418,26 +418,29 @@ def evaluate_twins(ckpt, ego_ckpt, data_root, split: str = "val", *, device=None
     """Evaluate a checkpoint and its ego-only twin (``use_infra=False``) on one split, and the targets.
 
     Both are scored on the same samples, with diagnostics, as :func:`evaluate_checkpoint` does.
-    Returns {"v2x": result, "ego_only": result, "contrast": table, "targets": [check],
+    ``ego_ckpt=None`` scores the default alone (its targets then leave out the message's).
+    Returns {"v2x": result, "ego_only": result or None, "contrast": table, "targets": [check],
     "targets_table": table} (see :func:`~v2xwam_lite.diagnostics.target_checks`), plus "files" when
     ``out_dir`` is given: ``eval_tables.*`` (the default), ``eval_ego_only_tables.*`` and
     ``targets_tables.*`` (the contrast and the targets).
     """
     dev = resolve_device(device)
     model, cfg = model_from_checkpoint(ckpt, None, dev)
-    ego, ego_cfg = model_from_checkpoint(ego_ckpt, None, dev)
-    if ego_cfg.use_infra:
-        raise ValueError(f"{ego_ckpt}: not an ego-only model (its config has use_infra=True)")
-    same = dataclasses.replace(ego_cfg, use_infra=True)
-    if same != cfg:
-        diff = [f.name for f in dataclasses.fields(cfg) if getattr(cfg, f.name) != getattr(same, f.name)]
-        raise ValueError(f"{ego_ckpt} is not the ego-only twin of {ckpt}: their configs also differ in "
-                         f"{', '.join(diff)}")
+    models = [("v2x", model, cfg, "V2X-WAM")]
+    if ego_ckpt is not None:
+        ego, ego_cfg = model_from_checkpoint(ego_ckpt, None, dev)
+        if ego_cfg.use_infra:
+            raise ValueError(f"{ego_ckpt}: not an ego-only model (its config has use_infra=True)")
+        same = dataclasses.replace(ego_cfg, use_infra=True)
+        if same != cfg:
+            diff = [f.name for f in dataclasses.fields(cfg) if getattr(cfg, f.name) != getattr(same, f.name)]
+            raise ValueError(f"{ego_ckpt} is not the ego-only twin of {ckpt}: their configs also differ in "
+                             f"{', '.join(diff)}")
+        models.append(("ego_only", ego, ego_cfg, "V2X-WAM ego-only twin"))
     loader = split_loader(data_root, cfg, split, batch_size, 0, cache_dir, split_file, strict)
     label = data_label or f"synthetic benchmark ({Path(data_root).name}, split {split!r})"
-    runs = {}
-    for key, m, c, name in (("v2x", model, cfg, "V2X-WAM"),
-                            ("ego_only", ego, ego_cfg, "V2X-WAM ego-only twin")):
+    runs = {"ego_only": None}
+    for key, m, c, name in models:
         runs[key] = evaluate_model(m, loader, c, device=dev, max_batches=max_batches, data_label=label,
                                    label=f"{name}, {preset_name(c)} preset (ours, EMA)", univ2x=True,
                                    diagnostics=True)
@@ -452,8 +455,9 @@ def evaluate_twins(ckpt, ego_ckpt, data_root, split: str = "val", *, device=None
         print(table_markdown(out["contrast"]))
         print(table_markdown(out["targets_table"]))
     if out_dir is not None:
-        files = {"v2x": write_report(runs["v2x"], out_dir),
-                 "ego_only": write_report(runs["ego_only"], out_dir, "eval_ego_only")}
+        files = {"v2x": write_report(runs["v2x"], out_dir)}
+        if runs["ego_only"] is not None:
+            files["ego_only"] = write_report(runs["ego_only"], out_dir, "eval_ego_only")
         d = Path(out_dir)
         js, md = d / "targets_tables.json", d / "targets_tables.md"
         js.write_text(json.dumps(json_safe({"contrast": out["contrast"], "targets": checks}), indent=2))
@@ -462,8 +466,8 @@ def evaluate_twins(ckpt, ego_ckpt, data_root, split: str = "val", *, device=None
     return out
 
 
-def contrast_table(v2x: dict, ego_only: dict, where: str) -> dict:
-    """The default against its ego-only twin and the baselines: one row each, the headline metrics."""
+def contrast_table(v2x: dict, ego_only: dict | None, where: str) -> dict:
+    """The default, its ego-only twin (when given) and the baselines: one row each, headline metrics."""
     cols = ["Method", "L2 Avg (m)", "Col. Avg (%)", "IoU Avg (%)", "IoU present (%)",
             "Roadside-critical L2 Avg (m)", "Roadside-critical Col. Avg (%)"]
 
@@ -476,16 +480,17 @@ def contrast_table(v2x: dict, ego_only: dict, where: str) -> dict:
 
     m, d = v2x["metrics"], v2x["diagnostics"]
     cv = d["roadside_critical"]["cv"]
-    rows = [model_row("V2X-WAM (ours, with the roadside message)", v2x),
-            model_row("V2X-WAM ego-only twin (ours, use_infra=False)", ego_only),
-            {"method": "Constant velocity (eq:cv_prior, rho = 1)",
-             "values": [m["cv"]["l2_avg"], m["cv"]["collision_avg"], None, None, cv["l2_avg"],
-                        cv["collision_avg"]]},
-            {"method": "Present occupancy held",
-             "values": [None, None, m["hold"]["iou_avg"], None, None, None]},
-            {"method": "Present actors extrapolated by velocity",
-             "values": [None, None, m["extrapolate"]["iou_avg"], d["present_iou"]["extrapolate"]["present"],
-                        None, None]}]
+    rows = [model_row("V2X-WAM (ours, with the roadside message)", v2x)]
+    if ego_only is not None:
+        rows.append(model_row("V2X-WAM ego-only twin (ours, use_infra=False)", ego_only))
+    rows += [{"method": "Constant velocity (eq:cv_prior, rho = 1)",
+              "values": [m["cv"]["l2_avg"], m["cv"]["collision_avg"], None, None, cv["l2_avg"],
+                         cv["collision_avg"]]},
+             {"method": "Present occupancy held",
+              "values": [None, None, m["hold"]["iou_avg"], None, None, None]},
+             {"method": "Present actors extrapolated by velocity",
+              "values": [None, None, m["extrapolate"]["iou_avg"], d["present_iou"]["extrapolate"]["present"],
+                         None, None]}]
     return {"title": f"V2X vs ego-only -- the trained default and its ego-only twin ({where})",
             "columns": cols, "groups": [{"name": "Measured here, on the synthetic benchmark", "rows": rows}]}
 
