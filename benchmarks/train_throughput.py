@@ -33,6 +33,7 @@ from torch import nn
 from torch.profiler import ProfilerActivity, profile
 
 from v2xwam_lite import ModelConfig, TrainConfig
+from v2xwam_lite.checkpoint import load_checkpoint, load_model_state
 from v2xwam_lite.cli import step_flops
 from v2xwam_lite.contract import random_batch
 from v2xwam_lite.geometry import BEVGrid
@@ -56,8 +57,8 @@ def matmul_flops_per_s(n: int = 2048, repeats: int = 5, device="cpu", dtype=torc
     return 2 * n ** 3 / best
 
 
-def make_step(cfg: ModelConfig, batch: dict, variant: str = "fp32"):
-    """A closure running one full training step of a fresh model on ``batch``.
+def make_step(cfg: ModelConfig, batch: dict, variant: str = "fp32", state: dict | None = None):
+    """A closure running one full training step of a fresh model (or of ``state``'s weights) on ``batch``.
 
     ``variant``: "fp32"; "bf16" (bfloat16 autocast of forward and loss, float32 weights);
     "channels_last" (model and BEV inputs in channels-last layout); "flush_denormal" (float32 with
@@ -65,7 +66,10 @@ def make_step(cfg: ModelConfig, batch: dict, variant: str = "fp32"):
     """
     torch.set_flush_denormal(variant == "flush_denormal")
     torch.manual_seed(0)
-    model = V2XWAM(cfg).to(batch["bev_ego"].device)
+    model = V2XWAM(cfg)
+    if state is not None:
+        load_model_state(model, state, source="--ckpt")
+    model = model.to(batch["bev_ego"].device)
     opt = build_optimizer(model, TrainConfig())
     grid = BEVGrid(cfg.grid)
     if variant == "channels_last":
@@ -107,8 +111,13 @@ def measure(name: str, batch_size: int, steps: int, device, peak: float) -> dict
             "fraction_of_matmul": flops / sec / peak, "params": sum(p.numel() for p in model.parameters())}
 
 
-def speed_options(widths, variants, batch_size: int, steps: int, device, peaks: dict) -> list[dict]:
-    """Median step time of every variant at every width, with its ratio to float32 (same run)."""
+def speed_options(widths, variants, batch_size: int, steps: int, device, peaks: dict,
+                  state: dict | None = None) -> list[dict]:
+    """Median step time of every variant at every width, with its ratio to float32 (same run).
+
+    ``state``: trained weights to start every variant from (a trained model's small values can be
+    subnormal, which a fresh one's are not); only for a single width that fits them.
+    """
     import sys
     from pathlib import Path
     sys.path.insert(0, str(Path(__file__).parent))
@@ -121,7 +130,7 @@ def speed_options(widths, variants, batch_size: int, steps: int, device, peaks: 
         flops = step_flops(V2XWAM(cfg).to(device), cfg, batch_size)
         base = None
         for v in variants:
-            model, step = make_step(cfg, batch, v)
+            model, step = make_step(cfg, batch, v, state)
             t = time.perf_counter()
             first = float(step())                      # warm-up; for compile, the compilation
             warm = time.perf_counter() - t
@@ -168,6 +177,9 @@ def main(argv=None) -> dict:
                    help="time float32, bf16 autocast and channels-last (and --compile) at each --widths")
     p.add_argument("--widths", type=int, nargs="+", default=[1, 2, 4], help="sizing widths (--speed-options)")
     p.add_argument("--compile", action="store_true", help="also time torch.compile (minutes of warm-up)")
+    p.add_argument("--ckpt", default=None,
+                   help="--speed-options: start every variant from this checkpoint's trained weights "
+                        "(one --widths value that fits them) instead of a fresh model")
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -181,10 +193,13 @@ def main(argv=None) -> dict:
     if args.speed_options:
         retain_freed_memory()                          # as the trainer runs on CPU
         variants = ["fp32", "bf16", "channels_last", "flush_denormal"] + (["compile"] if args.compile else [])
+        state = load_checkpoint(args.ckpt)["model"] if args.ckpt else None
+        if state is not None and len(args.widths) != 1:
+            p.error("--ckpt needs exactly one --widths value, the checkpoint's")
         rows = speed_options(args.widths, variants, args.lite_batch, args.steps, device,
-                             {"fp32": peak, "bf16": peak_bf16})
+                             {"fp32": peak, "bf16": peak_bf16}, state)
         result = {"matmul_gflop_s": peak / 1e9, "matmul_bf16_gflop_s": peak_bf16 / 1e9,
-                  "threads": torch.get_num_threads(), "speed_options": rows}
+                  "threads": torch.get_num_threads(), "ckpt": args.ckpt, "speed_options": rows}
         if args.json:
             with open(args.json, "w") as f:
                 json.dump(result, f, indent=2)

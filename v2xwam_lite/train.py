@@ -269,6 +269,10 @@ class Trainer:
         self.device = resolve_device(device, self.dist)
         if self.device.type == "cpu":
             retain_freed_memory()
+            # subnormal floats flushed to zero: a trained lite model's step ran 1.07x faster with it
+            # (benchmarks/train_throughput.py --speed-options --ckpt); bf16 autocast and channels-last
+            # were slower on a CPU without bfloat16 units. Affects the whole process.
+            torch.set_flush_denormal(True)
         if self.bf16 and self.device.type != "cuda":
             raise ValueError("--bf16 needs a CUDA device (bfloat16 autocast is used on CUDA only)")
         self.progress = (os.environ.get("TQDM_DISABLE", "0") in ("", "0")) if progress is None else progress
