@@ -350,3 +350,68 @@ def test_univ2x_lattice_reads_the_prediction_grid_at_its_cell_centres():
     occ[120, 64] = 1.0                                          # x = 90.6 m: beyond their 50 m
     got = M.to_univ2x_lattice(occ, paper)
     assert torch.nonzero(got).tolist() == [[150, 100], [150, 101], [151, 100], [151, 101]]
+
+
+def _outputs_and_batches(seed: int = 0, batches: int = 3, b: int = 4):
+    """Random batches of the contract and random model outputs for them (tiny config)."""
+    from v2xwam_lite.config import ModelConfig
+    from v2xwam_lite.contract import random_batch
+
+    cfg = ModelConfig.tiny()
+    g = torch.Generator().manual_seed(seed)
+    out = []
+    for k in range(batches):
+        batch = random_batch(cfg, b, agents=3, seed=seed + k)
+        outputs = {"traj": batch["traj"] + torch.randn(batch["traj"].shape, generator=g),
+                   "occ": torch.rand(batch["occ"].shape, generator=g),
+                   "flow": batch["flow"] + torch.randn(batch["flow"].shape, generator=g)}
+        out.append((outputs, batch))
+    return out
+
+
+def test_sample_tallies_reproduce_the_split_metrics_and_their_subsets():
+    pairs = _outputs_and_batches()
+    acc, tallies = M.MetricAccumulator(), M.SampleTallies()
+    for outputs, batch in pairs:
+        acc.update(outputs, batch)
+        tallies.update(outputs, batch)
+    assert len(tallies) == 12
+    whole, table = acc.compute(), tallies.table()
+    whole.pop("bytes_per_s")
+    assert table.keys() == whole.keys()
+    for k in whole:
+        assert table[k] == pytest.approx(whole[k], rel=1e-12, abs=1e-12, nan_ok=True), k
+    # the samples of the second batch alone are that batch's own split metrics
+    second = M.MetricAccumulator()
+    second.update(*pairs[1])
+    ref = second.compute()
+    sub = tallies.table(np.arange(4, 8))
+    for k in sub:
+        assert sub[k] == pytest.approx(ref[k], rel=1e-12, abs=1e-12, nan_ok=True), k
+    # a sample drawn twice weighs twice, like a batch holding it twice
+    twice = M.MetricAccumulator()
+    o, b = pairs[0]
+    twice.update(*[{k: torch.cat([v[:1], v[:1]]) for k, v in d.items() if k != "meta"} for d in (o, b)])
+    for k, v in tallies.table([0, 0]).items():
+        assert v == pytest.approx(twice.compute()[k], rel=1e-12, abs=1e-12, nan_ok=True), k
+
+
+def test_paired_bootstrap_of_a_constant_offset_is_that_offset():
+    pairs = _outputs_and_batches(seed=3)
+    exact, off = M.SampleTallies(), M.SampleTallies()
+    for outputs, batch in pairs:
+        batch = {**batch, "traj_valid": torch.ones_like(batch["traj_valid"])}
+        exact.update({**outputs, "traj": batch["traj"]}, batch)
+        shifted = batch["traj"] + torch.tensor([1.0, 0.0])          # every waypoint 1 m off: L2 = 1
+        off.update({**outputs, "traj": shifted}, batch)
+    res = M.paired_bootstrap(exact, off, "l2_avg", resamples=200, seed=0)
+    assert res["change"] == pytest.approx(1.0) and res["lo"] == pytest.approx(1.0)
+    assert res["hi"] == pytest.approx(1.0) and res["samples"] == 12
+    # a model against itself: no change, a zero-width interval
+    same = M.paired_bootstrap(off, off, "iou_avg", resamples=50)
+    assert same["change"] == 0.0 and same["lo"] == 0.0 and same["hi"] == 0.0
+    # a subset by mask, and tallies of other samples are refused
+    half = M.paired_bootstrap(exact, off, "l2_1s", resamples=20, idx=np.arange(12) < 6)
+    assert half["samples"] == 6 and half["change"] == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="same samples"):
+        M.paired_bootstrap(exact, M.SampleTallies(), "l2_avg")

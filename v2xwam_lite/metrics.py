@@ -447,6 +447,110 @@ class MetricAccumulator:
         return table
 
 
+# --------------------------------------------------------------------------- resampling over samples
+TALLY_KEYS = {"outputs": ("traj", "occ", "flow"),
+              "batch": ("traj", "traj_valid", "agents", "agents_valid", "occ", "world_valid", "flow",
+                        "flow_valid")}
+
+
+class SampleTallies:
+    """Each sample's share of every :class:`MetricAccumulator` sum, so the metrics of any subset
+    or resample of the samples can be recomputed exactly.
+
+    Every Sec. 4.1.3 metric is a ratio of sums over samples (L2 errors over valid steps,
+    colliding over counted samples, intersections over unions, flow errors over cells). A
+    sample's share is what :class:`MetricAccumulator` adds when given that sample alone;
+    :meth:`table` adds the shares of the chosen samples and divides as the accumulator does, so
+    ``table()`` over all samples is ``MetricAccumulator.compute()`` on the same batches (without
+    ``bytes_per_s``). :func:`paired_bootstrap` resamples two models' tallies of the same samples.
+    """
+
+    def __init__(self, steps=DEFAULT_STEPS, dt: float = 0.5, threshold: float = 0.30):
+        self.steps, self.dt, self.threshold = tuple(steps), dt, threshold
+        self.parts: dict[str, list] = {}
+        self.ids: list[tuple] = []
+        self._stacked: dict | None = None
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def update(self, outputs: dict, batch: dict) -> None:
+        """Add one batch (the keys :class:`MetricAccumulator` reads), sample by sample."""
+        B = int(batch["traj"].shape[0])
+        meta = batch.get("meta") or {}
+        for i in range(B):
+            acc = MetricAccumulator(self.steps, self.dt, self.threshold)
+            acc.update({k: outputs[k][i:i + 1] for k in TALLY_KEYS["outputs"]},
+                       {k: batch[k][i:i + 1] for k in TALLY_KEYS["batch"]})
+            part = {"l2_err": acc.l2.err_sum, "l2_count": acc.l2.count,
+                    **{f"col_{k}": v for k, v in acc.col.sums.items()},
+                    "iou_inter": [acc.iou.inter[s] for s in self.steps],
+                    "iou_union": [acc.iou.union[s] for s in self.steps],
+                    "epe_err": [acc.epe.err[s] for s in self.steps],
+                    "epe_count": [acc.epe.count[s] for s in self.steps]}
+            for k, v in part.items():
+                self.parts.setdefault(k, []).append(np.asarray(v, dtype=np.float64))
+            self._stacked = None
+            self.ids.append(tuple(meta[k][i] for k in sorted(meta) if isinstance(meta[k], (list, tuple))))
+
+    def _sums(self, idx) -> dict:
+        if self._stacked is None:
+            self._stacked = {k: np.stack(v) for k, v in self.parts.items()}
+        return {k: v[idx].sum(0) for k, v in self._stacked.items()}
+
+    def table(self, idx=None) -> dict:
+        """The flat metric table (l2_*, collision_*, iou_*, epe_*) of the samples ``idx``.
+
+        ``idx``: sample indices, repeats allowed (a bootstrap resample), or a boolean mask;
+        None: all samples.
+        """
+        if not self.ids:
+            raise ValueError("SampleTallies.table: no sample was added")
+        idx = np.arange(len(self)) if idx is None else np.asarray(idx)
+        s = self._sums(idx)
+        acc = MetricAccumulator(self.steps, self.dt, self.threshold)
+        acc.l2.err_sum, acc.l2.count = s["l2_err"], s["l2_count"]
+        acc.col.sums = {k[4:]: v for k, v in s.items() if k.startswith("col_")}
+        for j, step in enumerate(self.steps):
+            acc.iou.inter[step], acc.iou.union[step] = s["iou_inter"][j], s["iou_union"][j]
+            acc.epe.err[step], acc.epe.count[step] = s["epe_err"][j], s["epe_count"][j]
+        out = acc.compute()
+        out.pop("bytes_per_s")
+        return out
+
+
+def paired_bootstrap(base: SampleTallies, other: SampleTallies, metric: str, resamples: int = 1000,
+                     seed: int = 0, level: float = 0.95, idx=None) -> dict:
+    """Change of ``metric`` from ``base`` to ``other`` on the same samples, with a bootstrap interval.
+
+    Both tallies must hold the same samples in the same order (same ids). Each resample draws
+    samples with replacement (from ``idx``, a subset, when given), the same draw for both models,
+    and recomputes the metric of each as the split metric is computed (ratios of sums), so the
+    interval is of the difference of two paired split-level metrics.
+
+    Returns:
+        {"change": other - base on the samples themselves, "lo", "hi": the percentile interval at
+        ``level``, "resamples", "samples"}; nan where the metric is undefined on the samples.
+    """
+    if base.ids != other.ids:
+        raise ValueError("paired_bootstrap: the two tallies do not hold the same samples in the same order")
+    pool = np.arange(len(base)) if idx is None else np.asarray(idx)
+    if pool.dtype == bool:
+        pool = np.flatnonzero(pool)
+    change = other.table(pool)[metric] - base.table(pool)[metric]
+    rng = np.random.default_rng(seed)
+    draws = []
+    for _ in range(resamples):
+        pick = pool[rng.integers(0, len(pool), len(pool))]
+        draws.append(other.table(pick)[metric] - base.table(pick)[metric])
+    draws = np.asarray(draws, dtype=np.float64)
+    draws = draws[np.isfinite(draws)]
+    a = (1.0 - level) / 2.0
+    lo, hi = (np.quantile(draws, [a, 1.0 - a]) if len(draws) else (math.nan, math.nan))
+    return {"change": float(change), "lo": float(lo), "hi": float(hi), "resamples": int(resamples),
+            "samples": int(len(pool))}
+
+
 # --------------------------------------------------------------------------- the UniV2X protocol
 def interpolate_track_gaps(boxes, valid) -> tuple[torch.Tensor, torch.Tensor]:
     """Boxes of the steps a track misses between two of its annotated steps, interpolated linearly.
