@@ -394,6 +394,13 @@ def test_sample_tallies_reproduce_the_split_metrics_and_their_subsets():
     twice.update(*[{k: torch.cat([v[:1], v[:1]]) for k, v in d.items() if k != "meta"} for d in (o, b)])
     for k, v in tallies.table([0, 0]).items():
         assert v == pytest.approx(twice.compute()[k], rel=1e-12, abs=1e-12, nan_ok=True), k
+    # on a subset of the cells, the IoU is SubsetIoUAccumulator's
+    sub_tallies, sub_acc = M.SampleTallies(cells="occ_roadside_only"), M.SubsetIoUAccumulator()
+    for outputs, batch in pairs:
+        sub_tallies.update(outputs, batch)
+        sub_acc.update(outputs["occ"], batch["occ"], batch["occ_roadside_only"], batch["world_valid"])
+    assert sub_tallies.table()["iou_avg"] == pytest.approx(sub_acc.compute()["avg"], rel=1e-12)
+    assert sub_tallies.table()["l2_avg"] == pytest.approx(whole["l2_avg"], rel=1e-12)
 
 
 def test_paired_bootstrap_of_a_constant_offset_is_that_offset():

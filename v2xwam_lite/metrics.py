@@ -463,10 +463,15 @@ class SampleTallies:
     :meth:`table` adds the shares of the chosen samples and divides as the accumulator does, so
     ``table()`` over all samples is ``MetricAccumulator.compute()`` on the same batches (without
     ``bytes_per_s``). :func:`paired_bootstrap` resamples two models' tallies of the same samples.
+
+    ``cells``: a batch key of a (B, T, X, Y) bool mask of some actors' cells (``occ_roadside_only``,
+    ``occ_ego_seen``, ``flow_valid`` for the moving ones); the IoU shares are then those of
+    :class:`SubsetIoUAccumulator` on that subset, the other metrics are unchanged.
     """
 
-    def __init__(self, steps=DEFAULT_STEPS, dt: float = 0.5, threshold: float = 0.30):
-        self.steps, self.dt, self.threshold = tuple(steps), dt, threshold
+    def __init__(self, steps=DEFAULT_STEPS, dt: float = 0.5, threshold: float = 0.30,
+                 cells: str | None = None):
+        self.steps, self.dt, self.threshold, self.cells = tuple(steps), dt, threshold, cells
         self.parts: dict[str, list] = {}
         self.ids: list[tuple] = []
         self._stacked: dict | None = None
@@ -482,10 +487,15 @@ class SampleTallies:
             acc = MetricAccumulator(self.steps, self.dt, self.threshold)
             acc.update({k: outputs[k][i:i + 1] for k in TALLY_KEYS["outputs"]},
                        {k: batch[k][i:i + 1] for k in TALLY_KEYS["batch"]})
+            iou = acc.iou
+            if self.cells is not None:
+                iou = SubsetIoUAccumulator(self.steps, self.dt, self.threshold).update(
+                    outputs["occ"][i:i + 1], batch["occ"][i:i + 1], batch[self.cells][i:i + 1],
+                    batch["world_valid"][i:i + 1])
             part = {"l2_err": acc.l2.err_sum, "l2_count": acc.l2.count,
                     **{f"col_{k}": v for k, v in acc.col.sums.items()},
-                    "iou_inter": [acc.iou.inter[s] for s in self.steps],
-                    "iou_union": [acc.iou.union[s] for s in self.steps],
+                    "iou_inter": [iou.inter[s] for s in self.steps],
+                    "iou_union": [iou.union[s] for s in self.steps],
                     "epe_err": [acc.epe.err[s] for s in self.steps],
                     "epe_count": [acc.epe.count[s] for s in self.steps]}
             for k, v in part.items():
