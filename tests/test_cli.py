@@ -131,8 +131,9 @@ def test_demo_evaluates_a_default_and_its_ego_only_twin(spd_folder, tmp_path, ca
     v2x, ego = runs["v2x"] / "last.pt", runs["ego"] / "last.pt"
     capsys.readouterr()
     out = tmp_path / "demo"
-    assert main(["demo", "--data", str(spd_folder), "--ckpt", str(v2x), "--ego-ckpt", str(ego), "--preset",
-                 "tiny", "--steps", "2", "--batch-size", "2", "--out", str(out), "--no-progress"]) == 0
+    assert main(["demo", "--data", str(spd_folder), "--ckpt", str(v2x), "--ego-only-ckpt", str(ego),
+                 "--preset", "tiny", "--steps", "2", "--batch-size", "2", "--out", str(out),
+                 "--no-progress"]) == 0
     printed = capsys.readouterr().out
     lead = [line for line in printed.splitlines() if not line.startswith("SPDDataset(")][0]
     assert lead.startswith("The trained default (last.pt, 2 steps) and its ego-only twin (last.pt, 2 steps)")
@@ -153,10 +154,10 @@ def test_demo_evaluates_a_default_and_its_ego_only_twin(spd_folder, tmp_path, ca
     assert "no ego-only twin at" in printed and "ego-only twin (ours" not in printed
     assert not (tmp_path / "alone" / "eval_ego_only_tables.md").exists()
     # a twin that is not ego-only, or whose config differs in more than use_infra: one line, exit 2
-    assert main(["demo", "--data", str(spd_folder), "--ckpt", str(v2x), "--ego-ckpt", str(v2x),
+    assert main(["demo", "--data", str(spd_folder), "--ckpt", str(v2x), "--ego-only-ckpt", str(v2x),
                  "--out", str(tmp_path / "bad"), "--no-progress"]) == 2
     assert "not an ego-only model" in _one_error_line(capsys)
-    assert main(["evaluate", "--data", str(spd_folder), "--ckpt", str(v2x), "--ego-ckpt", str(ego),
+    assert main(["evaluate", "--data", str(spd_folder), "--ckpt", str(v2x), "--ego-only-ckpt", str(ego),
                  "--out", str(tmp_path / "ev"), "--no-figures", "--by-actor"]) == 2
     assert "does not combine" in _one_error_line(capsys)
 

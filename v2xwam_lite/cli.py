@@ -262,12 +262,12 @@ def cmd_evaluate(args) -> int:
     out = _writable_dir(args.out or ckpt.parent)
     if getattr(args, "faults", False):
         return _evaluate_faults(args, ckpt, cfg, data, out)
-    if getattr(args, "ego_ckpt", None):
+    if getattr(args, "ego_only_ckpt", None):
         if args.dense_ckpt or args.by_actor or args.set or args.preset:
-            raise UserError("--ego-ckpt scores both checkpoints with their stored configs; it does not "
+            raise UserError("--ego-only-ckpt scores both checkpoints with their stored configs; it does not "
                             "combine with --dense-ckpt, --by-actor, --preset or --set")
-        _check_fits(Path(args.ego_ckpt), None)
-        res = _guarded(_twins, ckpt, args.ego_ckpt, data, args.split, device=_device(args.device),
+        _check_fits(Path(args.ego_only_ckpt), None)
+        res = _guarded(_twins, ckpt, args.ego_only_ckpt, data, args.split, device=_device(args.device),
                        batch_size=args.batch_size, max_batches=args.max_batches, out_dir=out,
                        cache_dir=args.cache_dir, data_label=args.data_label, split_file=args.split_file,
                        strict=args.strict)
@@ -325,8 +325,8 @@ def cmd_demo(args) -> int:
     data = _check_data(args.data or data_root(), "train", args.split_file)
     _check_data(data, "val", args.split_file)
     out = _writable_dir(args.out or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S"))
-    ckpts = [Path(args.ckpt or checkpoint_path()), Path(args.ego_ckpt or checkpoint_path(EGO_TWIN))]
-    if args.ego_ckpt is None and not ckpts[1].is_file():
+    ckpts = [Path(args.ckpt or checkpoint_path()), Path(args.ego_only_ckpt or checkpoint_path(EGO_TWIN))]
+    if args.ego_only_ckpt is None and not ckpts[1].is_file():
         print(f"no ego-only twin at {ckpts[1]}: the V2X vs ego-only contrast is left out")
         ckpts = ckpts[:1]
     for c in ckpts:
@@ -380,7 +380,7 @@ def _twins(ckpt, ego_ckpt, *args, **kw):
     try:
         return evaluate_twins(ckpt, ego_ckpt, *args, **kw)
     except ValueError as e:
-        raise UserError(f"--ego-ckpt: {_first_line(e)}") from None
+        raise UserError(f"--ego-only-ckpt: {_first_line(e)}") from None
 
 
 def _loss_curve(rows: list[dict], path: Path) -> Path:
@@ -538,7 +538,7 @@ def _add_evaluate(sub):
     p.add_argument("--out", default=None, help="folder for the tables and figure (default: the checkpoint's)")
     p.add_argument("--dense-ckpt", default=None,
                    help="checkpoint of a dense_fusion=true model for the dense row")
-    p.add_argument("--ego-ckpt", default=None,
+    p.add_argument("--ego-only-ckpt", default=None,
                    help="also evaluate this ego-only twin of --ckpt (use_infra=false, otherwise the same "
                         "config) on the same samples: adds the V2X vs ego-only table and the targets "
                         "(targets_tables.md/.json, eval_ego_only_tables.md/.json)")
@@ -581,7 +581,7 @@ def _add_demo(sub):
     p.set_defaults(preset="lite")
     p.add_argument("--ckpt", default=None,
                    help="the default to evaluate (default: data_samples/checkpoints/lite_default.pt)")
-    p.add_argument("--ego-ckpt", default=None,
+    p.add_argument("--ego-only-ckpt", default=None,
                    help=f"its ego-only twin (default: data_samples/checkpoints/{EGO_TWIN})")
     p.add_argument("--out", default=None, help="run folder (default: runs/demo-<timestamp>)")
     p.add_argument("--steps", type=int, default=DEMO_STEPS,
