@@ -403,6 +403,19 @@ def test_sample_tallies_reproduce_the_split_metrics_and_their_subsets():
     assert sub_tallies.table()["l2_avg"] == pytest.approx(whole["l2_avg"], rel=1e-12)
 
 
+def test_sample_tallies_survive_a_save_and_load(tmp_path):
+    tallies = M.SampleTallies(cells="flow_valid")
+    for outputs, batch in _outputs_and_batches(seed=5, batches=2):
+        tallies.update(outputs, batch)
+    tallies.save(tmp_path / "t.npz")
+    back = M.SampleTallies.load(tmp_path / "t.npz")
+    assert back.ids == tallies.ids and back.cells == "flow_valid" and back.steps == tallies.steps
+    assert back.table([1, 2, 2]) == tallies.table([1, 2, 2])
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="bad.npz"):
+        M.SampleTallies.load(tmp_path / "bad.npz")
+
+
 def test_paired_bootstrap_of_a_constant_offset_is_that_offset():
     pairs = _outputs_and_batches(seed=3)
     exact, off = M.SampleTallies(), M.SampleTallies()

@@ -501,7 +501,32 @@ class SampleTallies:
             for k, v in part.items():
                 self.parts.setdefault(k, []).append(np.asarray(v, dtype=np.float64))
             self._stacked = None
-            self.ids.append(tuple(meta[k][i] for k in sorted(meta) if isinstance(meta[k], (list, tuple))))
+            self.ids.append(tuple(str(meta[k][i]) for k in sorted(meta)
+                                  if isinstance(meta[k], (list, tuple))))
+
+    def save(self, path) -> None:
+        """Write the shares, sample ids and settings to an ``.npz`` file (atomically)."""
+        from pathlib import Path
+
+        path = Path(path)
+        arrays = {f"part_{k}": np.stack(v) for k, v in self.parts.items()}
+        tmp = path.with_name(path.name + ".tmp.npz")
+        np.savez(tmp, ids=np.asarray(self.ids, dtype=str), steps=np.asarray(self.steps),
+                 settings=np.asarray([self.dt, self.threshold]), cells=np.asarray(self.cells or ""), **arrays)
+        tmp.replace(path)
+
+    @classmethod
+    def load(cls, path) -> "SampleTallies":
+        """The tallies :meth:`save` wrote; an unreadable file raises ValueError naming it."""
+        try:
+            with np.load(path) as f:
+                dt, threshold = (float(v) for v in f["settings"])
+                out = cls(tuple(int(v) for v in f["steps"]), dt, threshold, str(f["cells"]) or None)
+                out.ids = [tuple(row) for row in f["ids"].tolist()]
+                out.parts = {k[5:]: list(f[k]) for k in f.files if k.startswith("part_")}
+        except (OSError, KeyError, ValueError) as e:
+            raise ValueError(f"{path}: not a SampleTallies file ({e})") from None
+        return out
 
     def _sums(self, idx) -> dict:
         if self._stacked is None:
