@@ -435,3 +435,8 @@ def test_paired_bootstrap_of_a_constant_offset_is_that_offset():
     assert half["samples"] == 6 and half["change"] == pytest.approx(1.0)
     with pytest.raises(ValueError, match="same samples"):
         M.paired_bootstrap(exact, M.SampleTallies(), "l2_avg")
+    # two seed pairs: the change is their mean (1 m and 0 m off -> 0.5 m)
+    pair = M.paired_bootstrap([exact, exact], [off, exact], "l2_avg", resamples=20)
+    assert pair["change"] == pytest.approx(0.5) and pair["lo"] == pytest.approx(0.5)
+    both = M.paired_bootstrap(exact, off, ("l2_avg", "iou_avg"), resamples=20)
+    assert both["l2_avg"]["change"] == pytest.approx(1.0) and both["iou_avg"]["change"] == 0.0

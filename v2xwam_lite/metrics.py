@@ -554,36 +554,49 @@ class SampleTallies:
         return out
 
 
-def paired_bootstrap(base: SampleTallies, other: SampleTallies, metric: str, resamples: int = 1000,
-                     seed: int = 0, level: float = 0.95, idx=None) -> dict:
+def paired_bootstrap(base, other, metric: str, resamples: int = 1000, seed: int = 0, level: float = 0.95,
+                     idx=None) -> dict:
     """Change of ``metric`` from ``base`` to ``other`` on the same samples, with a bootstrap interval.
 
-    Both tallies must hold the same samples in the same order (same ids). Each resample draws
-    samples with replacement (from ``idx``, a subset, when given), the same draw for both models,
-    and recomputes the metric of each as the split metric is computed (ratios of sums), so the
-    interval is of the difference of two paired split-level metrics.
+    ``base`` and ``other`` are :class:`SampleTallies` of the same samples in the same order (same
+    ids), or equally long lists of them (one pair per seed: the change is then the mean over the
+    pairs). Each resample draws samples with replacement (from ``idx``, a subset given as indices
+    or a boolean mask, when given), the same draw for every model, and recomputes each model's
+    metric as the split metric is computed (ratios of sums), so the interval is that of the
+    (seed-mean) difference of paired split-level metrics.
+
+    ``metric``: one metric name, or several (one resampling for all; a dict per name is returned).
 
     Returns:
         {"change": other - base on the samples themselves, "lo", "hi": the percentile interval at
         ``level``, "resamples", "samples"}; nan where the metric is undefined on the samples.
     """
-    if base.ids != other.ids:
-        raise ValueError("paired_bootstrap: the two tallies do not hold the same samples in the same order")
-    pool = np.arange(len(base)) if idx is None else np.asarray(idx)
+    bases = base if isinstance(base, (list, tuple)) else [base]
+    others = other if isinstance(other, (list, tuple)) else [other]
+    if len(bases) != len(others) or not bases:
+        raise ValueError(f"paired_bootstrap: {len(bases)} base and {len(others)} other tallies; pair them")
+    if any(t.ids != bases[0].ids for t in bases + others):
+        raise ValueError("paired_bootstrap: the tallies do not hold the same samples in the same order")
+    pool = np.arange(len(bases[0])) if idx is None else np.asarray(idx)
     if pool.dtype == bool:
         pool = np.flatnonzero(pool)
-    change = other.table(pool)[metric] - base.table(pool)[metric]
+    names = (metric,) if isinstance(metric, str) else tuple(metric)
+
+    def change(pick) -> np.ndarray:
+        tables = [(b.table(pick), o.table(pick)) for b, o in zip(bases, others)]
+        return np.asarray([np.mean([to[m] - tb[m] for tb, to in tables]) for m in names])
+
     rng = np.random.default_rng(seed)
-    draws = []
-    for _ in range(resamples):
-        pick = pool[rng.integers(0, len(pool), len(pool))]
-        draws.append(other.table(pick)[metric] - base.table(pick)[metric])
-    draws = np.asarray(draws, dtype=np.float64)
-    draws = draws[np.isfinite(draws)]
+    draws = np.stack([change(pool[rng.integers(0, len(pool), len(pool))]) for _ in range(resamples)])
+    full = change(pool)
     a = (1.0 - level) / 2.0
-    lo, hi = (np.quantile(draws, [a, 1.0 - a]) if len(draws) else (math.nan, math.nan))
-    return {"change": float(change), "lo": float(lo), "hi": float(hi), "resamples": int(resamples),
-            "samples": int(len(pool))}
+    out = {}
+    for j, m in enumerate(names):
+        d = draws[:, j][np.isfinite(draws[:, j])]
+        lo, hi = np.quantile(d, [a, 1.0 - a]) if len(d) else (math.nan, math.nan)
+        out[m] = {"change": float(full[j]), "lo": float(lo), "hi": float(hi), "resamples": int(resamples),
+                  "samples": int(len(pool))}
+    return out[metric] if isinstance(metric, str) else out
 
 
 # --------------------------------------------------------------------------- the UniV2X protocol
