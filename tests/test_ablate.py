@@ -14,12 +14,17 @@ from v2xwam_lite.ablate import (
     PAPER_TABLE4,
     directions,
     evaluate_checkpoints,
+    interaction_samples,
+    intervals,
     mean_spread,
     run_ablations,
+    score_suite,
     slug,
     summarize,
     table_markdown,
+    targeted_directions,
     variant_config,
+    verdict,
 )
 from v2xwam_lite.cli import main
 from v2xwam_lite.geometry import BEVGrid
@@ -65,9 +70,9 @@ def test_mean_and_spread_over_seeds():
 
 
 def test_suite_writes_table_and_checkpoints_and_resumes(spd_folder, tmp_path):
-    variants = ["Ego Only", FULL]
+    variants = ["Ego Only", "w/o Reliability", FULL]
     res = run_ablations(spd_folder, tmp_path, seeds=(0,), variants=variants, base=TINY, steps=2,
-                        log=lambda *_: None)
+                        log=lambda *_: None, resamples=20)
     assert list(res["table"]) == variants
     for v in variants:
         ck = tmp_path / "checkpoints" / f"{slug(v)}_s0.pt"
@@ -76,14 +81,36 @@ def test_suite_writes_table_and_checkpoints_and_resumes(spd_folder, tmp_path):
         assert stored["use_infra"] == (v != "Ego Only")
     table_json = (tmp_path / "ablation.json").read_text()
     assert json.loads(table_json)["budget"]["steps"] == 2
+    stored = json.loads(table_json)
+    assert set(stored["directions"]) == {"Ego Only", "w/o Reliability"}
+    assert "decided_by" in stored["directions"]["Ego Only"]["l2_avg"]
+    assert "95 % paired bootstrap interval" in (tmp_path / "ablation.md").read_text()
     assert str(tmp_path) not in table_json and str(spd_folder) not in table_json  # names, not paths
     done = tmp_path / "ego_only_s0" / "metrics.json"
     stamp = done.stat().st_mtime_ns
     run_ablations(spd_folder, tmp_path, seeds=(0,), variants=variants, base=TINY, steps=2,
-                  log=lambda *_: None)
+                  log=lambda *_: None, resamples=20)
     assert done.stat().st_mtime_ns == stamp  # a finished run is read back, not retrained
     with pytest.raises(FileNotFoundError, match="wo_action_conditioning_s0.pt"):
         evaluate_checkpoints(tmp_path / "checkpoints", spd_folder)
+    # per-sample tallies of both runs, their paired intervals and the targeted verdicts
+    scored = score_suite(tmp_path, spd_folder, seeds=(0,), variants=variants, log=lambda *_: None)
+    n = len(scored["tallies"][(FULL, 0)]["all"])
+    clean = {"all", "roadside_only", "moving"}
+    assert set(scored["tallies"][("Ego Only", 0)]) == clean
+    faulted = clean | {"fault delay_0.5s", "fault calib_1m"}    # the full model and w/o Reliability
+    assert set(scored["tallies"][(FULL, 0)]) == set(scored["tallies"][("w/o Reliability", 0)]) == faulted
+    assert scored["flags"]["interaction"].shape == (n,)
+    ref = json.loads(done.read_text())["metrics"]["l2_avg"]
+    assert scored["tallies"][("Ego Only", 0)]["all"].table()["l2_avg"] == pytest.approx(ref, rel=1e-6)
+    ivals = intervals(scored, seeds=(0,), resamples=50)
+    whole = ivals["Ego Only"]["all"]["l2_avg"]
+    assert whole["lo"] <= whole["change"] <= whole["hi"] and whole["samples"] == n and whole["margin"] == 0.0
+    assert set(targeted_directions(ivals).get("Ego Only", {})) <= {"roadside_critical", "roadside_only"}
+    assert set(targeted_directions(ivals)["w/o Reliability"]) == {"fault delay_0.5s", "fault calib_1m"}
+    stamp = (tmp_path / "tallies" / "ego_only_s0_all.npz").stat().st_mtime_ns
+    score_suite(tmp_path, spd_folder, seeds=(0,), variants=variants, log=lambda *_: None)
+    assert (tmp_path / "tallies" / "ego_only_s0_all.npz").stat().st_mtime_ns == stamp  # read back
 
 
 def test_cli_rejects_an_unknown_variant(spd_folder, tmp_path, capsys):
@@ -108,3 +135,32 @@ def test_directions_compare_signs_beyond_the_spread():
     table = {"Ego Only": row(1.2, 20.0, spread=0.05), FULL: row(1.3, 20.0, spread=0.05)}
     assert abs(1.2 - 1.3) > 0.05 + 0.05
     assert directions(table)["Ego Only"]["l2_avg"]["ours"] == "within spread"
+
+
+def test_verdict_needs_both_the_spread_and_the_interval_to_exclude_zero():
+    # paper: Ego Only has a higher L2 than the full model (worse)
+    assert verdict("Ego Only", "l2_avg", 0.3, 0.1, (0.1, 0.5))["decided_by"] == "both"
+    assert verdict("Ego Only", "l2_avg", 0.3, 0.1, (0.1, 0.5))["holds"]
+    inside = verdict("Ego Only", "l2_avg", 0.3, 0.1, (-0.05, 0.5))
+    assert inside["ours"] == "within interval" and not inside["holds"] and inside["decided_by"] == "interval"
+    spread = verdict("Ego Only", "l2_avg", 0.3, 0.4, (0.1, 0.5))
+    assert spread["ours"] == "within spread" and spread["decided_by"] == "seed spread"
+    reversed_ = verdict("Ego Only", "l2_2s", -0.3, 0.1, (-0.5, -0.1))  # a horizon takes the avg's direction
+    assert reversed_["ours"] == "better" and reversed_["paper"] == "worse" and not reversed_["holds"]
+    higher = verdict("Ego Only", "iou_avg", -2.0, 0.5, (-3.0, -1.0))  # lower IoU is worse
+    assert higher["ours"] == "worse" and higher["holds"]
+
+
+def test_interaction_samples_by_hand():
+    b = random_batch(TINY, 3, agents=2)
+    b["traj"] = torch.zeros_like(b["traj"])
+    b["traj"][..., 0] = torch.arange(1, b["traj"].shape[1] + 1, dtype=torch.float32) * 2.0  # 2 m per step
+    b["traj_valid"] = torch.ones_like(b["traj_valid"])
+    b["agents"] = torch.zeros_like(b["agents"])
+    b["agents"][..., 1] = 40.0                       # every actor far to the left ...
+    b["agents_valid"] = torch.ones_like(b["agents_valid"])
+    b["agents"][0, 1, 0, :2] = torch.tensor([4.0, 3.0])   # sample 0: 3 m beside the ego at step 2
+    b["agents"][1, 7, 0, :2] = torch.tensor([16.0, 1.0])  # sample 1: close, but at step 8 (after 3 s)
+    b["agents"][2, 1, 0, :2] = torch.tensor([4.0, 1.0])   # sample 2: close, but an invalid entry
+    b["agents_valid"][2, 1, 0] = False
+    assert interaction_samples(b).tolist() == [True, False, False]

@@ -20,9 +20,15 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Subset
+
 from .checkpoint import export_weights
 from .config import AugmentConfig, ModelConfig, TrainConfig
-from .evaluate import evaluate_model, model_from_checkpoint, split_loader
+from .data import collate
+from .evaluate import OCC_THRESHOLD, evaluate_model, json_safe, model_from_checkpoint, split_loader
+from .metrics import SampleTallies, paired_bootstrap
 from .train import train
 
 FULL = "V2X-WAM (full)"
@@ -51,6 +57,8 @@ PER_HORIZON = tuple(f"{m}_{s}s" for m in ("l2", "collision", "iou", "epe") for s
 DEFAULT_STEPS = 500
 # the default checkpoint's learning rate (README): 10x the paper's 2e-4, for CPU-sized budgets
 DEFAULT_LR = 2e-3
+BOOTSTRAP_RESAMPLES = 1000   # paired bootstrap over the val samples (intervals)
+BOOTSTRAP_SEED = 0
 
 
 def slug(variant: str) -> str:
@@ -154,10 +162,16 @@ def table_markdown(table: dict, title: str) -> str:
 
 def run_ablations(data_root, out_dir, *, seeds=(0, 1), variants=None, base: ModelConfig | None = None,
                   steps: int = DEFAULT_STEPS, lr: float = DEFAULT_LR, val_split: str = "val", cache_dir=None,
-                  device=None, progress: bool | None = False, log=print, split_file=None) -> dict:
+                  device=None, progress: bool | None = False, log=print, split_file=None,
+                  resamples: int = BOOTSTRAP_RESAMPLES) -> dict:
     """Retrain and score every variant for every seed; write ``ablation.json`` and ``ablation.md``.
 
-    ``split_file``: the cooperative split JSON, when not inside ``data_root``.
+    ``split_file``: the cooperative split JSON, when not inside ``data_root``. ``resamples``: of
+    the paired bootstrap.
+
+    With the full model among the variants, every run is also scored per sample
+    (:func:`score_suite`), and the result gains "intervals" (:func:`intervals`), "directions"
+    (:func:`directions` with them) and "targeted" (:func:`targeted_directions`).
 
     Returns:
         {"runs": [run_variant results], "table": summarize(runs), "budget": {...}, "files": [...]}.
@@ -179,8 +193,16 @@ def run_ablations(data_root, out_dir, *, seeds=(0, 1), variants=None, base: Mode
              f"split {val_split!r}; {steps} steps x batch {budget['batch_size']} each, seeds "
              f"{', '.join(map(str, seeds))}; mean ± half-range over seeds)")
     result = {"runs": runs, "table": table, "budget": budget}
-    (out / "ablation.json").write_text(json.dumps(result, indent=1))
-    (out / "ablation.md").write_text(table_markdown(table, title))
+    text = table_markdown(table, title)
+    if FULL in table:
+        scored = score_suite(out, data_root, seeds, val_split, cache_dir, split_file, variants=variants,
+                             log=log)
+        ivals = intervals(scored, seeds, resamples)
+        result.update(intervals=ivals, directions=directions(table, ivals),
+                      targeted=targeted_directions(ivals))
+        text += "\n" + changes_markdown(result["directions"], result["targeted"], resamples)
+    (out / "ablation.json").write_text(json.dumps(json_safe(result), indent=1))
+    (out / "ablation.md").write_text(text)
     result["files"] = [str(out / "ablation.json"), str(out / "ablation.md")]
     return result
 
@@ -189,19 +211,59 @@ def run_ablations(data_root, out_dir, *, seeds=(0, 1), variants=None, base: Mode
 HIGHER_IS_BETTER = {"l2_avg": False, "collision_avg": False, "iou_avg": True, "epe_avg": False}
 
 
-def directions(table: dict) -> dict:
+def paper_direction(variant: str, metric: str) -> str:
+    """"worse", "better" or "equal": the paper's Table 4 change of ``metric``'s average (a horizon
+    metric such as ``iou_2s`` takes the direction of ``iou_avg``) from the full model to ``variant``."""
+    avg = metric.split("_")[0] + "_avg"
+    k = METRICS.index(avg)
+    sign = -1.0 if HIGHER_IS_BETTER[avg] else 1.0  # sign * change > 0 means worse
+    p = sign * (PAPER_TABLE4[variant][k] - PAPER_TABLE4[FULL][k])
+    return "worse" if p > 0 else "better" if p < 0 else "equal"
+
+
+def verdict(variant: str, metric: str, change: float, margin: float, interval=None) -> dict:
+    """One direction: the paper's, ours, and whether it holds.
+
+    Ours is "worse" or "better" when the change exceeds the seed margin (the two rows' half-ranges
+    summed) and, given an ``interval`` (lo, hi) of the change, when that interval excludes zero as
+    well; otherwise "within spread" or "within interval". ``decided_by`` names what decided:
+    "both" (spread and interval exclude zero), or the criterion that did not.
+    """
+    sign = -1.0 if HIGHER_IS_BETTER[metric.split("_")[0] + "_avg"] else 1.0
+    # a change equal to the spread (up to rounding: means and half-ranges of the same numbers) is
+    # not larger than it
+    beyond = abs(change) > margin and not math.isclose(abs(change), margin, rel_tol=1e-9, abs_tol=1e-12)
+    excludes = None if interval is None else bool(interval[0] > 0 or interval[1] < 0)
+    if not beyond:
+        ours = "within spread"
+        decided = "seed spread" if excludes is not False else "seed spread and interval"
+    elif excludes is False:
+        ours, decided = "within interval", "interval"
+    else:
+        ours, decided = ("worse" if sign * change > 0 else "better"), "both" if excludes else "seed spread"
+    paper = paper_direction(variant, metric)
+    return {"paper": paper, "ours": ours, "change": change, "margin": margin,
+            "interval": None if interval is None else [float(interval[0]), float(interval[1])],
+            "decided_by": decided, "holds": ours == paper}
+
+
+def directions(table: dict, ivals: dict | None = None) -> dict:
     """Which of the paper's Table 4 directions hold on our table, beyond the seed spread.
 
     For each variant and metric, the paper's direction is the sign of its change from the full
     model in :data:`PAPER_TABLE4` (worse, better or equal). Ours is the change of the seed means;
-    it counts only when larger than the sum of the two rows' spreads (half-ranges over seeds).
+    it counts only when larger than the sum of the two rows' spreads (half-ranges over seeds) and,
+    with ``ivals`` (:func:`intervals`), when its paired bootstrap interval on the whole split
+    excludes zero too (see :func:`verdict`).
 
     Args:
         table: :func:`summarize`'s table (must hold :data:`FULL`).
+        ivals: optional :func:`intervals` result.
     Returns:
-        {variant: {metric: {"paper": "worse"|"better"|"equal", "ours": "worse"|"better"|"within spread",
-        "change": signed change of the mean (variant - full), "margin": the spread sum,
-        "holds": bool}}} for every variant other than the full model.
+        {variant: {metric: {"paper": "worse"|"better"|"equal", "ours": "worse"|"better"|"within
+        spread"|"within interval", "change": signed change of the mean (variant - full), "margin":
+        the spread sum, "interval": [lo, hi] or None, "decided_by", "holds": bool}}} for every
+        variant other than the full model.
     """
     full = table[FULL]
     out = {}
@@ -209,18 +271,29 @@ def directions(table: dict) -> dict:
         if variant == FULL:
             continue
         out[variant] = {}
-        for k, metric in enumerate(METRICS):
-            sign = -1.0 if HIGHER_IS_BETTER[metric] else 1.0  # sign * change > 0 means worse
-            p = sign * (PAPER_TABLE4[variant][k] - PAPER_TABLE4[FULL][k])
-            paper = "worse" if p > 0 else "better" if p < 0 else "equal"
-            change = row[metric][0] - full[metric][0]
-            margin = row[metric][1] + full[metric][1]
-            # a change equal to the spread (up to rounding: means and half-ranges of the same
-            # numbers) is not larger than it
-            within = abs(change) <= margin or math.isclose(abs(change), margin, rel_tol=1e-9, abs_tol=1e-12)
-            ours = "within spread" if within else ("worse" if sign * change > 0 else "better")
-            out[variant][metric] = {"paper": paper, "ours": ours, "change": change, "margin": margin,
-                                    "holds": ours == paper}
+        for metric in METRICS:
+            iv = (ivals or {}).get(variant, {}).get("all", {}).get(metric)
+            out[variant][metric] = verdict(variant, metric, row[metric][0] - full[metric][0],
+                                           row[metric][1] + full[metric][1],
+                                           None if iv is None else (iv["lo"], iv["hi"]))
+    return out
+
+
+def targeted_directions(ivals: dict) -> dict:
+    """:func:`verdict` of each variant's :data:`TARGETED` subsets and metrics (:func:`intervals`).
+
+    Returns:
+        {variant: {subset: {metric: verdict}}}; the paper's direction is that of the metric's average.
+    """
+    out = {}
+    for variant, subsets in TARGETED.items():
+        for subset, metrics in subsets:
+            res = ivals.get(variant, {}).get(subset)
+            if res is None:
+                continue
+            out.setdefault(variant, {})[subset] = {
+                m: verdict(variant, m, res[m]["change"], res[m]["margin"], (res[m]["lo"], res[m]["hi"]))
+                for m in metrics}
     return out
 
 
@@ -245,3 +318,190 @@ def evaluate_checkpoints(folder, data_root, split: str = "val", seed: int = 0, d
         batches = batches or list(split_loader(data_root, cfg, split, split_file=split_file))
         out[variant] = evaluate_model(model, batches, cfg, baselines=False)["metrics"]["model"]
     return out
+
+
+# --------------------------------------------------------------------------- significance and subsets
+# Where each removed part should matter, fixed before any run: a subset of the samples, of the
+# actors' cells, or the split under a cooperative fault; with the metrics read there.
+INTERACTION_RADIUS = 5.0   # metres: another actor's centre this close to the true ego position ...
+INTERACTION_STEPS = 6      # ... at the same step, within the first 3 s
+CELL_SUBSETS = {"roadside_only": "occ_roadside_only", "moving": "flow_valid"}
+SAMPLE_SUBSETS = ("roadside_critical", "interaction")
+RELIABILITY_FAULTS = {"delay_0.5s": ("delay", 0.5), "calib_1m": ("calib_m", 1.0)}
+TARGETED: dict[str, tuple] = {
+    "Ego Only": (("roadside_critical", METRICS), ("roadside_only", ("iou_avg",))),
+    "w/o Temporal Modeling": (("moving", ("iou_avg",)),),
+    "w/o Flow Transport": (("all", ("iou_2s", "iou_3s", "epe_2s", "epe_3s")),),
+    "w/o Action Conditioning": (("interaction", METRICS),),
+    "w/o World-Action Coupling": (("interaction", METRICS),),
+    "w/o Reliability": tuple((f"fault {name}", METRICS) for name in RELIABILITY_FAULTS),
+}
+SUBSET_NOTES = {
+    "all": "the whole split",
+    "roadside_critical": "samples where an actor the ego cannot see now comes within 10 m of its true path",
+    "roadside_only": "IoU on the cells of actors only the roadside LiDAR sees now",
+    "moving": "IoU on the cells of moving actors (flow_valid)",
+    "interaction": f"samples where another actor comes within {INTERACTION_RADIUS:g} m of the true ego "
+                   f"position within {INTERACTION_STEPS * 0.5:g} s",
+    **{f"fault {n}": f"the first samples of the split (score_suite's fault_samples) under the {k} {m:g} fault"
+       for n, (k, m) in RELIABILITY_FAULTS.items()},
+}
+
+
+def interaction_samples(batch: dict, radius: float = INTERACTION_RADIUS, steps: int = INTERACTION_STEPS):
+    """(B,) bool: another actor's box centre lies within ``radius`` of the true ego waypoint at the
+    same step, at some valid step among the first ``steps`` (the ground truth, not a model's plan,
+    so the subset is the same for every variant)."""
+    traj, tv = batch["traj"][:, :steps], batch["traj_valid"][:, :steps].bool()          # (B, S, 2), (B, S)
+    agents, av = batch["agents"][:, :steps], batch["agents_valid"][:, :steps].bool()    # (B, S, N, 5)
+    d = torch.linalg.vector_norm(agents[..., :2] - traj[:, :, None, :], dim=-1)         # (B, S, N)
+    return ((d < radius) & av & tv[..., None]).flatten(1).any(1)
+
+
+def _tally_models(models: dict, loader, cfg) -> dict:
+    """{key: {"all" | cell subset: SampleTallies}} of every model over ``loader``, plus the flags."""
+    def fresh(cells=None):
+        return SampleTallies(cfg.report_steps, cfg.step_dt, OCC_THRESHOLD, cells)
+
+    out = {k: {"all": fresh(), **{n: fresh(c) for n, c in CELL_SUBSETS.items()}} for k in models}
+    flags = {n: [] for n in SAMPLE_SUBSETS}
+    with torch.no_grad():
+        for batch in loader:
+            flags["roadside_critical"].append(batch["roadside_critical"].bool())
+            flags["interaction"].append(interaction_samples(batch))
+            for k, model in models.items():
+                o = model(batch)
+                for t in out[k].values():
+                    t.update(o, batch)
+    return {"tallies": out, "flags": {n: torch.cat(v).numpy() for n, v in flags.items()}}
+
+
+def score_suite(out_dir, data_root, seeds, split: str = "val", cache_dir=None, split_file=None,
+                fault_samples: int | None = 288, variants=None, log=print) -> dict:
+    """Per-sample tallies of every exported run on the split, its subsets and the reliability faults.
+
+    Every checkpoint ``out_dir/checkpoints/<slug>_s<seed>.pt`` is run on the same batches (each
+    sample built once); the tallies are written to ``out_dir/tallies/`` and read back on a later
+    call. The fault subsets score the full model and w/o Reliability only (when it is among
+    ``variants``), on the first
+    ``fault_samples`` samples of the split (their inputs are rebuilt under each fault; None: all).
+    ``variants``: the Table 4 rows to score (default all; :data:`FULL` is always among them).
+
+    Returns:
+        {"tallies": {(variant, seed): {subset: SampleTallies}}, "flags": {sample subset: (n,) bool}}.
+    """
+    from .faults import Fault, FaultyDataset
+
+    out = Path(out_dir)
+    folder = out / "tallies"
+    folder.mkdir(parents=True, exist_ok=True)
+    rows = [v for v in ABLATIONS if v in set(variants or ABLATIONS) | {FULL}]
+    keys = [(v, s) for s in seeds for v in rows]
+    flags_file = folder / "flags.npz"
+    wanted = ["all", *CELL_SUBSETS] + [f"fault {n}" for n in RELIABILITY_FAULTS]
+
+    def path(key, subset):
+        return folder / f"{slug(key[0])}_s{key[1]}_{subset.replace(' ', '_')}.npz"
+
+    faulted = (FULL, "w/o Reliability") if "w/o Reliability" in rows else ()
+
+    def needs(key, subset):
+        return (not subset.startswith("fault") or key[0] in faulted) and not path(key, subset).is_file()
+
+    models, cfg = {}, None
+    for key in keys:
+        if any(needs(key, s) for s in wanted) or not flags_file.is_file():
+            ckpt = out / "checkpoints" / f"{slug(key[0])}_s{key[1]}.pt"
+            if not ckpt.is_file():
+                raise FileNotFoundError(f"ablation checkpoint {ckpt} does not exist (run the suite first)")
+            models[key], cfg = model_from_checkpoint(ckpt)
+    if models:
+        loader = split_loader(data_root, cfg, split, cache_dir=cache_dir, split_file=split_file)
+        todo = {k: m for k, m in models.items() if any(needs(k, s) for s in ["all", *CELL_SUBSETS])}
+        if todo or not flags_file.is_file():
+            log(f"scoring {len(todo)} checkpoints on split {split!r} and its subsets")
+            res = _tally_models(todo, loader, cfg)
+            for key, subsets in res["tallies"].items():
+                for name, t in subsets.items():
+                    t.save(path(key, name))
+            np.savez(flags_file, **res["flags"])
+        for name, (kind, magnitude) in RELIABILITY_FAULTS.items():
+            subset = f"fault {name}"
+            todo = {k: m for k, m in models.items() if needs(k, subset)}
+            if not todo:
+                continue
+            log(f"scoring {len(todo)} checkpoints under the {kind} {magnitude:g} fault")
+            faulty = FaultyDataset.from_dataset(loader.dataset, Fault(kind, magnitude))
+            n = len(faulty) if fault_samples is None else min(fault_samples, len(faulty))
+            sub = DataLoader(Subset(faulty, range(n)), batch_size=8, collate_fn=collate)
+            res = _tally_models(todo, sub, cfg)
+            for key in todo:
+                res["tallies"][key]["all"].save(path(key, subset))
+    with np.load(flags_file) as f:
+        flags = {n: f[n] for n in SAMPLE_SUBSETS}
+    tallies = {key: {s: SampleTallies.load(path(key, s)) for s in wanted if path(key, s).is_file()}
+               for key in keys}
+    return {"tallies": tallies, "flags": flags}
+
+
+def intervals(scored: dict, seeds, resamples: int = BOOTSTRAP_RESAMPLES, seed: int = BOOTSTRAP_SEED) -> dict:
+    """Paired bootstrap intervals (95 %) of every variant's change from the full model.
+
+    The change of a metric is averaged over the seed pairs (variant seed s - full seed s); each of
+    ``resamples`` draws resamples the split's samples (or a subset's), the same draw for every
+    model. Subsets: "all" (every metric and horizon) and each variant's :data:`TARGETED` ones.
+
+    Returns:
+        {variant: {subset: {metric: {"change", "lo", "hi", "resamples", "samples", "margin"}}}}; the
+        margin is the seed spread of the two rows on the same samples (as in :func:`directions`).
+    """
+    tallies, flags = scored["tallies"], scored["flags"]
+    out = {}
+    for variant in ABLATIONS:
+        if variant == FULL or any((variant, s) not in tallies for s in seeds):
+            continue
+        plan = [("all", METRICS + PER_HORIZON)] + list(TARGETED.get(variant, ()))
+        out[variant] = {}
+        for subset, metrics in plan:
+            source = subset if subset in CELL_SUBSETS or subset.startswith("fault") else "all"
+            base = [tallies[(FULL, s)].get(source) for s in seeds]
+            other = [tallies[(variant, s)].get(source) for s in seeds]
+            if any(t is None for t in base + other):
+                continue
+            idx = flags[subset] if subset in SAMPLE_SUBSETS else None
+            if idx is not None and not idx.any():
+                continue
+            res = paired_bootstrap(base, other, tuple(metrics), resamples, seed, idx=idx)
+            pool = np.arange(len(base[0])) if idx is None else np.flatnonzero(idx)
+            for m in metrics:  # the seed margin: half-ranges of the two rows' per-seed values, summed
+                res[m]["margin"] = sum(mean_spread([t.table(pool)[m] for t in ts])[1] for ts in (base, other))
+            out[variant][subset] = res
+    return out
+
+
+def changes_markdown(verdicts: dict, targeted: dict, resamples: int = BOOTSTRAP_RESAMPLES) -> str:
+    """Each variant's change from the full model, with its interval, seed margin and verdict."""
+    head = ("| Variant | subset | metric | change | 95 % interval | seed margin | paper | ours | decided by |"
+            "\n|---|---|---|---:|---|---:|---|---|---|")
+    lines = ["**Change from the full model: seed-mean change, 95 % paired bootstrap interval over the "
+             f"samples ({resamples} resamples, seed {BOOTSTRAP_SEED}), seed margin (half-ranges "
+             "summed); a direction holds when both exclude zero and it agrees with the paper**", "", head]
+
+    def row(variant, subset, metric, v):
+        iv = v["interval"]
+        interval = "--" if iv is None else f"[{iv[0]:.2f}, {iv[1]:.2f}]"
+        lines.append(f"| {variant} | {subset} | {metric} | {v['change']:+.2f} | {interval} "
+                     f"| {v['margin']:.2f} | {v['paper']} | {v['ours']} | {v['decided_by']} |")
+
+    for variant, per_metric in verdicts.items():
+        for metric, v in per_metric.items():
+            row(variant, "all", metric, v)
+        for subset, per in targeted.get(variant, {}).items():
+            for metric, v in per.items():
+                row(variant, subset, metric, v)
+    held = sum(v["holds"] for per in verdicts.values() for v in per.values())
+    held_t = sum(any(v["holds"] for v in per.values()) for t in targeted.values() for per in t.values())
+    lines += ["", f"{held} of {sum(len(p) for p in verdicts.values())} directions hold on the whole split; "
+              f"{held_t} targeted subsets have at least one direction that holds. Subsets: "
+              + "; ".join(f"{k}: {SUBSET_NOTES[k]}" for k in SUBSET_NOTES) + "."]
+    return "\n".join(lines) + "\n"
