@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import pytest
+from utils import COARSE_SENSORS
 
 from v2xwam_lite.data.synth import synthesize
 
@@ -10,6 +11,5 @@ from v2xwam_lite.data.synth import synthesize
 def spd_folder(tmp_path_factory):
     """Two short synthetic scenes (one train, one val sequence) with coarse sensors."""
     root = tmp_path_factory.mktemp("spd") / "data"
-    synthesize(root, scenes=2, seed=0, duration_s=7.5, progress=False, ego_beams=8, rsu_beams=8,
-               image_width=96, image_height=54)
+    synthesize(root, scenes=2, seed=0, duration_s=7.5, progress=False, **COARSE_SENSORS)
     return root

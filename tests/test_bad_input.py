@@ -17,7 +17,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
-from utils import random_batch
+from utils import COARSE_SENSORS, random_batch
 
 from v2xwam_lite import AugmentConfig, LossWeights, ModelConfig, TrainConfig
 from v2xwam_lite.cli import main
@@ -26,7 +26,7 @@ from v2xwam_lite.data.samples import SPDDataset
 from v2xwam_lite.model.wam import V2XWAM, validate_batch
 
 TINY = ModelConfig.tiny()
-COARSE = dict(progress=False, ego_beams=8, rsu_beams=8, image_width=96, image_height=54)
+COARSE = dict(progress=False, **COARSE_SENSORS)
 
 
 def _named(path) -> str:

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
+from utils import COARSE_SENSORS
 
 from v2xwam_lite import closedloop as cl
 from v2xwam_lite.baselines import constant_velocity_plan
@@ -27,7 +28,7 @@ from v2xwam_lite.metrics import l2_error
 from v2xwam_lite.model.wam import V2XWAM
 from v2xwam_lite.viz import save_replay_gif
 
-COARSE = {"ego_beams": 8, "rsu_beams": 8, "image_width": 96, "image_height": 54}
+COARSE = COARSE_SENSORS
 
 
 @pytest.fixture(scope="module")

@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 import torch
 from torch.utils.data import Dataset
-from utils import random_batch
+from utils import COARSE_SENSORS, random_batch
 
 from v2xwam_lite.checkpoint import load_checkpoint
 from v2xwam_lite.cli import main
@@ -28,7 +28,7 @@ from v2xwam_lite.data.spd_read import DATA_INFO
 from v2xwam_lite.train import Trainer
 
 TINY = ModelConfig.tiny()
-COARSE = dict(progress=False, ego_beams=8, rsu_beams=8, image_width=96, image_height=54)
+COARSE = dict(progress=False, **COARSE_SENSORS)
 ENV = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", TQDM_DISABLE="1")
 WAIT_S = 120.0  # a generous limit for any one wait on a loaded machine
 
