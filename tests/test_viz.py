@@ -198,3 +198,28 @@ def test_sizing_figure_draws_each_run_against_its_training_hours():
     assert np.allclose(x2_s1.get_xdata(), [100 * 1.0 / 3600, 200 * 1.0 / 3600])      # step x 1.0 s/step
     assert np.allclose(x2_s1.get_ydata(), [2.0, 1.6])
     assert [line.get_ydata()[0] for line in fig.axes[2].get_lines()] == [21.0, 21.0, 22.0, 22.0]
+
+
+def test_occupancy_panel_has_the_standard_legend_and_an_optional_colorbar():
+    occ = np.zeros(GRID.shape)
+    occ[10:14, 20:24] = 0.9
+    fig, ax = plt.subplots()
+    viz.occupancy_panel(ax, occ, GRID, gt=occ > 0.5, colorbar=True)
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert labels == ["predicted O (shade = probability)", "O = 0.30 contour", "ground truth"]
+    assert len(fig.axes) == 2 and fig.axes[1].get_ylabel() == "occupancy probability O"
+    _, ax2 = plt.subplots()
+    viz.occupancy_panel(ax2, occ, GRID, legend=False)
+    assert ax2.get_legend() is None
+    plt.close("all")
+
+
+def test_fault_curve_panels_start_at_zero():
+    # IoU 79.5-79.7 %: a value axis from zero keeps a 0.2-point change small on the page
+    values = {"l2_avg": [0.50, 0.51, 0.52], "iou_avg": [79.7, 79.6, 79.5]}
+    series = {k: {kind: ([0.1, 0.5, 1.0], v) for kind in ("delay", "delay_hidden", "calib_m", "calib_deg")}
+              for k, v in values.items()}
+    fig = viz.fault_curves_figure({"series": series, "ego": {"l2_avg": 0.55, "iou_avg": 70.0}, "samples": 4})
+    for ax in fig.axes:
+        low, high = ax.get_ylim()
+        assert low == 0.0 and high > (79.7 if ax.get_ylabel().startswith("occupied") else 0.55)

@@ -265,8 +265,21 @@ def _zoom(ax, title):
 
 
 # --------------------------------------------------------------------------- world
+def occupancy_legend(ax, threshold: float = 0.30, gt: bool = True, loc: str = "lower right"):
+    """The standard occupancy legend: predicted probability (shade), its threshold contour, truth."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    handles = [Patch(facecolor="tab:red", alpha=0.6, label="predicted O (shade = probability)"),
+               Line2D([], [], color="k", lw=0.8, label=f"O = {threshold:.2f} contour")]
+    if gt:
+        handles.append(Line2D([], [], color="tab:blue", lw=1.0, label="ground truth"))
+    ax.legend(handles=handles, loc=loc, fontsize=7, framealpha=0.85)
+    return ax.figure
+
+
 def occupancy_panel(ax, occ, grid, gt=None, threshold: float = 0.30, title: str | None = None,
-                    background=None):
+                    background=None, legend: bool = True, colorbar: bool = False):
     """Occupancy probabilities (X, Y) forward-up, with the true occupancy as a blue outline.
 
     Args:
@@ -274,18 +287,22 @@ def occupancy_panel(ax, occ, grid, gt=None, threshold: float = 0.30, title: str 
         gt: (X, Y) binary target (optional), outlined at 0.5.
         threshold: the occupancy threshold, outlined in black on ``occ``.
         background: optional (X, Y) map drawn underneath in grey (e.g. the drivable area).
+        legend: the standard :func:`occupancy_legend`. colorbar: a probability colour bar.
     """
     g = _grid(grid)
     if background is not None:
         bev_image(ax, background, g, cmap="Greys", vmin=0, vmax=3)
     o = as_numpy(occ)
-    bev_image(ax, o, g, cmap="Reds", vmin=0, vmax=1, alpha=np.clip(o * 1.5, 0, 1), title=title)
+    bev_image(ax, o, g, cmap="Reds", vmin=0, vmax=1, alpha=np.clip(o * 1.5, 0, 1), title=title,
+              colorbar=colorbar, label="occupancy probability O")
     cx, cy = g.cell_centers_np()
     if o.max() > threshold:
         ax.contour(cy, cx, o, levels=[threshold], colors="k", linewidths=0.6)
     if gt is not None and as_numpy(gt).max() > 0.5:
         ax.contour(cy, cx, as_numpy(gt), levels=[0.5], colors="tab:blue", linewidths=0.8)
     ego_marker(ax)
+    if legend:
+        occupancy_legend(ax, threshold, gt=gt is not None)
     return ax.figure
 
 
@@ -308,10 +325,13 @@ def flow_panel(ax, flow, grid, mask=None, stride: int = 4, min_norm: float = 0.0
     sub[stride // 2::stride, stride // 2::stride] = True
     cx, cy = g.cell_centers_np()
     keep = show & sub
-    if keep.any():
-        ax.quiver(cy[keep], cx[keep], f[1][keep], f[0][keep], color="tab:purple", angles="xy",
-                  scale_units="xy", scale=1.0 / scale, width=0.004)
     bev_axes(ax, g, title)
+    if keep.any():
+        q = ax.quiver(cy[keep], cx[keep], f[1][keep], f[0][keep], color="tab:purple", angles="xy",
+                      scale_units="xy", scale=1.0 / scale, width=0.004)
+        key = max(float(np.hypot(f[0], f[1])[keep].max()), 1e-3)
+        ax.quiverkey(q, 0.80, 1.02, key, f"{key:.2g} m flow", labelpos="E", coordinates="axes",
+                     fontproperties={"size": 7})
     ego_marker(ax)
     return ax.figure
 
@@ -780,7 +800,7 @@ def fault_curves(axes, curves: dict):
 
     Panels (columns): delay (flagged: kappa_t falls; hidden: it does not), translation error
     (m) and rotation error (deg); rows: L2, IoU. The ego-only level is a dashed horizontal
-    line in every panel.
+    line in every panel. The value axes start at zero, so a small change looks small.
 
     Args:
         axes: (2, 3) array of Axes.
@@ -794,6 +814,8 @@ def fault_curves(axes, curves: dict):
                 x, y = curves["series"][key][kind]
                 ax.plot(x, y, style, label=FAULT_LABELS.get(kind, "V2X-WAM"))
             ax.axhline(curves["ego"][key], color="0.4", ls=":", label="ego-only (message dropped)")
+            # from zero: a change of a few thousandths must not fill the panel
+            ax.set_ylim(0.0, 1.15 * max(ax.get_ylim()[1], 1e-9))
             ax.set_xlabel(xlabel)
             ax.set_ylabel(label)
             ax.grid(alpha=0.3)
