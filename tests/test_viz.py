@@ -223,3 +223,21 @@ def test_fault_curve_panels_start_at_zero():
     for ax in fig.axes:
         low, high = ax.get_ylim()
         assert low == 0.0 and high > (79.7 if ax.get_ylabel().startswith("occupied") else 0.55)
+
+
+def test_zoom_to_cells_frames_the_cells_and_the_ego():
+    cx, cy = GRID.cell_centers_np()
+    mask = np.zeros(GRID.shape, bool)
+    i, j = np.unravel_index(np.argmin(np.hypot(cx - 30.0, cy - 10.0)), GRID.shape)  # a cell near (30, 10) m
+    mask[i, j] = True
+    fig, ax = plt.subplots()
+    viz.bev_axes(ax, GRID)
+    viz.zoom_to_cells(ax, mask, GRID, margin=5.0, min_radius=1.0)
+    (left, right), (bottom, top) = ax.get_xlim(), ax.get_ylim()
+    x, y = cx[i, j], cy[i, j]                 # about (30, 10): x spans more, so it sets the half-size
+    assert (bottom, top) == pytest.approx((-5.0, x + 5.0))                  # ego and cell, 5 m margin
+    assert (left, right) == pytest.approx((y / 2 + x / 2 + 5.0, y / 2 - x / 2 - 5.0))  # +y on the left
+    before = (ax.get_xlim(), ax.get_ylim())
+    viz.zoom_to_cells(ax, np.zeros(GRID.shape), GRID)
+    assert (ax.get_xlim(), ax.get_ylim()) == before
+    plt.close("all")

@@ -522,6 +522,26 @@ def zoom_bev(ax, x: float, y: float, radius: float):
     return ax.figure
 
 
+def zoom_to_cells(ax, mask, grid, margin: float = 6.0, min_radius: float = 12.0, include_ego: bool = True):
+    """Zoom a BEV Axes onto the cells of ``mask`` (X, Y), so small actors fill the panel.
+
+    The view is the square around the cells' bounding box (and the ego at the origin, with
+    ``include_ego``) grown by ``margin`` metres, at least ``min_radius`` metres in half-size; with no
+    cell set the Axes is left as it is. Returns the Figure.
+    """
+    g = _grid(grid)
+    m = as_numpy(mask) > 0.5
+    if not m.any():
+        return ax.figure
+    cx, cy = g.cell_centers_np()
+    xs, ys = list(cx[m]), list(cy[m])
+    if include_ego:
+        xs, ys = xs + [0.0], ys + [0.0]
+    x0, x1, y0, y1 = min(xs), max(xs), min(ys), max(ys)
+    radius = max((x1 - x0) / 2, (y1 - y0) / 2) + margin
+    return zoom_bev(ax, (x0 + x1) / 2, (y0 + y1) / 2, max(radius, min_radius))
+
+
 def film_parameters(axes, scale, shift, dt: float = 0.5, lambda_gamma: float | None = None):
     """FiLM scale and shift of every horizon and channel as two heatmaps (eq:action_time_modulation).
 
