@@ -238,6 +238,21 @@ def test_bootstrap_interval_on_known_data():
     assert all(math.isnan(v) for v in cl.bootstrap_ci([None]))
 
 
+def test_paired_differences_follow_the_scenes():
+    def row(collision, completion):
+        return {**{k: 0.0 for k, _, _ in cl.METRICS}, "collision": collision, "route_completion": completion,
+                "time_to_clear_s": None}
+
+    # the message avoids the collision of scene 1 and completes 0.2 more of every route
+    scenes = [{"rows": {"a": row(0, 1.0), "b": row(0, 0.8)}}, {"rows": {"a": row(0, 0.6), "b": row(1, 0.4)}},
+              {"rows": {"a": row(0, 0.9), "b": row(0, 0.7)}}]
+    d = cl.differences(scenes, [("a", "b")])["a - b"]
+    assert d["collision"]["mean"] == pytest.approx(-100.0 / 3) and d["collision"]["n"] == 3
+    assert d["route_completion"] == {"mean": pytest.approx(20.0), "lo": pytest.approx(20.0),
+                                     "hi": pytest.approx(20.0), "n": 3}                 # percent, every scene
+    assert d["time_to_clear_s"]["n"] == 0 and math.isnan(d["time_to_clear_s"]["mean"])
+
+
 # --------------------------------------------------------------------------- model, replay, table, CLI
 def test_model_episode_with_and_without_the_message_and_its_replay(left_turn, tiny_model, tmp_path):
     scene, logged = left_turn
@@ -265,6 +280,8 @@ def test_table_runs_every_row_and_writes_its_files(tiny_model, tmp_path):
     assert list(res["table"]) == [r.name for r in rows]
     assert res["table"][cl.ExpertPolicy.name]["open_loop_l2"]["mean"] == 0.0
     assert all(f"| {r.name} |" in res["markdown"] for r in rows)
+    assert list(res["differences"]) == ["tiny - tiny dropped"]
+    assert "| tiny - tiny dropped |" in res["markdown"]
     assert (tmp_path / "closed_loop.md").read_text().strip() == res["markdown"]
     stored = json.loads((tmp_path / "closed_loop.json").read_text())
     assert [r["scene"] for r in stored["scenes"]] == [0]

@@ -846,8 +846,30 @@ def aggregate(scenes: list[dict], names: list[str], seed: int = 0) -> dict:
     return out
 
 
+def differences(scenes: list[dict], pairs: list[tuple[str, str]], seed: int = 0) -> dict:
+    """Paired per-episode differences ``a - b`` of every metric, with a bootstrap interval.
+
+    The two policies of a pair drove the same scenes, so each scene gives one difference (where
+    both values are defined); the interval is :func:`bootstrap_ci`'s over those differences, which
+    is narrower than comparing the two rows' own intervals when the scenes vary more than the
+    policies do.
+
+    Returns:
+        {"a - b": {metric: {"mean", "lo", "hi", "n"}}} in the units of :func:`aggregate`.
+    """
+    out = {}
+    for a, b in pairs:
+        out[f"{a} - {b}"] = {}
+        for key, _, scale in METRICS:
+            vals = [None if r["rows"][a][key] is None or r["rows"][b][key] is None
+                    else scale * (float(r["rows"][a][key]) - float(r["rows"][b][key])) for r in scenes]
+            mean, lo, hi = bootstrap_ci(vals, seed=seed)
+            out[f"{a} - {b}"][key] = {"mean": mean, "lo": lo, "hi": hi, "n": sum(v is not None for v in vals)}
+    return out
+
+
 def table_markdown(result: dict) -> str:
-    """The closed-loop table (mean [95 % bootstrap interval]) as Markdown."""
+    """The closed-loop table (mean [95 % bootstrap interval]) as Markdown, then the paired differences."""
     cell = "{mean:.1f} [{lo:.1f}, {hi:.1f}]"
     lines = [f"Closed loop, {result['episodes']} held-out scenes (synth seed {result['seed']}, "
              f"{result['duration_s']:g} s, policy from {TAKEOVER_S} s); mean [95 % bootstrap interval "
@@ -857,6 +879,12 @@ def table_markdown(result: dict) -> str:
     for name, row in result["table"].items():
         cells = [cell.format(**row[k]) if row[k]["n"] else "-" for k, _, _ in METRICS]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    if result.get("differences"):
+        lines.append("| *paired differences over the same scenes (mean [95 % bootstrap interval])* |"
+                     + " |" * len(METRICS))
+        for name, row in result["differences"].items():
+            cells = [cell.format(**row[k]) if row[k]["n"] else "-" for k, _, _ in METRICS]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -886,6 +914,7 @@ def run_table(policies: list[Policy], episodes: int = 24, seed: int = HELD_OUT_S
         workers: processes running scenes in parallel.
     Returns:
         dict: seed, episodes, duration_s, scenes (per-scene rows), table (:func:`aggregate`),
+        differences (:func:`differences` of the first model row against every other model row),
         markdown, files (when written), replay (the scene chosen, when written).
     """
     names = [p.name for p in policies]
@@ -899,8 +928,10 @@ def run_table(policies: list[Policy], episodes: int = 24, seed: int = HELD_OUT_S
         scenes.append(res)
         bar.update(1)
     bar.close()
+    models = [p.name for p in policies if isinstance(p, ModelPolicy)]
     result = {"seed": seed, "episodes": episodes, "duration_s": duration, "takeover_s": TAKEOVER_S,
-              "scenes": scenes, "table": aggregate(scenes, names)}
+              "scenes": scenes, "table": aggregate(scenes, names),
+              "differences": differences(scenes, [(models[0], m) for m in models[1:]])}
     result["markdown"] = table_markdown(result)
     if out_dir is not None:
         out = Path(out_dir)
