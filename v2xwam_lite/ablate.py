@@ -28,6 +28,7 @@ from .checkpoint import export_weights
 from .config import AugmentConfig, ModelConfig, TrainConfig
 from .data import collate
 from .evaluate import OCC_THRESHOLD, evaluate_model, json_safe, model_from_checkpoint, split_loader
+from .faults import Fault, FaultyDataset
 from .metrics import SampleTallies, paired_bootstrap
 from .train import train
 
@@ -390,8 +391,6 @@ def score_suite(out_dir, data_root, seeds, split: str = "val", cache_dir=None, s
     Returns:
         {"tallies": {(variant, seed): {subset: SampleTallies}}, "flags": {sample subset: (n,) bool}}.
     """
-    from .faults import Fault, FaultyDataset
-
     out = Path(out_dir)
     folder = out / "tallies"
     folder.mkdir(parents=True, exist_ok=True)
