@@ -18,6 +18,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 from torch.utils.flop_counter import FlopCounterMode
 
 from .ablate import ABLATIONS, DEFAULT_LR, DEFAULT_STEPS, run_ablations
@@ -52,9 +53,9 @@ from .train import train
 EXIT_USER_ERROR = 2
 PRESETS = ("paper", "lite", "tiny")
 
-# The demo's fixed budget. Measured on data_samples (36 train, 36 val samples): 30 lite steps at
-# batch 4 took 175 s of CPU time in all (sample building, training, 4 validations, evaluation,
-# figure; 295 s wall on 2 cores shared with other work). 24 steps leave a margin under 5 minutes.
+# The demo's short training run: 24 lite steps of batch 4 at the default's learning rate, no
+# validation. On data_samples the whole demo (both evaluations, the figure, the run) took 46 s of
+# CPU time on a 2-core machine.
 DEMO_STEPS = 24
 DEMO_BATCH = 4
 EGO_TWIN = "lite_default_ego_only.pt"  # the shipped default's ego-only twin (use_infra=False)
@@ -357,18 +358,20 @@ def cmd_demo(args) -> int:
         print(f"evaluated in {t1 - t0:.0f} s\n")
         # 3. a short training run from scratch, to show the loop and its loss curve
         cfg = _preset(args.preset, args.set)
-        train_cfg = TrainConfig.lite().replace(batch_size=args.batch_size, max_steps=args.steps, log_every=2,
-                                               seed=args.seed)
+        train_cfg = TrainConfig.lite().replace(batch_size=args.batch_size, max_steps=args.steps, log_every=1,
+                                               seed=args.seed, lr=args.lr)
         summary = _guarded(train, data, out / "short_run", cfg, train_cfg, device=args.device, val_split="",
                            progress=_progress(args), cache_dir=cache, split_file=args.split_file)
         rows = summary.pop("trainer").train_log.rows()
         curve = _loss_curve(rows, out / "short_run_loss.png")
+        first, last = (float(np.mean([r["loss"] for r in part])) for part in (rows[:5], rows[-5:]))
         print(f"short run: {summary['step']} steps of batch {args.batch_size} from scratch in "
-              f"{time.perf_counter() - t1:.0f} s, training loss {rows[0]['loss']:.2f} -> "
-              f"{rows[-1]['loss']:.2f} (plot: {curve}). It shows the training loop; the trained model is the "
-              "one above.")
-    print(f"run folder: {out}\n  tables: eval_tables.md (default), eval_ego_only_tables.md, "
-          f"targets_tables.md (and .json)\n  figures: qualitative.png, short_run_loss.png\n"
+              f"{time.perf_counter() - t1:.0f} s, training loss {first:.2f} over the first 5 steps, "
+              f"{last:.2f} over the last 5 (plot: {curve}). It shows the training loop; the trained model is "
+              "the one above.")
+    tables = "eval_tables.md (default), " + ("eval_ego_only_tables.md, " if len(ckpts) > 1 else "")
+    print(f"run folder: {out}\n  tables: {tables}targets_tables.md (and .json)\n"
+          "  figures: qualitative.png, short_run_loss.png\n"
           f"  short run: short_run/ (last.pt, train_log.csv)\n  total time {time.perf_counter() - t0:.0f} s")
     return 0
 
@@ -391,7 +394,12 @@ def _loss_curve(rows: list[dict], path: Path) -> Path:
     fig = Figure(figsize=(5.0, 3.2))
     ax = fig.subplots()
     training_curves(ax, rows, keys=("loss",))
-    ax.set_title("short run from scratch: training loss", fontsize=9)
+    loss = np.array([r["loss"] for r in rows])
+    k = min(5, len(loss))
+    mean = np.convolve(loss, np.ones(k) / k, mode="valid")                # running mean of k steps
+    ax.plot([r["step"] for r in rows][k - 1:], mean, "-", lw=2, color="k", label=f"mean of {k} steps")
+    ax.legend(fontsize=7)
+    ax.set_title("short run from scratch: training loss per step (batch of 4)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     return path
@@ -587,6 +595,8 @@ def _add_demo(sub):
     p.add_argument("--steps", type=int, default=DEMO_STEPS,
                    help=f"steps of the short run (default {DEMO_STEPS})")
     p.add_argument("--batch-size", type=int, default=DEMO_BATCH, help=f"batch size (default {DEMO_BATCH})")
+    p.add_argument("--lr", type=float, default=DEFAULT_LR,
+                   help=f"learning rate of the short run (default {DEFAULT_LR}, the default's)")
     p.add_argument("--seed", type=int, default=0, help="seed of the short run (default 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (also: TQDM_DISABLE=1)")
     p.set_defaults(func=cmd_demo)

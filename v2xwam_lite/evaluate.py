@@ -491,7 +491,9 @@ def contrast_table(v2x: dict, ego_only: dict | None, where: str) -> dict:
              {"method": "Present actors extrapolated by velocity",
               "values": [None, None, m["extrapolate"]["iou_avg"], d["present_iou"]["extrapolate"]["present"],
                          None, None]}]
-    return {"title": f"V2X vs ego-only -- the trained default and its ego-only twin ({where})",
+    title = ("V2X vs ego-only -- the trained default and its ego-only twin" if ego_only is not None
+             else "The trained default and the baselines")
+    return {"title": f"{title} ({where})",
             "columns": cols, "groups": [{"name": "Measured here, on the synthetic benchmark", "rows": rows}]}
 
 
