@@ -34,6 +34,7 @@ from .contract import random_batch
 from .data import EmptySplitError, SPDLayout
 from .evaluate import (
     evaluate_checkpoint,
+    evaluate_twins,
     model_from_checkpoint,
     qualitative_panels,
     split_loader,
@@ -378,8 +379,6 @@ def cmd_demo(args) -> int:
 
 def _twins(ckpt, ego_ckpt, *args, **kw):
     """:func:`~v2xwam_lite.evaluate.evaluate_twins`; a checkpoint that is not the twin is a UserError."""
-    from .evaluate import evaluate_twins
-
     try:
         return evaluate_twins(ckpt, ego_ckpt, *args, **kw)
     except ValueError as e:
