@@ -18,7 +18,7 @@ from v2xwam_lite.checkpoint import atomic_torch_save, export_weights, load_check
 from v2xwam_lite.data import collate
 from v2xwam_lite.evaluate import joint_criterion, model_from_checkpoint
 from v2xwam_lite.model.wam import V2XWAM
-from v2xwam_lite.runtime import ResumableSampler, retain_freed_memory
+from v2xwam_lite.runtime import ResumableSampler, flush_denormal, flushing_denormal, retain_freed_memory
 from v2xwam_lite.train import EMA, Trainer, WarmupCosine, build_optimizer, build_scheduler
 
 CFG = ModelConfig.tiny()
@@ -137,6 +137,19 @@ def _trainer(out, **kw):
     tc = TrainConfig(batch_size=2, epochs=2, log_every=1, seed=1)
     return Trainer(CFG, tc, BatchDataset(6), BatchDataset(2, seed=9), out, collate_fn=collate,
                    progress=False, **kw)
+
+
+def test_training_flushes_subnormals_only_while_it_runs(tmp_path, monkeypatch):
+    seen = []
+    monkeypatch.setattr(Trainer, "_fit", lambda self, *a: seen.append(flushing_denormal()) or {})
+    assert not flushing_denormal()
+    _trainer(tmp_path / "a").fit()
+    assert seen == [True] and not flushing_denormal()   # restored: other code keeps IEEE subnormals
+    with flush_denormal():
+        assert flushing_denormal() and torch.tensor([1e-40]).mul(1.0).item() == 0.0
+        with flush_denormal(False):
+            assert flushing_denormal()                  # disabled: the mode is left alone
+    assert not flushing_denormal() and torch.tensor([1e-40]).mul(1.0).item() > 0.0
 
 
 def test_interrupted_and_resumed_run_ends_bit_identical(tmp_path):

@@ -10,6 +10,7 @@ import ctypes
 import os
 import random
 import sys
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -86,6 +87,25 @@ def move_batch(batch: dict, device: torch.device) -> dict:
     """Tensors of a collated batch to ``device`` (``meta`` and other values untouched)."""
     return {k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v)
             for k, v in batch.items()}
+
+
+def flushing_denormal() -> bool:
+    """Whether this thread's CPU float arithmetic flushes subnormal numbers to zero now."""
+    return bool((torch.tensor([1e-40], dtype=torch.float32) * 1.0).item() == 0.0)
+
+
+@contextmanager
+def flush_denormal(enabled: bool = True):
+    """Flush subnormal floats to zero (``torch.set_flush_denormal``) inside the block, then restore
+    the previous mode; ``enabled=False`` changes nothing."""
+    before = flushing_denormal()
+    if enabled:
+        torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        if enabled:
+            torch.set_flush_denormal(before)
 
 
 def retain_freed_memory() -> bool:

@@ -53,6 +53,7 @@ from .model.wam import V2XWAM
 from .runtime import (
     ResumableSampler,
     barrier,
+    flush_denormal,
     init_distributed,
     move_batch,
     resolve_device,
@@ -269,10 +270,6 @@ class Trainer:
         self.device = resolve_device(device, self.dist)
         if self.device.type == "cpu":
             retain_freed_memory()
-            # subnormal floats flushed to zero: a trained lite model's step ran 1.07x faster with it
-            # (benchmarks/train_throughput.py --speed-options --ckpt); bf16 autocast and channels-last
-            # were slower on a CPU without bfloat16 units. Affects the whole process.
-            torch.set_flush_denormal(True)
         if self.bf16 and self.device.type != "cuda":
             raise ValueError("--bf16 needs a CUDA device (bfloat16 autocast is used on CUDA only)")
         self.progress = (os.environ.get("TQDM_DISABLE", "0") in ("", "0")) if progress is None else progress
@@ -364,6 +361,14 @@ class Trainer:
         Returns:
             summary dict: step, epoch, best criterion, stopped_early, paths.
         """
+        # On CPU, subnormal floats are flushed to zero while training: a trained lite model's step ran
+        # 1.07x faster with it (benchmarks/train_throughput.py --speed-options --ckpt), where bf16 autocast
+        # and channels-last were slower on a CPU without bfloat16 units. The previous mode is restored.
+        with flush_denormal(self.device.type == "cpu"):
+            return self._fit(resume, stop_after)
+
+    def _fit(self, resume, stop_after) -> dict:
+        """:meth:`fit`'s loop."""
         if resume is not None:
             self.resume_from(resume)
         bar = self._bar()
