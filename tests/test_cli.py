@@ -5,6 +5,7 @@ import json
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import matplotlib.pyplot as plt
 import pytest
@@ -202,3 +203,15 @@ def test_strict_names_the_missing_file_where_the_default_counts_it(spd_folder, t
     assert main(args + ["--strict"]) == 2
     line = _one_error_line(capsys)
     assert f"{cloud} does not exist" in line and "missing files" not in line
+
+
+def test_the_shipped_twin_is_the_default_twin(tmp_path, monkeypatch):
+    """demo and drive take checkpoints/lite_default_ego_only.pt when no --ego-only-ckpt is given."""
+    from v2xwam_lite.cli import EGO_TWIN, _twin_checkpoint
+
+    monkeypatch.setenv("V2XWAM_DATA", str(tmp_path))
+    assert _twin_checkpoint(None) is None
+    assert _twin_checkpoint("elsewhere.pt") == Path("elsewhere.pt")
+    (tmp_path / "checkpoints").mkdir()
+    (tmp_path / "checkpoints" / EGO_TWIN).write_bytes(b"")
+    assert _twin_checkpoint(None) == tmp_path / "checkpoints" / EGO_TWIN

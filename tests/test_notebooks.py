@@ -56,3 +56,22 @@ def test_stored_notebooks_match_their_sources():
         assert [(c.cell_type, c.source) for c in stored.cells] == want, (
             f"notebooks/{src.stem}.ipynb differs from {src.name}: run `python -m v2xwam_lite notebooks "
             f"--execute {src.stem}`")
+
+
+def _documented(x):
+    """A docstring
+    over two lines."""
+    y = x + 1          # a comment stays
+    return y
+
+
+def _undocumented(x):
+    return x
+
+
+def test_show_code_drops_only_the_docstring():
+    from v2xwam_lite.notebooks import show_code
+
+    assert show_code(_documented).splitlines() == ["def _documented(x):", "    y = x + 1          # a comment stays",
+                                                    "    return y"]
+    assert show_code(_undocumented) == "def _undocumented(x):\n    return x"

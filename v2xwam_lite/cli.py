@@ -327,10 +327,10 @@ def cmd_demo(args) -> int:
     data = _check_data(args.data or data_root(), "train", args.split_file)
     _check_data(data, "val", args.split_file)
     out = _writable_dir(args.out or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S"))
-    ckpts = [Path(args.ckpt or checkpoint_path()), Path(args.ego_only_ckpt or checkpoint_path(EGO_TWIN))]
-    if args.ego_only_ckpt is None and not ckpts[1].is_file():
-        print(f"no ego-only twin at {ckpts[1]}: the V2X vs ego-only contrast is left out")
-        ckpts = ckpts[:1]
+    twin = _twin_checkpoint(args.ego_only_ckpt)
+    ckpts = [Path(args.ckpt or checkpoint_path())] + ([twin] if twin else [])
+    if twin is None:
+        print(f"no ego-only twin at {checkpoint_path(EGO_TWIN)}: the V2X vs ego-only contrast is left out")
     for c in ckpts:
         _check_fits(c, None)
     t0 = time.perf_counter()
@@ -683,6 +683,16 @@ def cmd_ablate(args) -> int:
     return 0
 
 
+def _twin_checkpoint(path) -> Path | None:
+    """--ego-only-ckpt, else the shipped ego-only twin where it exists; None when there is neither."""
+    from .notebooks import checkpoint_path
+
+    if path is not None:
+        return Path(path)
+    shipped = checkpoint_path(EGO_TWIN)
+    return shipped if shipped.is_file() else None
+
+
 def _drive_checkpoint(path, flag: str) -> Path:
     """A checkpoint for ``drive`` that exists and loads; else a one-line UserError naming it and ``flag``."""
     p = Path(path)
@@ -701,7 +711,8 @@ def cmd_drive(args) -> int:
     from .notebooks import checkpoint_path
 
     ckpt = _drive_checkpoint(args.ckpt or checkpoint_path(), "--ckpt")
-    ego_only = _drive_checkpoint(args.ego_only_ckpt, "--ego-only-ckpt") if args.ego_only_ckpt else None
+    twin = _twin_checkpoint(args.ego_only_ckpt)
+    ego_only = _drive_checkpoint(twin, "--ego-only-ckpt") if twin else None
     for name in ("episodes", "workers"):
         if getattr(args, name) < 1:
             raise UserError(f"--{name} must be at least 1, got {getattr(args, name)}")
@@ -720,7 +731,7 @@ def cmd_drive(args) -> int:
                       progress=_progress(args) is not False)
     print(result["markdown"])
     if ego_only is None:
-        print("(no --ego-only-ckpt: the ego-only twin row is left out)")
+        print(f"(no --ego-only-ckpt and no {checkpoint_path(EGO_TWIN)}: the ego-only twin row is left out)")
     if "replay" in result:
         print(f"replay of scene {result['replay']['scene']} (outcome gap {result['replay']['gap']:.2f})")
     if args.json:
@@ -745,7 +756,8 @@ def _add_drive(sub):
                         "or $V2XWAM_CHECKPOINT)")
     p.add_argument("--ego-only-ckpt", default=None,
                    help="checkpoint of the ego-only twin (use_infra=false) for its row "
-                        "(default: that row is left out)")
+                        f"(default: data_samples/checkpoints/{EGO_TWIN} where it exists, else that row "
+                        "is left out)")
     p.add_argument("--episodes", type=int, default=24,
                    help="held-out scenes, one episode per policy each (default 24: three of every junction "
                         "kind x command)")

@@ -7,9 +7,12 @@ so the stored outputs are exactly what nbval will compare against.
 """
 from __future__ import annotations
 
+import ast
+import inspect
 import json
 import os
 import random
+import textwrap
 from pathlib import Path
 
 import matplotlib
@@ -95,6 +98,17 @@ def pick(outputs: dict, k: int = 0) -> dict:
 
 
 _UNBATCHED = ("mu_mix",)  # (T,) mixing weights shared by the whole batch
+
+
+def show_code(fn) -> str:
+    """The source of a function without its docstring, as a notebook prints it beside the equation."""
+    src = textwrap.dedent(inspect.getsource(fn))
+    body = ast.parse(src).body[0].body
+    lines = src.splitlines()
+    if body and isinstance(body[0], ast.Expr) and isinstance(getattr(body[0], "value", None), ast.Constant) \
+            and isinstance(body[0].value.value, str):
+        del lines[body[0].lineno - 1:body[0].end_lineno]
+    return "\n".join(lines)
 
 
 def sample_commands(dataset) -> list[int]:

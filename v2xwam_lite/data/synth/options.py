@@ -39,17 +39,20 @@ class SynthOptions:
     ego_gap_s: float = 4.0            # the expert does not claim the junction
                                       # while a conflicting car is this close
     # ego LiDAR (roof)
-    ego_beams: int = 24               # sparse enough that a shipped subset stays small (~3.9k points)
+    # The defaults are the sensors the default model was trained on (benchmarks/results/default_run):
+    # 32 roof channels, 60 % of them crowded into the -8..2 degree band as on a rotating LiDAR, at
+    # 1 degree azimuth steps; the pole LiDAR 40 channels at 0.5 degrees.
+    ego_beams: int = 32
     ego_elevation_deg: tuple = (-25.0, 10.0)
     ego_dense_band_deg: tuple = (-8.0, 2.0)   # where the channels crowd (lidar.ego_beam_elevations)
-    ego_dense_fraction: float = 0.0           # share of the beams inside that band; 0: evenly spaced
-    ego_az_step_deg: float = 2.0
+    ego_dense_fraction: float = 0.6           # share of the beams inside that band; 0: evenly spaced
+    ego_az_step_deg: float = 1.0
     ego_range: float = 90.0
     ego_lidar_height: float = 1.8
     # roadside LiDAR (pole)
-    rsu_beams: int = 32
+    rsu_beams: int = 40
     rsu_fov_deg: float = 280.0        # horizontal field of view centred on the junction
-    rsu_az_step_deg: float = 2.0
+    rsu_az_step_deg: float = 0.5
     rsu_range: float = 120.0
     rsu_height: float = 6.0
     range_noise: float = 0.02         # metres, one sigma along the ray
