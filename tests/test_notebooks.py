@@ -1,8 +1,11 @@
 """Notebook support: source parsing, data lookup and the shipped-data helpers."""
+import re
+
 import numpy as np
 import pytest
 
 from v2xwam_lite import notebooks as nb
+from v2xwam_lite.notebooks import REPO
 
 
 def test_percent_source_splits_into_markdown_and_code_cells():
@@ -72,6 +75,39 @@ def _undocumented(x):
 def test_show_code_drops_only_the_docstring():
     from v2xwam_lite.notebooks import show_code
 
-    assert show_code(_documented).splitlines() == ["def _documented(x):", "    y = x + 1          # a comment stays",
-                                                    "    return y"]
+    lines = show_code(_documented).splitlines()
+    assert lines == ["def _documented(x):", "    y = x + 1          # a comment stays", "    return y"]
     assert show_code(_undocumented) == "def _undocumented(x):\n    return x"
+
+
+def _markdown_of_sources() -> str:
+    """The Markdown cells of every notebook source, joined."""
+    text = []
+    for path in sorted((REPO / "notebooks" / "src").glob("*.py")):
+        md = False
+        for line in path.read_text().splitlines():
+            if line.startswith("# %%"):
+                md = "[markdown]" in line
+            elif md:
+                text.append(line)
+    return "\n".join(text)
+
+
+def test_notebooks_cite_every_equation_by_its_paper_number():
+    from v2xwam_lite.notebooks import PAPER_EQUATIONS, equation_number
+
+    assert len(PAPER_EQUATIONS) == len(set(PAPER_EQUATIONS)) == 53
+    assert equation_number("eq:local_correlation") == 4 and equation_number("total_loss") == 53
+    with pytest.raises(KeyError, match="eq:nope"):
+        equation_number("eq:nope")
+    md = _markdown_of_sources()
+    # a number written beside a label is that label's number
+    pairs = re.findall(r"Eq\. (\d+) \(?`eq:(\w+)`", md)
+    assert pairs and all(int(n) == equation_number(lab) for n, lab in pairs)
+    cited = {int(n) for n in re.findall(r"Eq\. (\d+)", md)}
+    for a, b in re.findall(r"Eq\. (\d+)\s*(?:–|-|\.\.)\s*(?:Eq\. )?(\d+)", md):
+        cited |= set(range(int(a), int(b) + 1))
+    assert set(range(1, 54)) <= cited, sorted(set(range(1, 54)) - cited)
+    # every label the library names exists in the paper
+    code = "".join(p.read_text() for p in (REPO / "v2xwam_lite").rglob("*.py"))
+    assert set(re.findall(r"eq:([a-z_]+[a-z])", code)) <= set(PAPER_EQUATIONS)

@@ -29,6 +29,29 @@ from .evaluate import model_from_checkpoint
 REPO = Path(__file__).resolve().parent.parent
 
 
+# The paper's 53 labelled equations in the order of the text: label eq:NAME is Eq. (index + 1).
+PAPER_EQUATIONS = (
+    "input", "wam_factorization", "bev_difference", "local_correlation", "temporal_feature",
+    "semantic_gate", "quantization", "ste", "pair_geometry", "temporal_confidence", "spatial_reliability",
+    "effective_message", "scene_fusion", "world_feature", "scene_resampler", "planning_query", "cv_prior",
+    "progress_factor", "trajectory_candidate", "mode_selection", "action_sequence", "world_base",
+    "action_embedding", "affine_parameters", "action_time_modulation", "occupancy_flow_fusion", "raw_flow",
+    "motion_confidence", "adaptive_deadzone", "flow_shrinkage", "flow_ste", "direct_occupancy",
+    "flow_transport", "occupancy_fusion", "world_token", "trajectory_correction", "trajectory_refinement",
+    "gradient_routing", "matching_cost", "best_mode", "trajectory_regression", "planning_loss",
+    "planning_regularization", "collision_penalty", "safety_loss", "occupancy_criterion", "tversky",
+    "occupancy_loss", "flow_local_error", "motion_target", "flow_loss", "world_loss", "total_loss",
+)
+
+
+def equation_number(label: str) -> int:
+    """The paper's number of an equation label, e.g. ``"eq:local_correlation"`` -> 4."""
+    name = label.removeprefix("eq:")
+    if name not in PAPER_EQUATIONS:
+        raise KeyError(f"no equation labelled eq:{name} in the paper")
+    return PAPER_EQUATIONS.index(name) + 1
+
+
 def data_root() -> Path:
     """The shipped subset, or the folder named by ``V2XWAM_DATA`` (any SPD-layout folder)."""
     return Path(os.environ.get("V2XWAM_DATA", REPO / "data_samples"))
