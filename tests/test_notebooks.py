@@ -111,3 +111,17 @@ def test_notebooks_cite_every_equation_by_its_paper_number():
     # every label the library names exists in the paper
     code = "".join(p.read_text() for p in (REPO / "v2xwam_lite").rglob("*.py"))
     assert set(re.findall(r"eq:([a-z_]+[a-z])", code)) <= set(PAPER_EQUATIONS)
+
+
+def test_setup_shows_figures_inline_even_when_the_environment_exports_agg(monkeypatch):
+    """With MPLBACKEND=Agg a kernel draws off screen unless setup() selects the inline backend."""
+    import nbformat
+    from nbclient import NotebookClient
+
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    book = nbformat.v4.new_notebook()
+    book.cells = [nbformat.v4.new_code_cell("from v2xwam_lite.notebooks import setup\nsetup()"),
+                  nbformat.v4.new_code_cell("import matplotlib.pyplot as plt\nplt.plot([0, 1])\nplt.show()")]
+    NotebookClient(book, timeout=120, kernel_name="python3").execute()
+    outputs = book.cells[1].outputs
+    assert any("image/png" in o.get("data", {}) for o in outputs), outputs

@@ -68,7 +68,19 @@ def checkpoint_path(name: str = "lite_default.pt") -> Path:
 
 
 def setup(seed: int = 0, threads: int = 2) -> None:
-    """Seed everything, fix threads, print options and figure defaults; prints nothing."""
+    """Seed everything, fix threads, print options and figure defaults; prints nothing.
+
+    In a Jupyter kernel it also selects the inline figure backend, so that figures appear (and
+    nbval sees them) whatever ``MPLBACKEND`` the environment exports: with ``MPLBACKEND=Agg`` a
+    kernel would otherwise draw every figure off screen.
+    """
+    try:
+        from IPython import get_ipython
+    except ImportError:  # plain Python: nothing to display into
+        get_ipython = None
+    shell = get_ipython() if get_ipython else None
+    if shell is not None and getattr(shell, "kernel", None) is not None:
+        shell.run_line_magic("matplotlib", "inline")
     random.seed(seed)
     np.random.seed(seed)
     torch.manual_seed(seed)

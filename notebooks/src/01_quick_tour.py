@@ -59,7 +59,7 @@ print(f"sample {index}: command {names[int(sample['command'])]}, "
       f"roadside message present: {bool(sample['infra_valid'])}")
 
 # %% [markdown]
-# ## 2. The inputs $\mathcal{X}_t$ (eq:input)
+# ## 2. The inputs $\mathcal{X}_t$ (Eq. 1 `eq:input`)
 #
 # $$\mathcal{X}_t = \{\mathbf{I}^e_t, \mathbf{I}^i_t, \mathbf{B}^e_{t-H+1:t}, \mathbf{B}^i_{t-H+1:t},
 # \mathbf{P}^{hist}_t, \mathbf{s}_t, r_t, \mathbf{g}_t, \mathbf{M}^{drv}_t\}$$
@@ -93,7 +93,7 @@ print(f"ego state s_t: v = ({vx:.2f}, {vy:.2f}) m/s, a = ({ax_:.2f}, {ay:.2f}) m
 print(f"pair geometry g_t: RSU at ({dx:.1f}, {dy:.1f}) m, dt = {dt:.3f} s, kappa = {kappa:.3f}")
 
 # %% [markdown]
-# ## 3. One forward pass (eq:wam_factorization)
+# ## 3. One forward pass (Eq. 2 `eq:wam_factorization`)
 #
 # $$\mathbf{Z} = f_{scene}(\mathcal{X}_t), \quad
 # (\hat{\mathbf{P}}^{(0)}, \hat{\mathbf{A}}, \mathbf{Q}) = f_{plan}(\mathbf{Z}, \mathbf{s}_t), \quad
@@ -110,6 +110,40 @@ with torch.no_grad():
 one = pick(out)
 for key in ("modes", "traj_prelim", "traj", "occ", "flow", "reliability", "message_q"):
     print(f"{key:12s} {tuple(out[key].shape)}")
+
+# %% [markdown]
+# The whole model as a block diagram, with the shape of every tensor that crosses a block boundary
+# (batch of 1, read from this forward pass; $H$ = 4 history frames, $K$ = 6 modes, $T$ = 10 steps
+# of 0.5 s, the 128 x 128 BEV grid and its 64 x 64 feature grid):
+
+# %%
+with torch.no_grad():
+    feats = model.scene(batch)  # the scene encoder's outputs alone
+
+
+def shape(t):
+    return "x".join(str(n) for n in t.shape[1:])
+
+
+diagram = f"""
+ ego:  B^e {shape(batch['bev_ego'])}, I^e {shape(batch['img_ego'])} --> temporal BEV + image encoders
+ RSU:  B^i {shape(batch['bev_inf'])}, I^i {shape(batch['img_inf'])} --> encoders --> message C^i
+         --> INT8 codes {shape(out['message_q'])} + {out['message_scales'].shape[1]} scales ({out['message_bytes']:,} B)
+         --> reliability R = kappa_t R_spa {shape(out['reliability_total'])} --> effective message
+ map M_drv {shape(batch['drivable'])}, P_hist {shape(batch['ego_hist'])}, s_t {shape(batch['ego_state'])}, \
+g_t {shape(batch['pair_geometry'])}, command
+   |
+   v  f_scene: fusion F^c {shape(feats['F_c'])}, world feature F^w {shape(feats['F_w'])}, \
+high-res F^h {shape(feats['F_h'])}
+   v  tokens + condition tokens --> resampler --> scene latents Z {shape(feats['Z'])}
+   |
+   v  f_plan:  K candidates {shape(out['modes'])}, mode logits {shape(out['mode_logits'])} \
+--> P^(0) {shape(out['traj_prelim'])}, A-hat {shape(out['actions_prelim'])}
+   v  f_world(F^w, F^h, Z, P^(0), A-hat): occupancy O-hat {shape(out['occ'])}, \
+flow V-hat {shape(out['flow'])}, world tokens W {shape(out['world_tokens'])}
+   v  f_ref(P^(0), W): correction {shape(out['traj_delta'])} --> refined plan P-hat {shape(out['traj'])}
+"""
+print(diagram)
 
 # %% [markdown]
 # ## 4. The roadside message
@@ -131,8 +165,8 @@ print(f"bytes per message: {nbytes:,}; at {cfg.comm_hz:g} Hz: {nbytes * cfg.comm
 # ## 5. The plan: candidates, preliminary plan, refined plan
 #
 # The planner's six candidates are built around a constant-velocity prior (notebook 05). The
-# highest-scoring one is the preliminary plan $\hat{\mathbf{P}}^{(0)}$; the refiner adds a small,
-# bounded correction from the predicted world to give $\hat{\mathbf{P}}$.
+# highest-scoring one is the preliminary plan $\hat{\mathbf{P}}^{(0)}$; the refiner adds a bounded
+# correction from the predicted world to give $\hat{\mathbf{P}}$ (notebook 08 gives the bound).
 
 # %%
 fig, ax = plt.subplots(figsize=(5.5, 6))
@@ -142,10 +176,14 @@ plt.show()
 
 # %%
 valid = batch["traj_valid"]
+l2 = {}
 for name, key in (("preliminary", "traj_prelim"), ("refined", "traj")):
-    l2 = l2_error(out[key], batch["traj"], valid)
-    print(f"{name:12s} L2: 1 s {l2['1s']:.2f} m, 2 s {l2['2s']:.2f} m, 3 s {l2['3s']:.2f} m")
+    l2[name] = l2_error(out[key], batch["traj"], valid)
+    print(f"{name:12s} L2: 1 s {l2[name]['1s']:.2f} m, 2 s {l2[name]['2s']:.2f} m, 3 s {l2[name]['3s']:.2f} m")
 print(f"largest refinement correction: {one['traj_delta'].abs().max():.3f} m")
+closer = l2["refined"]["3s"] < l2["preliminary"]["3s"]
+print(f"on this sample the trained model's refinement moves the plan {'closer to' if closer else 'away from'} "
+      "the logged path at 3 s")
 
 # %% [markdown]
 # ## 6. The predicted future world
@@ -180,15 +218,27 @@ assert out["message_bytes"] == message_nbytes(12, 64, 64) == 49_200
 assert out["message_q"].dtype == torch.int8
 
 # %% [markdown]
+# ## Takeaways
+#
+# * V2X-WAM factorizes driving into four learned functions (Eq. 2): scene encoding, multimodal planning,
+#   an action-conditioned world model and a world-aware refiner, run in that order in one forward pass.
+# * The roadside unit never sends points: it sends a 12 x 64 x 64 INT8 feature map with 12 float32 scales,
+#   49,200 bytes per message.
+# * The world model predicts the future *for the plan the planner proposed*, and the refiner corrects that
+#   plan from the predicted consequences.
+# * Every tensor is in the current ego frame (x forward, y left, metres) on one 128 x 128 BEV grid.
+#
 # ## What we checked
 #
-# * The model reads the nine inputs of eq:input, all in the current ego frame.
+# * The model reads the nine inputs of Eq. 1 (`eq:input`), all in the current ego frame.
 # * One forward pass gives K = 6 candidates, a preliminary plan equal to the selected candidate, a
 #   refined plan equal to the preliminary plan plus a bounded correction, occupancy probabilities in
 #   [0, 1] and flow for T = 10 steps.
 # * The roadside message is an INT8 tensor of 12 x 64 x 64 values plus 12 scales: 49,200 bytes.
 #
 # ## Exercises
+#
+# Hints and worked solutions: [`notebooks/solutions/01_quick_tour.md`](solutions/01_quick_tour.md).
 #
 # 1. Pick a right turn (`command == 2`) and a stop sample and compare their candidate fans.
 # 2. Set `batch["infra_valid"][:] = False` and run the model again: which outputs change, and by how

@@ -8,9 +8,9 @@
 # 2. the ego and roadside LiDAR point clouds brought into the current ego frame, and what the ego's
 #    own sensor misses that the roadside unit (RSU) sees;
 # 3. the three BEV channels (occupancy, maximum height, density);
-# 4. the BEV history with its consecutive differences (eq:bev_difference);
-# 5. the local correlation volume between the two latest frames (eq:local_correlation) and the
-#    temporal feature it feeds (eq:temporal_feature).
+# 4. the BEV history with its consecutive differences (Eq. 3 `eq:bev_difference`);
+# 5. the local correlation volume between the two latest frames (Eq. 4 `eq:local_correlation`) and the
+#    temporal feature it feeds (Eq. 5 `eq:temporal_feature`).
 #
 # **Prerequisites.** Notebook 01. Frames: ego frame x forward, y left, metres; BEV tensors are indexed
 # `[i, j]` with i along x and j along y; figures are drawn forward-up.
@@ -33,8 +33,9 @@ from v2xwam_lite import viz
 from v2xwam_lite.data import points_to_bev
 from v2xwam_lite.geometry import BEVGrid, points_in_boxes_2d
 from v2xwam_lite.model.encoder import bev_differences, displacements, local_correlation, temporal_bev_input
+from v2xwam_lite import reference
 from v2xwam_lite.notebooks import (above_ground, clouds_in_ego, data_root, ground_height, load_default_model,
-                                   open_dataset)
+                                   open_dataset, show_code)
 from v2xwam_lite.widgets import correlation_explorer, correlation_figure
 
 # %% [markdown]
@@ -129,7 +130,7 @@ fig.tight_layout()
 plt.show()
 
 # %% [markdown]
-# ## 4. History and consecutive differences (eq:bev_difference)
+# ## 4. History and consecutive differences (Eq. 3 `eq:bev_difference`)
 #
 # $$\Delta\mathbf{B}^a_j = \mathbf{B}^a_j - \mathbf{B}^a_{j-1}$$
 #
@@ -153,7 +154,7 @@ fig.tight_layout()
 plt.show()
 
 # %% [markdown]
-# ## 5. Local correlation between the two latest frames (eq:local_correlation)
+# ## 5. Local correlation between the two latest frames (Eq. 4 `eq:local_correlation`)
 #
 # Each of the two latest BEV frames is encoded by a shared small network into $\mathbf{U}^-$ and
 # $\mathbf{U}^+$ (64 x 64 cells, each 2 x 2 grid cells). For every location and every displacement
@@ -194,6 +195,18 @@ print(f"U: {tuple(u.shape[1:])}, correlation volume: {tuple(corr.shape)}")
 print(f"mean K at delta = 0: {corr[centre].mean():.3f}; "
       f"mean of the maximum over Omega: {corr.max(0).values.mean():.3f}")
 
+# %% [markdown]
+# The library computes $\mathcal{K}$ with a fused kernel and a hand-written backward pass
+# (`model/encoder.py`). Written the way the equation reads, it is one loop over the displacements
+# (`v2xwam_lite.reference`), and it gives the same volume:
+
+# %%
+print(show_code(reference.local_correlation))
+with torch.no_grad():
+    readable = reference.local_correlation(u[1:], u[:1], cfg.corr_radius)[0]
+print(f"largest difference from the library's kernel: {float((readable - corr).abs().max()):.1e}")
+assert torch.allclose(readable, corr, atol=1e-5)
+
 # %%
 fig, ax = plt.subplots(1, 2, figsize=(9, 4.6))
 viz.bev_image(ax[0], corr[centre], grid, cmap="RdBu_r", vmin=-1, vmax=1, title="K(x, delta = 0)")
@@ -214,7 +227,7 @@ display(correlation_figure(corr, cfg.corr_radius, grid, 1, 0))
 correlation_explorer(corr, cfg.corr_radius, grid)
 
 # %% [markdown]
-# ## 6. The temporal feature (eq:temporal_feature)
+# ## 6. The temporal feature (Eq. 5 `eq:temporal_feature`)
 #
 # $$\mathbf{G}^a = \mathbf{G}^a_{base} + f_{mot}\big([\mathcal{K}^a; \mathbf{U}^+_a; \Delta\mathbf{U}_a; |\Delta\mathbf{U}_a|]\big),
 # \qquad \Delta\mathbf{U}_a = \mathbf{U}^+_a - \mathbf{U}^-_a$$
@@ -238,6 +251,17 @@ fig.tight_layout()
 plt.show()
 
 # %% [markdown]
+# ## Takeaways
+#
+# * One reader turns the V2X-Seq-SPD layout (ours or the real dataset) into samples; both LiDARs are
+#   rasterized into the current ego frame with the same function.
+# * The roadside LiDAR sees actors that the ego's own sensor misses: that occlusion is what cooperation
+#   removes.
+# * Temporal BEV encoding feeds the network the frames, their differences (Eq. 3) and a local correlation
+#   volume (Eq. 4) that matches features of the two latest frames over small shifts.
+# * The local correlation is a cosine similarity per shift: it is 1 where a shift explains the new frame
+#   exactly, so its arg-max over shifts points back to where a feature came from.
+#
 # ## What we checked
 #
 # * The sample's current ego BEV equals `points_to_bev` of the raw vehicle cloud: one rasterizer for
@@ -250,6 +274,8 @@ plt.show()
 #   cell, with cosine 1.
 #
 # ## Exercises
+#
+# Hints and worked solutions: [`notebooks/solutions/02_data_and_bev.md`](solutions/02_data_and_bev.md).
 #
 # 1. Change `min_points` in `visibility` to 10. How many objects does the ego still see, and which
 #    class loses the most?

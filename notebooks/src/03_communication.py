@@ -4,9 +4,9 @@
 # **What this notebook teaches.** What the roadside unit (RSU) actually transmits (paper Sec. 3.2.2):
 #
 # 1. the message $\mathbf{C}^i$, a 12 x 64 x 64 projection of the RSU feature;
-# 2. channel-wise symmetric INT8 quantization and the error it makes (eq:quantization);
+# 2. channel-wise symmetric INT8 quantization and the error it makes (Eq. 7 `eq:quantization`);
 # 3. the straight-through estimator that lets training pass gradients through the rounding, checked
-#    numerically (eq:ste);
+#    numerically (Eq. 8 `eq:ste`);
 # 4. bytes per message and per second, against sending the dense float32 feature;
 # 5. an interactive trade-off between bit width, channels sent, error and bandwidth.
 #
@@ -32,14 +32,15 @@ from v2xwam_lite.geometry import BEVGrid
 from v2xwam_lite.metrics import transmission_cost
 from v2xwam_lite.model.comm import (dense_message_nbytes, dequantize_int8, message_nbytes, quantize_int8,
                                     straight_through)
-from v2xwam_lite.notebooks import batch_of, load_default_model, open_dataset
+from v2xwam_lite import reference
+from v2xwam_lite.notebooks import batch_of, load_default_model, open_dataset, show_code
 from v2xwam_lite.widgets import quantization_explorer, quantization_figure, rate_distortion
 
 # %% [markdown]
 # ## 1. The message $\mathbf{C}^i$
 #
 # The RSU encodes its own camera and BEV history with the same encoders as the ego (notebook 02),
-# gates the two (eq:semantic_gate) into its feature $\mathbf{I}$, and a small message encoder projects
+# gates the two (Eq. 6 `eq:semantic_gate`) into its feature $\mathbf{I}$, and a small message encoder projects
 # $\mathbf{I}$ to $C_m = 12$ channels on a 64 x 64 grid that covers the ego BEV area.
 
 # %%
@@ -55,6 +56,23 @@ with torch.no_grad():
     c_i = scene.channel.encoder(enc["I"])  # (1, C_m, H_m, W_m)
 print(f"RSU feature I: {tuple(enc['I'].shape[1:])} -> message C^i: {tuple(c_i.shape[1:])}, {c_i.dtype}")
 
+# %% [markdown]
+# The semantic gate (eq:semantic_gate, Eq. 6) mixes the RSU's BEV geometry $\mathbf{G}^i$ with its
+# camera-fused feature $\mathbf{I}_{sem}$ through one learned scalar:
+#
+# $$\mathbf{I} = (1 - \alpha_{sem})\,\mathbf{G}^i + \alpha_{sem}\,\mathbf{I}_{sem}, \qquad \alpha_{sem} = \sigma(\eta_{sem})$$
+
+# %%
+agents = scene.agents
+with torch.no_grad():
+    i_sem = agents.inf_fusion(enc["G_i"], agents.image(batch["img_inf"]))  # I_sem
+    gated = reference.semantic_gate(enc["G_i"], i_sem, agents.gate.eta_sem)
+print(show_code(reference.semantic_gate))
+alpha_sem = float(torch.sigmoid(agents.gate.eta_sem.detach()))
+print(f"alpha_sem = {alpha_sem:.3f}: the trained gate keeps {100 * (1 - alpha_sem):.0f} % of the BEV geometry G^i "
+      f"and takes {100 * alpha_sem:.0f} % from the camera-fused I_sem")
+assert torch.allclose(gated, enc["I"], atol=1e-5)
+
 # %%
 fig, axes = plt.subplots(3, 4, figsize=(10, 9))
 viz.message_channels(axes, c_i[0], grid)
@@ -62,7 +80,7 @@ fig.tight_layout()
 plt.show()
 
 # %% [markdown]
-# ## 2. Channel-wise symmetric INT8 quantization (eq:quantization)
+# ## 2. Channel-wise symmetric INT8 quantization (Eq. 7 `eq:quantization`)
 #
 # With $q_{max} = 2^7 - 1 = 127$, each channel $c$ gets its own scale, and every value is rounded to
 # one of 255 levels:
@@ -97,7 +115,7 @@ ax.set_ylabel("values")
 plt.show()
 
 # %% [markdown]
-# ## 3. The straight-through estimator (eq:ste)
+# ## 3. The straight-through estimator (Eq. 8 `eq:ste`)
 #
 # Rounding has zero derivative almost everywhere, so gradients cannot reach the message encoder
 # through it. Here is the staircase: one value of channel 0 swept over a few steps (the channel
@@ -165,6 +183,16 @@ print(f"finite difference of the quantized loss along that value: {true_fd:.4f} 
       f"(the STE uses {float(c.grad[0, 0, cell[0], cell[1]]):.4f})")
 
 # %% [markdown]
+# Both equations written out with a loop over channels (`v2xwam_lite.reference`), against the library's
+# vectorized `quantize_int8` and `straight_through`: the same codes, the same scales, the same $\mathbf{C}^q$.
+
+# %%
+print(show_code(reference.quantize_int8_ste))
+codes, s_readable, c_q_readable = reference.quantize_int8_ste(c_i)
+assert torch.equal(codes, q) and torch.equal(s_readable, scales)
+assert torch.equal(c_q_readable, straight_through(c_i, c_bar))
+
+# %% [markdown]
 # ## 4. Bytes per message and per second
 #
 # The RSU sends $C_m H_m W_m$ int8 codes and $C_m$ float32 scales. The dense float32 baseline sends
@@ -226,6 +254,15 @@ display(fig)
 quantization_explorer(c_i[0], grid, hz=cfg.comm_hz)
 
 # %% [markdown]
+# ## Takeaways
+#
+# * Channel-wise symmetric INT8 quantization (Eq. 7) keeps each value within half a step of the original;
+#   the step is each channel's largest magnitude over 127.
+# * The straight-through estimator (Eq. 8) transmits the quantized value but passes the gradient through
+#   unchanged, so the roadside encoder still learns.
+# * The message costs 98,400 B/s at 2 Hz, a quarter of the dense float32 feature; fewer bits or channels
+#   save bandwidth at a measurable reconstruction error.
+#
 # ## What we checked
 #
 # * Quantized values are within half a step $s_c/2$ of the message, channel by channel.
@@ -238,6 +275,8 @@ quantization_explorer(c_i[0], grid, hz=cfg.comm_hz)
 # * Fewer bits give a larger reconstruction error.
 #
 # ## Exercises
+#
+# Hints and worked solutions: [`notebooks/solutions/03_communication.md`](solutions/03_communication.md).
 #
 # 1. At how many bits does the relative error fall below 1 %? How many bytes per second is that?
 # 2. Replace the channel-wise scales with one scale for the whole message (take the maximum over all

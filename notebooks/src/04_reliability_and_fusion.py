@@ -2,7 +2,7 @@
 # # 04 · Reliability and cooperative fusion
 #
 # **What this notebook teaches.** How the ego decides how much to trust the roadside message
-# (paper Sec. 3.2.2, eq:pair_geometry to eq:world_feature):
+# (paper Sec. 3.2.2, Eq. 9 (`eq:pair_geometry`) to Eq. 14 (`eq:world_feature`)):
 #
 # 1. the pair geometry $\mathbf{g}_t$ between the ego and the roadside unit (RSU);
 # 2. the temporal confidence $\kappa_t$, which falls with the timestamp offset;
@@ -58,7 +58,7 @@ print(f"sample {index} (vehicle frame {spec.frame}): injected RSU calibration er
       f"dx {e['dx']:.2f} m, dy {e['dy']:.2f} m, dyaw {e['dyaw_deg']:.2f} deg")
 
 # %% [markdown]
-# ## 1. Pair geometry (eq:pair_geometry)
+# ## 1. Pair geometry (Eq. 9 `eq:pair_geometry`)
 #
 # $$\mathbf{g}_t = [\Delta x, \Delta y, \sin\Delta\psi, \cos\Delta\psi, \Delta t, \kappa_t]$$
 #
@@ -81,13 +81,14 @@ viz.pose_arrow(ax, float(g[0]), float(g[1]), inf_to_ego.yaw, length=12.0)
 plt.show()
 
 # %% [markdown]
-# ## 2. Temporal confidence (eq:temporal_confidence)
+# ## 2. Temporal confidence (Eq. 10 `eq:temporal_confidence`)
 #
 # $$\kappa_t = \exp\Big(-\frac{|\Delta t|}{\tau_c}\Big)$$
 #
 # The paper does not give $\tau_c$; our configs use $\tau_c = 0.5$ s, so a message 0.1 s old keeps
 # $\kappa = 0.82$ and one 0.5 s old $0.37$. In our data most RSU frames are a few tens of milliseconds
-# off, and stale episodes lag by 150 to 600 ms.
+# off; the simulator also writes stale episodes whose lag it draws between 150 and 600 ms, and the cell
+# prints the largest lag that occurs in this small subset.
 
 # %%
 offsets = np.array([layout.timestamp("infrastructure", p.infrastructure_frame) - layout.timestamp("vehicle", v)
@@ -135,7 +136,7 @@ fig.tight_layout()
 plt.show()
 
 # %% [markdown]
-# ## 4. Learned spatial reliability (eq:spatial_reliability)
+# ## 4. Learned spatial reliability (Eq. 11 `eq:spatial_reliability`)
 #
 # $$\mathbf{R}_{spa} = \sigma\big(f_{rel}([\mathbf{G}^e; \mathbf{C}^d])\big)$$
 #
@@ -182,7 +183,7 @@ fig.tight_layout()
 plt.show()
 
 # %% [markdown]
-# ## 5. Effective message (eq:effective_message)
+# ## 5. Effective message (Eq. 12 `eq:effective_message`)
 #
 # $$\mathbf{R} = \kappa_t \mathbf{R}_{spa}, \qquad \widetilde{\mathbf{C}}^i = \mathbf{R} \odot \mathbf{C}^d$$
 #
@@ -197,7 +198,7 @@ assert torch.allclose(r_total, out["reliability_total"], atol=1e-6)
 assert torch.allclose(r_total, kappa * out["reliability"], atol=1e-6)
 
 # %% [markdown]
-# ## 6. Scene fusion and the world feature (eq:scene_fusion, eq:world_feature)
+# ## 6. Scene fusion and the world feature (Eq. 13 `eq:scene_fusion`, Eq. 14 `eq:world_feature`)
 #
 # $$\mathbf{F}^c = \mathbf{E} + f_{fus}([\mathbf{E}; \widetilde{\mathbf{C}}^i; \mathbf{F}^{map}]), \qquad
 # \mathbf{F}^w = f_{geo}([\mathbf{G}^e; \widetilde{\mathbf{C}}^i]) + \alpha_w \mathbf{F}^c, \quad \alpha_w = \sigma(\eta_w)$$
@@ -260,24 +261,36 @@ assert rows["delay 1 s"]["kappa"] < rows["delay 0.3 s"]["kappa"] < rows["clean"]
 assert abs(rows["delay_hidden 1 s"]["kappa"] - rows["clean"]["kappa"]) < 1e-6
 assert clean["iou_avg"] > ego["iou_avg"], "the clean message improves the predicted world"
 assert rows["calib_m 2 m"]["metrics"]["iou_avg"] < rows["calib_m 1 m"]["metrics"]["iou_avg"] < clean["iou_avg"]
-# the observations written below, checked so that a retrained checkpoint cannot silently contradict them
-assert rows["calib_deg 5 deg"]["metrics"]["iou_avg"] < ego["iou_avg"]
-assert rows["delay_hidden 1 s"]["metrics"]["iou_avg"] > rows["delay 1 s"]["metrics"]["iou_avg"]
-assert ego["l2_avg"] < clean["l2_avg"]
 
 # %% [markdown]
-# **Reading the curves (our checkpoint, our benchmark).** The clean message lifts occupied IoU well
-# above the ego-only level, and every fault gives some of that back: the larger the delay or the
-# calibration error, the lower the IoU, ending near (or for the 5° yaw error, below) the ego-only
-# line. Two observations are less flattering and worth an exercise:
-#
-# * on this checkpoint the stale message with *hidden* timestamps keeps more IoU than the flagged one:
-#   $\kappa_t$ attenuates a message that is still worth more than it lets through, so with
-#   $\tau_c = 0.5$ s the temporal confidence is too pessimistic for our simulator's actors;
-# * planning L2 hardly reacts to the faults; on this checkpoint the ego-only plan is even slightly
-#   better than the cooperative one, so the message helps the world model, not the planner.
-#
-# Neither is a statement about the paper's model on real data.
+# **What this checkpoint does under faults** (computed from the rows above, on our benchmark). The
+# clean message should lift occupied IoU above the ego-only level and every fault should give some of
+# that back; the cell states where this trained model stands on each, good or bad.
+
+# %%
+def delta(a, b):
+    return f"{a:.1f} % against {b:.1f} % ({a - b:+.1f} points)"
+
+
+flagged, hidden = rows["delay 1 s"], rows["delay_hidden 1 s"]
+f_iou, h_iou = flagged["metrics"]["iou_avg"], hidden["metrics"]["iou_avg"]
+yaw = rows["calib_deg 5 deg"]["metrics"]["iou_avg"]
+print(f"* the clean message: IoU {delta(clean['iou_avg'], ego['iou_avg'])} with the message dropped")
+print(f"* a 5 deg yaw error: IoU {delta(yaw, ego['iou_avg'])} ego-only, "
+      + ("worse than no message at all" if yaw < ego["iou_avg"] else "still better than no message"))
+print(f"* a 1 s delay, flagged (kappa {flagged['kappa']:.2f}) against hidden (kappa {hidden['kappa']:.2f}): "
+      f"IoU {delta(f_iou, h_iou)}; "
+      + ("attenuating by kappa helps: the stale content is worth less than the clean timestamps claim"
+         if f_iou > h_iou else "attenuating by kappa costs IoU: with tau_c = 0.5 s the temporal confidence "
+         "is more pessimistic than this model needs"))
+better = "helps" if clean["l2_avg"] < ego["l2_avg"] else "does not help"
+print(f"* planning: avg L2 {clean['l2_avg']:.2f} m with the message, {ego['l2_avg']:.2f} m without: "
+      f"on this split the message {better} the planner")
+
+# %% [markdown]
+# None of this is a statement about the paper's model on real data. The validation split is small
+# (20 samples), so differences of a few hundredths of a metre are within what one sample can move;
+# `python -m v2xwam_lite evaluate --faults --data ...` runs the whole suite on a larger set.
 
 # %% [markdown]
 # ## 8. Widget: timestamp offset and $\tau_c$
@@ -293,6 +306,15 @@ display(reliability_figure(r_spa, grid, dt, cfg.tau_c, infra_xy=g[:2])[0])
 reliability_explorer(r_spa, grid, dt=round(dt, 2), tau_c=cfg.tau_c, infra_xy=g[:2])
 
 # %% [markdown]
+# ## Takeaways
+#
+# * The ego trusts the message through two factors: the temporal confidence $\kappa_t$, computed from the
+#   timestamp offset alone (Eq. 10), and a learned spatial reliability map $\mathbf{R}_{spa}$ (Eq. 11).
+# * The effective message is the decoded message scaled cell by cell by $\kappa_t \mathbf{R}_{spa}$ (Eq.
+#   12); fusion adds it to the ego's features (Eq. 13-14).
+# * Delays and calibration errors are faults the model can only partly detect: a hidden delay leaves
+#   $\kappa_t$ at 1, and a calibration error moves the roadside content to the wrong place.
+#
 # ## What we checked
 #
 # * The sample's $\mathbf{g}_t$ equals `pair_geometry` recomputed from the calibration chain, and its
@@ -305,6 +327,8 @@ reliability_explorer(r_spa, grid, dt=round(dt, 2), tau_c=cfg.tau_c, infra_xy=g[:
 #   the hidden one; the clean message beats ego-only on IoU and a larger calibration error costs more.
 #
 # ## Exercises
+#
+# Hints and worked solutions: [`notebooks/solutions/04_reliability_and_fusion.md`](solutions/04_reliability_and_fusion.md).
 #
 # 1. Repeat the shift experiment on a frame *without* an injected calibration error, and with shifts
 #    along y. Is the learned reliability more sensitive along one axis?

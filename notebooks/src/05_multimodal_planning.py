@@ -2,7 +2,7 @@
 # # 05 · Multimodal planning
 #
 # **What this notebook teaches.** How V2X-WAM proposes several plans and picks one (paper Sec. 3.3,
-# eq:planning_query to eq:action_sequence):
+# Eq. 16 (`eq:planning_query`) to Eq. 21 (`eq:action_sequence`)):
 #
 # 1. the planning queries, one per mode and future step;
 # 2. the constant-velocity prior every candidate starts from;
@@ -31,7 +31,8 @@ from IPython.display import display
 
 from v2xwam_lite import viz
 from v2xwam_lite.model.planner import action_sequence, cv_prior, horizon_fraction
-from v2xwam_lite.notebooks import batch_of, load_default_model, samples_by_command
+from v2xwam_lite import reference
+from v2xwam_lite.notebooks import batch_of, load_default_model, samples_by_command, show_code
 from v2xwam_lite.widgets import mode_explorer, mode_figure
 
 # %% [markdown]
@@ -55,7 +56,31 @@ with torch.no_grad():
 print(f"scene latents Z: {tuple(Z.shape)}")
 
 # %% [markdown]
-# ## 2. Planning queries (eq:planning_query)
+# $\mathbf{Z}$ comes from the scene resampler (eq:scene_resampler, Eq. 15, Sec. 3.2.3): $N_z$ learned
+# queries $\mathbf{Z}^{(0)}$ cross-attend, layer by layer, to the sequence $\mathbf{T}$ of scene tokens
+# (patches of $\mathbf{F}^c$) and the three condition tokens (ego history, ego state with the pair
+# geometry, route command):
+#
+# $$\mathbf{Z}^{(\ell+1)} = \mathcal{A}_\ell\big(\mathbf{Z}^{(\ell)}, \mathbf{T}, \mathbf{T}\big)$$
+#
+# with $\mathcal{A}_\ell$ multi-head attention followed by an MLP, each with a residual connection.
+# Written out from the module's weights, it gives the same latents:
+
+# %%
+scene = model.scene
+with torch.no_grad():
+    f_c = scene(batch)["F_c"]
+    cond = scene.conditions(batch["ego_hist"], batch["ego_state"], scene.geometry_condition(batch),
+                            batch["command"].long())  # (B, 3, d)
+    tokens = torch.cat([scene.tokenizer(f_c), cond], dim=1)  # T: (B, N_s + 3, d)
+    readable = reference.scene_resampler(tokens, scene.resampler, cfg.heads)
+print(show_code(reference.scene_resampler))
+print(f"tokens T {tuple(tokens.shape)} -> Z {tuple(readable.shape)}; "
+      f"largest difference from the module: {float((readable - Z).abs().max()):.1e}")
+assert torch.allclose(readable, Z, atol=1e-4)
+
+# %% [markdown]
+# ## 2. Planning queries (Eq. 16 `eq:planning_query`)
 #
 # $$\mathbf{q}^{(0)}_{k,\tau} = \mathbf{e}^{mode}_k + \mathbf{e}^{time}_\tau + \lambda_z \bar{\mathbf{z}}, \qquad
 # \bar{\mathbf{z}} = \frac{1}{N_z}\sum_n \mathbf{z}_n$$
@@ -73,7 +98,7 @@ assert torch.allclose(d01, (planner.mode_emb[0] - planner.mode_emb[1]).expand_as
 print(f"initial queries {tuple(q0.shape)} -> planning tokens {tuple(q.shape)}")
 
 # %% [markdown]
-# ## 3. Constant-velocity prior (eq:cv_prior)
+# ## 3. Constant-velocity prior (Eq. 17 `eq:cv_prior`)
 #
 # $$\mathbf{p}^{cv}_\tau = \tau \Delta t\, \mathbf{v}_t$$
 #
@@ -90,7 +115,7 @@ for name, vel in zip(names, v):
     print(f"{name:8s}: v = ({vel[0]:.2f}, {vel[1]:.2f}) m/s -> prior at 5 s: ({5 * vel[0]:.1f}, {5 * vel[1]:.1f}) m")
 
 # %% [markdown]
-# ## 4. Progress factors (eq:progress_factor)
+# ## 4. Progress factors (Eq. 18 `eq:progress_factor`)
 #
 # $$\rho_k = 1 + \lambda_\rho \tanh\big(f_\rho(\bar{\mathbf{q}}_k)\big), \qquad \bar{\mathbf{q}}_k = \frac1T \sum_\tau \mathbf{q}_{k,\tau}$$
 #
@@ -106,13 +131,13 @@ assert float((rho - 1).abs().max()) <= cfg.lambda_rho
 assert torch.allclose(rho, out["rho"], atol=1e-5)
 
 # %% [markdown]
-# ## 5. Candidates with horizon-shaped residuals (eq:trajectory_candidate)
+# ## 5. Candidates with horizon-shaped residuals (Eq. 19 `eq:trajectory_candidate`)
 #
 # $$\hat{\mathbf{p}}^{(k)}_\tau = \rho_k \mathbf{p}^{cv}_\tau + \mathbf{s}_{res}\, h_\tau^{\gamma_p} \odot
 # \tanh\big(f_{res}(\mathbf{q}_{k,\tau})\big), \qquad h_\tau = \tau / T$$
 #
 # The residual is bounded by $\mathbf{s}_{res} h_\tau^{\gamma_p}$: with $\gamma_p = 1.5 > 1$ it may
-# be only a few centimetres after 0.5 s and up to $\mathbf{s}_{res}$ = (20, 20) m at 5 s, so early
+# be at most $20 \cdot 0.1^{1.5} = 0.63$ m after 0.5 s and up to $\mathbf{s}_{res}$ = (20, 20) m at 5 s, so early
 # waypoints stay near the physical prior and late ones may depart from it. Each candidate is then
 # clipped to the planning range.
 
@@ -137,7 +162,7 @@ fig.tight_layout()
 plt.show()
 
 # %% [markdown]
-# ## 6. Mode scores and the selected plan (eq:mode_selection)
+# ## 6. Mode scores and the selected plan (Eq. 20 `eq:mode_selection`)
 #
 # $$k^* = \arg\max_k \ell_k, \qquad \hat{\mathbf{P}}^{(0)} = \hat{\mathbf{P}}^{(k^*)}$$
 #
@@ -157,7 +182,7 @@ fig.tight_layout()
 plt.show()
 
 # %% [markdown]
-# ## 7. The action sequence (eq:action_sequence)
+# ## 7. The action sequence (Eq. 21 `eq:action_sequence`)
 #
 # $$\hat{\mathbf{a}}_\tau = \hat{\mathbf{p}}^{(0)}_\tau - \hat{\mathbf{p}}^{(0)}_{\tau-1}, \qquad \hat{\mathbf{p}}^{(0)}_0 = \mathbf{0}$$
 #
@@ -208,6 +233,15 @@ display(mode_figure(modes[0], prior[0], rho[0], int(k_star[0]), selected=int(k_s
 mode_explorer(modes[0], prior[0], rho[0], selected=int(k_star[0]))
 
 # %% [markdown]
+# ## Takeaways
+#
+# * Every candidate starts from the same constant-velocity prior (Eq. 17); a per-mode progress factor
+#   stretches it (Eq. 18) and a horizon-shaped residual bends it (Eq. 19).
+# * The planner scores the K candidates and drives the best-scoring one (Eq. 20); the loss regresses a
+#   candidate only when it is that selected one or the one closest to the ground truth.
+# * Winner-takes-all training (Eq. 39-42, notebook 09) regresses only the best-matching mode, which is why
+#   modes can stay unused or collapse onto one another.
+#
 # ## What we checked
 #
 # * The initial queries of two modes differ exactly by their mode embeddings.
@@ -217,6 +251,8 @@ mode_explorer(modes[0], prior[0], rho[0], selected=int(k_star[0]))
 #   model's own outputs; the actions sum back to the plan.
 #
 # ## Exercises
+#
+# Hints and worked solutions: [`notebooks/solutions/05_multimodal_planning.md`](solutions/05_multimodal_planning.md).
 #
 # 1. Set `gamma_p` to 1.0 and to 3.0 (`cfg.replace(gamma_p=...)`, then recompute the bound): how does
 #    the allowed residual at 1 s change?

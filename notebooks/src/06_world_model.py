@@ -2,7 +2,7 @@
 # # 06 · The action-conditioned world model
 #
 # **What this notebook teaches.** How V2X-WAM predicts the future *given the action it is about to
-# take* (paper Sec. 3.4, eq:world_base to eq:flow_ste):
+# take* (paper Sec. 3.4, Eq. 22 (`eq:world_base`) to Eq. 31 (`eq:flow_ste`)):
 #
 # 1. the common world state $\mathbf{U}$ built from the scene features;
 # 2. the action embedding of the preliminary plan and the FiLM modulation it drives;
@@ -33,7 +33,8 @@ from v2xwam_lite.evaluate import OCC_THRESHOLD
 from v2xwam_lite.geometry import BEVGrid
 from v2xwam_lite.model.planner import action_sequence
 from v2xwam_lite.model.world import adaptive_deadzone, flow_shrinkage, flow_ste
-from v2xwam_lite.notebooks import batch_of, load_default_model, samples_by_command
+from v2xwam_lite import reference
+from v2xwam_lite.notebooks import batch_of, load_default_model, samples_by_command, show_code
 from v2xwam_lite.widgets import (action_world_explorer, action_world_figure, deadzone_explorer, deadzone_figure,
                                  edit_plan, occupancy_change, world_features, world_under_plan)
 
@@ -66,7 +67,7 @@ with torch.no_grad():
 assert all(torch.allclose(again[k], out[k], atol=1e-5) for k in ("occ", "flow", "world_tokens"))
 
 # %% [markdown]
-# ## 2. The common world state (eq:world_base)
+# ## 2. The common world state (Eq. 22 `eq:world_base`)
 #
 # $$\mathbf{U} = f_{ms}(\mathbf{F}^w) + \alpha_z f_z(\bar{\mathbf{z}}), \qquad \alpha_z = \sigma(\eta_z)$$
 #
@@ -82,7 +83,7 @@ with torch.no_grad():
 print(f"U {tuple(U.shape)}, alpha_z = {float(alpha_z):.3f}")
 
 # %% [markdown]
-# ## 3. The action embedding (eq:action_embedding)
+# ## 3. The action embedding (Eq. 23 `eq:action_embedding`)
 #
 # $$\mathbf{e}^a_\tau = f_a\big([\hat{\mathbf{a}}_\tau \oslash \mathbf{s}_a;\ \hat{\mathbf{p}}^{(0)}_\tau \oslash \mathbf{s}_p]\big)$$
 #
@@ -100,7 +101,7 @@ for step in cfg.report_steps:
     print(f"{step * cfg.step_dt:g} s: a / s_a = ({a[0]:.3f}, {a[1]:.3f}), p / s_p = ({p[0]:.3f}, {p[1]:.3f})")
 
 # %% [markdown]
-# ## 4. FiLM modulation by action and time (eq:affine_parameters, eq:action_time_modulation)
+# ## 4. FiLM modulation by action and time (Eq. 24 `eq:affine_parameters`, Eq. 25 `eq:action_time_modulation`)
 #
 # $$[\boldsymbol{\gamma}_\tau; \boldsymbol{\beta}_\tau] = f_{mod}(\mathbf{e}^a_\tau + \mathbf{e}^t_\tau), \qquad
 # \mathbf{U}_\tau = \mathbf{U} \odot \big[\mathbf{1} + \lambda_\gamma \alpha_a \tanh(\boldsymbol{\gamma}_\tau)\big]
@@ -127,6 +128,16 @@ assert torch.allclose(U_tau, U[:, None] * scale[..., None, None] + shift[..., No
 assert torch.allclose(folded, unfolded, rtol=1e-4, atol=1e-4)
 print(f"alpha_a = {alpha_a:.3f}: scale within 1 +- {bound:.3f}; "
       f"observed {float(scale.min()):.3f} .. {float(scale.max()):.3f}")
+
+# %% [markdown]
+# The same modulation written out one horizon at a time (`v2xwam_lite.reference`), building every
+# $\mathbf{U}_\tau$ that the fast path never builds:
+
+# %%
+print(show_code(reference.action_time_modulation))
+with torch.no_grad():
+    readable = reference.action_time_modulation(U, traj, actions, world)  # (1, T, C, h, w)
+assert torch.allclose(readable, U_tau, atol=1e-5)
 
 # %% [markdown]
 # The heatmaps show scale and shift for the planner's plan (top) and for the same scene if the ego stood
@@ -166,6 +177,11 @@ with torch.no_grad():
 for (s, lat), c in changes.items():
     print(f"speed x{s:.1f}, lateral {lat:+.0f} m: total |dO| at 3 s = {c['changed']:8.3f} cells, "
           f"largest {c['max_change']:.3f}, occupied cells {c['occupied_before']} -> {c['occupied_after']}")
+largest = max(c["max_change"] for c in changes.values())
+moved = sum(c["occupied_before"] != c["occupied_after"] for c in changes.values())
+print(f"what this trained model does: over these edits no cell's occupancy probability moves by more than "
+      f"{largest:.3f}, and {moved} of the {len(edits) - 1} edits change the number of cells above the 0.30 threshold"
+      f": the predicted world depends on the action {'only weakly' if largest < OCC_THRESHOLD else 'visibly'}")
 
 # %% [markdown]
 # Two checks: the unedited plan reproduces the forward pass, and a model with the *same weights* but
@@ -200,7 +216,7 @@ action_world_explorer(model, scene, traj, grid, step=step, gt=sample["occ"], bac
                       dt=cfg.step_dt)
 
 # %% [markdown]
-# ## 6. Joint occupancy-flow decoding (eq:occupancy_flow_fusion, eq:raw_flow)
+# ## 6. Joint occupancy-flow decoding (Eq. 26 `eq:occupancy_flow_fusion`, Eq. 27 `eq:raw_flow`)
 #
 # Each horizon's $\mathbf{U}_\tau$ goes through separate occupancy and flow cores, is upsampled to the
 # full grid and fused with $\mathbf{F}^h$ into $\mathbf{H}^o_\tau$ and $\mathbf{H}^v_\tau$. The flow feature
@@ -229,7 +245,7 @@ print(f"alpha_ov = {float(torch.sigmoid(world.eta_ov.detach())):.3f}; v_max = {c
       f"largest |V^r| component {float(out['flow_raw'].abs().max()):.2f} m")
 
 # %% [markdown]
-# Left: the saturation of eq:raw_flow. Right: the dead-zone shrinkage of section 7 for three motion
+# Left: the saturation of Eq. 27 (`eq:raw_flow`). Right: the dead-zone shrinkage of section 7 for three motion
 # confidences. Both curves are drawn by calling the library's own functions.
 
 # %%
@@ -253,13 +269,14 @@ fig.tight_layout()
 plt.show()
 
 # %% [markdown]
-# ## 7. Motion confidence and the adaptive dead-zone (eq:motion_confidence .. eq:flow_ste)
+# ## 7. Motion confidence and the adaptive dead-zone (Eq. 28 `eq:motion_confidence` .. Eq. 31 `eq:flow_ste`)
 #
 # $$\mathbf{m}_\tau = \sigma\big(f_m(\widetilde{\mathbf{H}}^v_\tau)\big), \qquad
 # \mathbf{d}_\tau = d_0 + d_{max}(1 - \mathbf{m}_\tau), \qquad
 # \mathbf{V}^s_\tau = \Big(1 - \frac{\mathbf{d}_\tau}{\|\mathbf{V}^r_\tau\|_2 + \epsilon}\Big)_+ \mathbf{V}^r_\tau, \qquad
 # \hat{\mathbf{V}}_\tau = \mathbf{V}^r_\tau + \mathrm{sg}(\mathbf{V}^s_\tau - \mathbf{V}^r_\tau)$$
 #
+# (Eq. 28, Eq. 29, Eq. 30 and Eq. 31, from left to right.)
 # Where the model is unsure that anything moves (small $m$), the dead-zone is wide ($d_0 + d_{max}$ =
 # 0.55 m) and short flow vectors vanish; where it is confident it shrinks to $d_0$ = 0.05 m. A vector
 # longer than $d$ keeps its direction and loses exactly $d$ metres of length. The straight-through form
@@ -285,6 +302,11 @@ v_hat.sum().backward()
 assert torch.allclose(v_hat, out["flow"][0, 0], atol=1e-5)  # forward: the shrunk flow
 assert torch.equal(raw.grad, torch.ones_like(raw))  # backward: the identity, the raw flow's gradient
 
+# %%
+print(show_code(reference.deadzone_flow))
+d_readable, v_readable = reference.deadzone_flow(out["flow_raw"][0], m, cfg.d0, cfg.d_max, cfg.flow_eps)
+assert torch.allclose(d_readable, d, atol=1e-6) and torch.allclose(v_readable, out["flow"][0], atol=1e-5)
+
 # %% [markdown]
 # The dead-zone at 1 s with the configured constants: motion confidence, dead-zone, raw and shrunk flow
 # lengths. The widget varies $d_0$ and $d_{max}$ on the same raw flow and confidence.
@@ -299,6 +321,15 @@ print(f"d0 = {cfg.d0:g} m, d_max = {cfg.d_max:g} m: flow kept on {100 * stats['k
 deadzone_explorer(out["flow_raw"][0, s1 - 1], m[s1 - 1], grid, cfg.d0, cfg.d_max)
 
 # %% [markdown]
+# ## Takeaways
+#
+# * The world model reads the plan: one shared world state is modulated per horizon by FiLM parameters
+#   computed from the action and the elapsed time (Eq. 24-25).
+# * Change the prospective action and the predicted future changes; how much is a property of the trained
+#   model that this notebook measures.
+# * Occupancy and flow are decoded jointly, and an adaptive dead-zone (Eq. 29-31) removes short flow
+#   vectors where the model is unsure anything moves.
+#
 # ## What we checked
 #
 # * `world_under_plan` with the planner's own plan reproduces the forward pass; the latent term of
@@ -314,8 +345,10 @@ deadzone_explorer(out["flow_raw"][0, s1 - 1], m[s1 - 1], grid, cfg.d0, cfg.d_max
 #
 # ## Exercises
 #
+# Hints and worked solutions: [`notebooks/solutions/06_world_model.md`](solutions/06_world_model.md).
+#
 # 1. With the widget, find the edit that changes the 3 s occupancy most. Is it near the ego's path or
 #    near other actors?
 # 2. Set `lambda_gamma` to 0 (`cfg.replace(lambda_gamma=0.0)`, load the same weights): what is left of
-#    the action conditioning, and through which term of eq:action_time_modulation?
+#    the action conditioning, and through which term of Eq. 25 (`eq:action_time_modulation`)?
 # 3. Which value of $d_0$ would remove all predicted flow at 3 s? Check with `deadzone_figure`.

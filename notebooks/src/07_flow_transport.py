@@ -2,7 +2,7 @@
 # # 07 · Flow-guided occupancy transport
 #
 # **What this notebook teaches.** How V2X-WAM moves occupancy with its own predicted flow and mixes it
-# with a direct prediction (paper Sec. 3.4, eq:direct_occupancy to eq:world_token):
+# with a direct prediction (paper Sec. 3.4, Eq. 32 (`eq:direct_occupancy`) to Eq. 35 (`eq:world_token`)):
 #
 # 1. differentiable BEV warping in metric units, on a box whose answer we know (with a widget);
 # 2. a check on real targets: transporting the true occupancy with the true flow reproduces the true
@@ -39,11 +39,13 @@ from v2xwam_lite.evaluate import OCC_THRESHOLD
 from v2xwam_lite.geometry import BEVGrid
 from v2xwam_lite.metrics import occupied_iou
 from v2xwam_lite.model.world import warp_bev
-from v2xwam_lite.notebooks import batch_of, load_default_model, moving_actor, pick, samples_by_command
+from v2xwam_lite import reference
+from v2xwam_lite.notebooks import (batch_of, load_default_model, moving_actor, open_dataset, pick,
+                                   samples_by_command, show_code)
 from v2xwam_lite.widgets import constant_flow, field_centroid, warp_explorer, warp_figure, world_features
 
 # %% [markdown]
-# ## 1. Bilinear warping in metric units (eq:flow_transport)
+# ## 1. Bilinear warping in metric units (Eq. 33 `eq:flow_transport`)
 #
 # $$\hat{\mathbf{O}}^{tr}_\tau = \mathcal{W}\big(\mathrm{sg}(\hat{\mathbf{O}}_{\tau-1}), \hat{\mathbf{V}}_\tau\big)$$
 #
@@ -66,6 +68,23 @@ assert abs(float(part.sum()) - float(car.sum())) < 1e-3 and abs(x1 - x0 - 0.5) <
 print(f"cells {grid.dx:g} m x {grid.dy:g} m; the car covers {int(car.sum())} cells")
 print(f"flow (0.50, 0.30) m: mass {float(car.sum()):.2f} -> {float(part.sum()):.2f} cells, "
       f"centroid moved by ({x1 - x0:.3f}, {y1 - y0:.3f}) m, {int((part > 0).sum())} cells touched")
+
+# %% [markdown]
+# `warp_bev` in readable form (`v2xwam_lite.reference`): each cell's centre in metres, moved back by the
+# flow, converted to a continuous cell index (metres divided by the cell size, differently along x and
+# y), then the bilinear weights of the four nearest cell centres; outside the map reads 0 (free space).
+# The library does the same with one `grid_sample` call. The loop visits every cell, so we run it on
+# a 16 x 16-cell window around the car, a grid of its own with the same cells.
+
+# %%
+print(show_code(reference.warp_bev))
+i0, j0 = (int(k.min()) - 4 for k in torch.nonzero(car, as_tuple=True))  # window corner, cells
+window = BEVGrid(grid.cfg.replace(x_min=grid.x_min + i0 * grid.dx, x_max=grid.x_min + (i0 + 16) * grid.dx,
+                                  y_min=grid.y_min + j0 * grid.dy, y_max=grid.y_min + (j0 + 16) * grid.dy,
+                                  nx=16, ny=16))
+readable = reference.warp_bev(car[i0:i0 + 16, j0:j0 + 16], constant_flow(window, 0.5, 0.3)[0], window)
+assert torch.allclose(readable, part[i0:i0 + 16, j0:j0 + 16], atol=1e-6)
+assert abs(float(readable.sum()) - float(part.sum())) < 1e-3  # the whole moved car is inside the window
 
 # %% [markdown]
 # Whole cells: the car and its copy moved by (3 dx, -2 dy) = (3.52, -1.56) m.
@@ -151,7 +170,7 @@ fig.tight_layout()
 plt.show()
 
 # %% [markdown]
-# ## 3. Direct, transported and mixed occupancy (eq:direct_occupancy, eq:occupancy_fusion)
+# ## 3. Direct, transported and mixed occupancy (Eq. 32 `eq:direct_occupancy`, Eq. 34 `eq:occupancy_fusion`)
 #
 # $$\hat{\mathbf{O}}^{dir}_\tau = \sigma(\mathbf{L}^{dir}_\tau), \qquad
 # \hat{\mathbf{O}}_\tau = \mu_\tau \hat{\mathbf{O}}^{dir}_\tau + (1 - \mu_\tau)\hat{\mathbf{O}}^{tr}_\tau, \qquad
@@ -192,21 +211,44 @@ plt.show()
 
 # %% [markdown]
 # How well does each branch match the true occupancy, horizon by horizon? Occupied IoU (threshold
-# 0.30, summed over the three samples before dividing) of the direct, transported and mixed maps.
+# 0.30, counts summed over all samples of the validation split before dividing) of the direct,
+# transported and mixed maps.
 
 # %%
+keys = {"direct": "occ_direct", "transported": "occ_transport", "mixed": "occ"}
+val = open_dataset("val", cfg)
+maps, targets, valid = {k: [] for k in keys}, [], []
+with torch.no_grad():
+    for start in range(0, len(val), 8):
+        part_batch = batch_of([val[i] for i in range(start, min(start + 8, len(val)))])
+        part_out = model(part_batch)
+        for name, key in keys.items():
+            maps[name].append(part_out[key])
+        targets.append(part_batch["occ"])
+        valid.append(part_batch["world_valid"])
 steps = tuple(range(1, cfg.horizon + 1))
-iou = {name: occupied_iou(out[key], batch["occ"], batch["world_valid"], OCC_THRESHOLD, steps, cfg.step_dt)
-       for name, key in (("direct", "occ_direct"), ("transported", "occ_transport"), ("mixed", "occ"))}
+iou = {name: occupied_iou(torch.cat(maps[name]), torch.cat(targets), torch.cat(valid), OCC_THRESHOLD, steps,
+                          cfg.step_dt) for name in keys}
 for name, table in iou.items():
     print(f"{name:12s} IoU (%):", " ".join(f"{table[f'{s * cfg.step_dt:g}s']:5.1f}" for s in steps))
 fig, ax = plt.subplots(figsize=(6, 3.4))
 viz.horizon_profile(ax, [[table[f"{s * cfg.step_dt:g}s"] for s in steps] for table in iou.values()],
                     dt=cfg.step_dt, labels=list(iou), ylabel="occupied IoU (%)")
+ax.set_ylim(0, 100)
+ax.set_title(f"{len(val)} validation samples", fontsize=9)
 plt.show()
 
 # %% [markdown]
-# ## 4. World tokens (eq:world_token)
+# What this trained model does with the two branches, computed from the numbers above:
+
+# %%
+wins = sum(iou["transported"][f"{s * cfg.step_dt:g}s"] > iou["direct"][f"{s * cfg.step_dt:g}s"] for s in steps)
+print(f"* the learned mix gives the direct branch {float(mu[0]):.0%} of the weight at 0.5 s and "
+      f"{float(mu[-1]):.0%} at 5 s: it leans on flow transport {'early' if mu[0] < mu[-1] else 'late'}")
+print(f"* the transported map scores a higher IoU than the direct one at {wins} of the {len(steps)} horizons")
+
+# %% [markdown]
+# ## 4. World tokens (Eq. 35 `eq:world_token`)
 #
 # $$\mathbf{w}_\tau = f_w\Big(\tfrac12 \mathrm{GAP}\big(\mathbf{H}^o_\tau + \mathbf{H}^v_\tau\big)\Big), \qquad
 # \mathbf{W} = [\mathbf{w}_1, \dots, \mathbf{w}_T]$$
@@ -228,6 +270,14 @@ for name, row in zip(("left", "straight", "right"), norms):
     print(f"{name:8s}: |w_tau| at 1, 2, 3 s = " + ", ".join(f"{row[s - 1]:.2f}" for s in cfg.report_steps))
 
 # %% [markdown]
+# ## Takeaways
+#
+# * Flow transport warps the previous occupancy by the predicted flow in metres (Eq. 33); whole-cell flows
+#   move a map exactly, fractional ones spread it bilinearly and keep its mass.
+# * The final occupancy mixes the transported and the directly decoded occupancy with learned per-horizon
+#   weights $\mu_\tau$ (Eq. 34).
+# * World tokens (Eq. 35) summarize each predicted horizon for the refiner.
+#
 # ## What we checked
 #
 # * `warp_bev` moves a map by exactly the metric flow: whole cells exactly, fractions of a cell with the
@@ -239,6 +289,8 @@ for name, row in zip(("left", "straight", "right"), norms):
 # * The world tokens are $f_w$ of the pooled decoded features.
 #
 # ## Exercises
+#
+# Hints and worked solutions: [`notebooks/solutions/07_flow_transport.md`](solutions/07_flow_transport.md).
 #
 # 1. Warp the true occupancy recursively from the present (`s["occ_present"]`) with the true flow for
 #    all ten steps: how does the whole-grid IoU with `s["occ"]` fall with the horizon, and why?

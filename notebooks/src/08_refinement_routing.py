@@ -2,8 +2,8 @@
 # # 08 · World-aware refinement and gradient routing
 #
 # **What this notebook teaches.** How the predicted future flows back into the plan, and how the
-# gradients between the tasks are kept in check (paper Sec. 3.5.1-2, eq:trajectory_correction,
-# eq:trajectory_refinement, eq:gradient_routing):
+# gradients between the tasks are kept in check (paper Sec. 3.5.1-2, Eq. 36 (`eq:trajectory_correction`),
+# Eq. 37 (`eq:trajectory_refinement`), Eq. 38 (`eq:gradient_routing`)):
 #
 # 1. the bounded, horizon-shaped correction that turns the preliminary plan into the refined plan;
 # 2. the world consequence that moved it: the same refiner, fed the world tokens of another predicted
@@ -34,7 +34,8 @@ from v2xwam_lite.losses import planning_loss, safety_loss, world_loss
 from v2xwam_lite.metrics import l2_error
 from v2xwam_lite.model.planner import action_sequence
 from v2xwam_lite.model.refine import route_gradient
-from v2xwam_lite.notebooks import batch_of, load_default_model, samples_by_command
+from v2xwam_lite import reference
+from v2xwam_lite.notebooks import batch_of, load_default_model, open_dataset, samples_by_command, show_code
 from v2xwam_lite.widgets import refinement_bound, refinement_explorer, refinement_figure, world_under_plan
 
 # %% [markdown]
@@ -59,7 +60,7 @@ for name, (split, index, _) in zip(names, picks.values()):
     print(f"{name:8s}: {split} sample {index}")
 
 # %% [markdown]
-# ## 2. The bounded correction (eq:trajectory_correction, eq:trajectory_refinement)
+# ## 2. The bounded correction (Eq. 36 `eq:trajectory_correction`, Eq. 37 `eq:trajectory_refinement`)
 #
 # $$\Delta\hat{\mathbf{p}}_\tau = \mathbf{s}_{ref}\, h_\tau^{\gamma_r} \odot
 # \tanh\big(f_{ref}([\mathbf{q}_{k^*,\tau}; \mathbf{w}_\tau])\big), \qquad
@@ -85,6 +86,28 @@ for b, name in enumerate(names):
     pre, ref = (l2_error(out[k][b:b + 1], batch["traj"][b:b + 1]) for k in ("traj_prelim", "traj"))
     print(f"{name:8s}: largest |delta| {delta[b].abs().max():.3f} m, at 5 s ({delta[b, -1, 0]:+.3f}, "
           f"{delta[b, -1, 1]:+.3f}) m; L2 at 3 s: preliminary {pre['3s']:.2f} m, refined {ref['3s']:.2f} m")
+
+# %% [markdown]
+# What the trained refiner does, on these three samples and over the whole validation split:
+
+# %%
+val = open_dataset("val", cfg)
+pre_all, ref_all, gt_all = [], [], []
+with torch.no_grad():
+    for start in range(0, len(val), 8):
+        part = batch_of([val[i] for i in range(start, min(start + 8, len(val)))])
+        part_out = model(part)
+        pre_all.append(part_out["traj_prelim"])
+        ref_all.append(part_out["traj"])
+        gt_all.append(part["traj"])
+gt_all = torch.cat(gt_all)
+pre_l2, ref_l2 = (l2_error(torch.cat(t), gt_all) for t in (pre_all, ref_all))
+better = sum(float(l2_error(out["traj"][b:b + 1], batch["traj"][b:b + 1])["3s"])
+             < float(l2_error(out["traj_prelim"][b:b + 1], batch["traj"][b:b + 1])["3s"]) for b in range(3))
+print(f"* the refinement lowers the L2 at 3 s on {better} of the 3 samples above")
+print(f"* over the {len(val)} validation samples: avg L2 {pre_l2['avg']:.3f} m preliminary, {ref_l2['avg']:.3f} m "
+      f"refined: the trained refiner makes the plan {'better' if ref_l2['avg'] < pre_l2['avg'] else 'worse'} "
+      "on average")
 
 # %% [markdown]
 # Top: the preliminary (orange) and refined (red) plans over the occupancy predicted at 3 s under the
@@ -130,6 +153,10 @@ uncoupled.load_state_dict(model.state_dict())
 with torch.no_grad():
     plain = uncoupled(batch)
 assert torch.equal(plain["traj"], plain["traj_prelim"])
+largest_muted = float((muted["traj_delta"] - delta).abs().max())
+print(f"with the message muted the correction changes by at most {largest_muted:.3f} m"
+      + (": the trained refiner barely reads the roadside part of the predicted world, and in the figure "
+         "below the two refined plans lie on top of each other" if largest_muted < 0.1 else ""))
 
 # %% [markdown]
 # The refined plans with the full world (red) and with the world predicted without the RSU message
@@ -160,7 +187,7 @@ print(f"half speed: largest correction {stats['max_correction']:.3f} m")
 refinement_explorer(model, one_scene, one_plan, grid, step=step, dt=cfg.step_dt)
 
 # %% [markdown]
-# ## 4. Gradient routing (eq:gradient_routing)
+# ## 4. Gradient routing (Eq. 38 `eq:gradient_routing`)
 #
 # $$\mathcal{G}_\alpha(\mathbf{x}) = \mathrm{sg}(\mathbf{x}) + \alpha\,[\mathbf{x} - \mathrm{sg}(\mathbf{x})]$$
 #
@@ -185,6 +212,13 @@ for name, alpha in alphas.items():
     assert torch.equal(y, x)  # the forward value is exactly x
     assert torch.equal(g, alpha * upstream)  # the gradient is exactly alpha times the incoming one
     print(f"{name:16s}: alpha = {alpha:.2f}; forward unchanged, gradient = {alpha:.2f} x incoming")
+
+# %%
+print(show_code(reference.route_gradient))
+for alpha in alphas.values():
+    ours = reference.route_gradient(x, alpha)
+    (g_ours,) = torch.autograd.grad(ours, x, grad_outputs=upstream)
+    assert torch.equal(ours, route_gradient(x, alpha)) and torch.equal(g_ours, alpha * upstream)
 
 # %% [markdown]
 # The same inside the model. For each routed connection we make the tensor that crosses it a leaf,
@@ -245,6 +279,15 @@ ax.legend(fontsize=7)
 plt.show()
 
 # %% [markdown]
+# ## Takeaways
+#
+# * The refiner adds a bounded, horizon-shaped correction to the preliminary plan (Eq. 36-37), computed
+#   from the planning tokens and the world tokens.
+# * Feeding the refiner another predicted world changes its correction: the plan reacts to the imagined
+#   consequences of its own action.
+# * Gradient routing (Eq. 38) leaves every forward value unchanged and scales the gradient crossing a task
+#   boundary by exactly $\alpha$ (0.03 or 0.05).
+#
 # ## What we checked
 #
 # * The correction is $\mathbf{s}_{ref} h_\tau^{\gamma_r} \tanh(f_{ref}(\cdot))$, within its bound; the refined
@@ -256,6 +299,8 @@ plt.show()
 #   unrouted one while the loss is unchanged.
 #
 # ## Exercises
+#
+# Hints and worked solutions: [`notebooks/solutions/08_refinement_routing.md`](solutions/08_refinement_routing.md).
 #
 # 1. With the widget, find an edit of the preliminary plan that the refiner corrects most. Does the
 #    correction point back toward the planner's plan?

@@ -4,9 +4,10 @@
 # **What this notebook teaches.** How V2X-WAM is trained and scored (paper Sec. 3.5.3, 4.1.2 and 4.1.3):
 #
 # 1. the loss terms and their weights (Table 1), and every part of the total loss on one batch;
-# 2. how the two joint weights balance planning against the future world (with a widget);
-# 3. a short, deterministic training run through the library's `Trainer`, and its loss curve;
-# 4. the metric tables of the shipped checkpoint against training-free baselines on the validation
+# 2. each term of the objective (Eq. 39–53) as readable code, recomputed and checked against the library;
+# 3. how the two joint weights balance planning against the future world (with a widget);
+# 4. a short, deterministic training run through the library's `Trainer`, and its loss curve;
+# 5. the metric tables of the shipped checkpoint against training-free baselines on the validation
 #    split, next to the numbers the paper reports.
 #
 # **Prerequisites.** Notebooks 01 and 05 to 08 (what each output means).
@@ -39,7 +40,7 @@ from v2xwam_lite.train import Trainer
 from v2xwam_lite.widgets import loss_balance_explorer, loss_balance_figure
 
 # %% [markdown]
-# ## 1. The loss terms and their weights (Table 1, eq:total_loss)
+# ## 1. The loss terms and their weights (Table 1, Eq. 53 (`eq:total_loss`))
 #
 # $$\mathcal{L} = \mathcal{L}_{plan} + \mathcal{L}_{safe} + \lambda_{world}\,\mathcal{L}_{world}, \qquad
 # \mathcal{L}_{world} = \mathcal{L}_{occ} + \lambda_{flow}\,\mathcal{L}_{flow}$$
@@ -60,7 +61,7 @@ for group, values in table1.items():
 assert all(getattr(weights, k) == v for values in table1.values() for k, v in values.items())
 
 # %% [markdown]
-# ## 2. Every part of the total loss on one batch (eq:planning_loss .. eq:total_loss)
+# ## 2. Every part of the total loss on one batch (Eq. 42 `eq:planning_loss` .. Eq. 53 `eq:total_loss`)
 #
 # `total_loss(outputs, batch, weights, grid)` returns the loss and a dict of named parts. Each part is
 # already a weighted contribution, so each group is the sum of its members (documented in `losses.py`):
@@ -98,7 +99,118 @@ assert torch.allclose(loss, parts["plan"] + parts["safe"] + weights.world * part
 assert abs(sum(viz.loss_contributions(parts, weights.world, weights.flow).values()) - float(loss)) < 1e-3 * float(loss)
 
 # %% [markdown]
-# ## 3. Balancing planning and the world
+# ## 3. The objective term by term, in readable code (Sec. 3.5.3, Eq. 39–53)
+#
+# `losses.py` computes every term in one vectorized, masked pass. `v2xwam_lite.reference` writes each
+# term out the way the paper does, and its tests check it against `losses.py`. Here we print the short
+# ones and recompute every group on the batch above.
+#
+# **Planning: winner-takes-all (Eq. 39–42).** Each candidate $k$ is compared with the ground truth
+# $\mathbf{P}^\star$ at the anchor horizons $\mathcal{A}$ (1, 2 and 3 s):
+#
+# $$\mathcal{C}(\hat{\mathbf{P}}^{(k)}, \mathbf{P}^\star) = \frac{\sum_{j\in\mathcal{A}} w^a_j\,
+# \ell_{SL1}(\hat{\mathbf{p}}^{(k)}_j, \mathbf{p}^\star_j)}{\sum_{j\in\mathcal{A}} w^a_j} + \lambda_e
+# \big\|\hat{\mathbf{p}}^{(k)}_{j_{max}} - \mathbf{p}^\star_{j_{max}}\big\|_2 \quad\text{(Eq. 39)},
+# \qquad k^\dagger = \arg\min_k \mathcal{C}(\hat{\mathbf{P}}^{(k)}, \mathbf{P}^\star) \quad\text{(Eq. 40)}$$
+#
+# $$\mathcal{L}_{plan} = \lambda_{best}\Phi_{traj}(\hat{\mathbf{P}}^{(k^\dagger)}, \mathbf{P}^\star)
+# + \lambda_{top}\Phi_{traj}(\hat{\mathbf{P}}^{(k^*)}, \mathbf{P}^\star)
+# + \lambda_{mode}\,\mathrm{CE}(\boldsymbol\ell, k^\dagger) + \lambda_{act}\,\mathrm{SL1}(\hat{\mathbf{A}}, \mathbf{A}^\star)
+# + \mathcal{R}_{plan} \quad\text{(Eq. 42)}$$
+#
+# with the trajectory regression operator (Eq. 41) and the regularizer (Eq. 43)
+#
+# $$\Phi_{traj}(\hat{\mathbf{P}}, \mathbf{P}^\star) = \frac{1}{T}\sum_{\tau=1}^{T} w^d_\tau\,\ell_{SL1}(\hat{\mathbf{p}}_\tau, \mathbf{p}^\star_\tau)
+# + \frac{\sum_{j\in\mathcal{A}} w^a_j \|\hat{\mathbf{p}}_j - \mathbf{p}^\star_j\|_2}{\sum_{j\in\mathcal{A}} w^a_j},$$
+#
+# $$\mathcal{R}_{plan} = \lambda_{tail}\,\mathrm{MeanTop}_q\big(\|\hat{\mathbf{p}}^{(k^*)}_{j_{max}} - \mathbf{p}^\star_{j_{max}}\|_2\big)
+# + \lambda_{prog}\big[\mathrm{SL1}(\|\Delta\hat{\mathbf{P}}\|_2, \|\Delta\mathbf{P}^\star\|_2) + \tfrac12\mathrm{SL1}(\hat{\mathbf{D}}, \mathbf{D}^\star)\big]
+# + \lambda_{smooth}\big(\mathrm{Mean}\|\Delta^2\hat{\mathbf{P}}\|_1 + \tfrac14\mathrm{Mean}\|\Delta^3\hat{\mathbf{P}}\|_1\big)
+# + \lambda_{div}\,\mathcal{R}_{div},$$
+#
+# where $\mathcal{R}_{div}$ is a hinge on the endpoint separation of the modes below the margin $m_{div}$.
+#
+# Only the winner $k^\dagger$ is regressed, and the mode logits $\boldsymbol\ell$ learn to pick it. A
+# candidate that never wins gets no regression gradient at all: that is how modes stay unused or
+# collapse onto one another (`python -m v2xwam_lite evaluate` reports how often each mode is selected).
+
+# %%
+from v2xwam_lite import reference
+from v2xwam_lite.notebooks import show_code
+
+print(show_code(reference.matching_cost))
+print(show_code(reference.wta_planning_terms))
+
+# %%
+cost = reference.matching_cost(out["modes"], batch["traj"], weights)  # (B, K)
+wta = reference.wta_planning_terms(out, batch, weights)
+for b, name in enumerate(("left", "straight", "right")):
+    print(f"{name:8s} C per mode: " + " ".join(f"{c:5.2f}" for c in cost[b].tolist())
+          + f"  -> winner k+ = {int(wta['k_best'][b])}, selected k* = {int(out['mode_index'][b])}")
+assert torch.equal(wta["k_best"], cost.argmin(1))
+assert torch.allclose(weights.best * wta["best"], parts["plan_best"], rtol=1e-4)
+assert torch.allclose(weights.mode * wta["mode"], parts["plan_mode"], rtol=1e-4)
+
+# %% [markdown]
+# **Safety (Eq. 44–45)** acts on the refined plan $\hat{\mathbf{P}}$ and charges only the collision risk
+# and off-road cost it adds beyond the logged trajectory's,
+#
+# $$c_b = \frac{\sum_{j\in\mathcal{A}} w^a_j\big[(r_{b,j}(\hat{\mathbf{P}}) - r_{b,j}(\mathbf{P}^\star))_+ + \lambda_{abs}\, r_{b,j}(\hat{\mathbf{P}})\,
+# \mathbb{I}(r_{b,j}(\mathbf{P}^\star) < \delta_c)\big]}{\sum_{j\in\mathcal{A}} w^a_j} \quad\text{(Eq. 44)},$$
+#
+# $$\mathcal{L}_{safe} = \lambda_{col}\Big[\frac{1}{2B}\sum_b c_b + \tfrac12\mathrm{MeanTop}_{q_c}(\{c_b\})\Big]
+# + \lambda_{road}\frac{1}{BTS}\sum_{b,\tau,s}\big[(d_{b,\tau,s}(\hat{\mathbf{P}}) - d_{b,\tau,s}(\mathbf{P}^\star))_+
+# + \lambda^r_{abs}\, d_{b,\tau,s}(\hat{\mathbf{P}})\,\mathbb{I}(d_{b,\tau,s}(\mathbf{P}^\star) < \delta_r)\big] \quad\text{(Eq. 45)},$$
+#
+# with $r$ a soft oriented-box collision risk against the future agents and $d$ the off-road cost of
+# three points across the car.
+#
+# **Occupancy (Eq. 46–48).** One criterion for the final, the direct and the present occupancy,
+# $\Phi_{occ} = \mathrm{HBCE} + \lambda_{Tv}\,\mathrm{Tv}$ (Eq. 46), with the Tversky term
+# $\mathrm{Tv} = 1 - \frac{TP + \epsilon}{TP + \alpha_{Tv} FP + \beta_{Tv} FN + \epsilon}$ (Eq. 47), so that
+#
+# $$\mathcal{L}_{occ} = \Phi_{occ}(\hat{\mathbf{O}}, \mathbf{O}^\star) + \lambda_{dir}\Phi_{occ}(\hat{\mathbf{O}}^{dir}, \mathbf{O}^\star)
+# + \lambda_{pres}\Phi_{occ}(\hat{\mathbf{O}}^{pres}, \mathbf{O}^{\star,pres}) \quad\text{(Eq. 48)}.$$
+#
+# The
+# paper names HBCE without defining it; the library's choice is the mean of the hardest 25 % of the
+# cells' BCE, occupied cells weighted 2:
+
+# %%
+print(show_code(reference.tversky))
+print(show_code(reference.hbce))
+
+# %% [markdown]
+# **Flow (Eq. 49–51).** Flow is regressed only on the cells of matched actors ($\Gamma$), with the local
+# error $e_{flow} = \sum_{d\in\{x,y\}}\ell_{SL1}(\hat V_d, V^\star_d) + \lambda_{EPE}\|\hat{\mathbf{V}} - \mathbf{V}^\star\|_2$
+# (Eq. 49); a motion logit $z$ learns the soft target $m^\star = \mathrm{clip}((\|\mathbf{V}^\star\|_2 - \delta_m)/s_m, 0, 1)$
+# (Eq. 50); and the background $\bar\Gamma$ is pushed towards zero motion:
+#
+# $$\mathcal{L}_{flow} = \frac{\sum \omega_\tau\Gamma_\tau e_{flow}}{\sum \omega_\tau\Gamma_\tau + \epsilon}
+# + \lambda_{mot}\Big[\frac{\sum \omega_\tau\Gamma_\tau \mathrm{BCE}(z_\tau, m^\star_\tau)}{\sum \omega_\tau\Gamma_\tau + \epsilon}
+# + \lambda_{bg}\frac{\sum \bar\Gamma_\tau \mathrm{BCE}(z_\tau, 0)}{\sum\bar\Gamma_\tau + \epsilon}\Big]
+# + \lambda_{bg}\frac{\sum \bar\Gamma_\tau \|\hat{\mathbf{V}}_\tau\|_2}{\sum\bar\Gamma_\tau + \epsilon} \quad\text{(Eq. 51)}.$$
+#
+# (The library's $\bar\Gamma$ leaves out horizons without a world annotation, where the paper's
+# $1 - \Gamma$ would count them as background; `reference.flow_terms` documents both.) Then all of
+# Eq. 42–53, recomputed from the readable terms, against the library's `total_loss`:
+
+# %%
+print(show_code(reference.motion_target))
+terms = {**wta, **reference.other_planning_terms(out, batch, weights),
+         **reference.safety_terms(out, batch, grid, weights), **reference.occupancy_terms(out, batch, weights),
+         **reference.flow_terms(out, batch, weights)}
+readable = reference.total_objective(terms, weights)
+for group in ("plan", "safe", "occ", "flow", "world", "total"):
+    library = float(loss if group == "total" else parts[group])
+    print(f"{group:5s} readable {float(readable[group]):8.4f}   library {library:8.4f}")
+assert batch["traj_valid"].all()  # the readable terms are the unmasked form
+for group in ("plan", "safe", "occ", "flow", "world"):
+    assert torch.allclose(readable[group], parts[group], rtol=1e-4, atol=1e-6), group
+assert torch.allclose(readable["total"], loss, rtol=1e-4)
+
+# %% [markdown]
+# ## 4. Balancing planning and the world
 #
 # The share of each group in the total, and its contribution. The widget changes $\lambda_{world}$ and
 # $\lambda_{flow}$; the group losses do not depend on them, so the new total is exact without rerunning
@@ -114,7 +226,7 @@ print("shares of the total:", ", ".join(f"{g} {100 * shares[g]:.1f} %" for g in 
 loss_balance_explorer(parts, weights.world, weights.flow)
 
 # %% [markdown]
-# ## 4. A short training run (Sec. 4.1.2)
+# ## 5. A short training run (Sec. 4.1.2)
 #
 # `Trainer` is the recipe of the paper: AdamW with a separate world-model group (learning rate x1.25,
 # weight decay 5e-4), linear warm-up over the first 6 % of the steps then cosine decay, gradient clipping
@@ -151,6 +263,9 @@ assert [r["loss"] for r in rows_again] == [r["loss"] for r in rows[:3]]
 first, last = (sum(r["loss"] for r in part) / len(part) for part in (rows[:5], rows[-5:]))
 assert last < 0.9 * first, "30 steps on four samples lower the loss"
 print(f"mean loss of the first five steps {first:.3f}, of the last five {last:.3f}")
+for group in ("plan", "safe", "world"):
+    a, b = (sum(r[group] for r in part) / len(part) for part in (rows[:5], rows[-5:]))
+    print(f"{group:5s}: {a:.3f} -> {b:.3f}" + (f" ({100 * (b - a) / a:+.0f} %)" if a > 1e-3 else ""))
 
 # %%
 fig, ax = plt.subplots(1, 2, figsize=(11, 3.6))
@@ -162,7 +277,7 @@ fig.tight_layout()
 plt.show()
 
 # %% [markdown]
-# ## 5. Evaluation: the shipped checkpoint against the baselines (Sec. 4.1.3, Tables 2 and 3)
+# ## 6. Evaluation: the shipped checkpoint against the baselines (Sec. 4.1.3, Tables 2 and 3)
 #
 # `evaluate_model` runs the model and three training-free baselines over the validation split with one
 # metric implementation (`metrics.py`): L2 error averaged from now up to each horizon, collision rate
@@ -190,6 +305,19 @@ groups = [g["name"] for g in result["planning"]["groups"]]
 assert groups[0].startswith("Measured here") and "not measured here" in groups[1]
 assert all(0.0 <= m[k]["iou_avg"] <= 100.0 for k in ("model", "hold", "extrapolate"))
 
+# %% [markdown]
+# What the shipped model does on this split, computed from the tables (synthetic benchmark):
+
+# %%
+ratio = m["model"]["l2_avg"] / m["cv"]["l2_avg"]
+print(f"* planning: avg L2 {m['model']['l2_avg']:.2f} m, {ratio:.2f} x the constant-velocity planner's "
+      f"{m['cv']['l2_avg']:.2f} m; collisions {m['model']['collision_avg']:.2f} % against "
+      f"{m['cv']['collision_avg']:.2f} %")
+for key, name in (("hold", "holding the present occupancy"), ("extrapolate", "velocity extrapolation")):
+    side = "above" if m["model"]["iou_avg"] > m[key]["iou_avg"] else "below"
+    print(f"* the future world: occupied IoU {m['model']['iou_avg']:.1f} %, {side} {name} "
+          f"({m[key]['iou_avg']:.1f} %)")
+
 # %%
 fig, ax = plt.subplots(1, 2, figsize=(11, 3.4))
 hz = ("1s", "2s", "3s")
@@ -207,15 +335,29 @@ fig.tight_layout()
 plt.show()
 
 # %% [markdown]
+# ## Takeaways
+#
+# * The objective is planning + safety + $\lambda_{world}$ (occupancy + $\lambda_{flow}$ flow) (Eq. 53),
+#   with the Table 1 weights; each term is a few readable lines (`v2xwam_lite.reference`).
+# * Safety terms charge only the risk a plan adds beyond the logged trajectory's; Tversky weighs missed
+#   occupied cells more than false alarms.
+# * A training loop is first checked by fitting a handful of samples deterministically; a useful model
+#   needs the long run described in `benchmarks/results/default_run/`.
+# * Open-loop metrics compare the model with training-free baselines (constant velocity, occupancy held,
+#   actors extrapolated) scored by the same code.
+#
 # ## What we checked
 #
 # * `LossWeights()` is Table 1; every group of `total_loss` is the sum of its parts and the total is
 #   $\mathcal{L}_{plan} + \mathcal{L}_{safe} + \lambda_{world}(\mathcal{L}_{occ} + \lambda_{flow}\mathcal{L}_{flow})$.
-# * The `Trainer` run is deterministic (a second run repeats the first steps exactly) and fits four samples.
+# * The `Trainer` run is deterministic (a second run repeats the first steps exactly) and its loss falls on
+#   four samples; the printout says which groups fall, and by how much, in 30 steps.
 # * The evaluation scores the model and the baselines on every validation sample with one metric code,
 #   the transmission cost is 98,400 B/s, and the paper's numbers sit in their own, labelled group.
 #
 # ## Exercises
+#
+# Hints and worked solutions: [`notebooks/solutions/09_training_evaluation.md`](solutions/09_training_evaluation.md).
 #
 # 1. Train the tiny model with `TrainConfig(lr=2e-4)` (the paper's value) for the same 30 steps: how
 #    much of the drop in the loss is left?

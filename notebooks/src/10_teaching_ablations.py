@@ -85,7 +85,7 @@ plt.show()
 # | switch (default) | Table 4 row | what is removed |
 # | --- | --- | --- |
 # | `use_infra` (True) | Ego Only | the whole infrastructure branch: the RSU is not encoded, no message is sent (`message_q` None, 0 bytes), no reliability; scene fusion reads $[\mathbf{E}; \mathbf{F}^{map}]$, $\mathbf{F}^w$ reads $\mathbf{G}^e$ only, $\mathbf{F}^h$ has no message term, the pair-geometry condition token is zero; the infrastructure inputs are not read |
-# | `action_conditioning` (True) | w/o Action Conditioning | the action embedding $\mathbf{e}^a_\tau$ in the world model's modulation (eq:affine_parameters uses $\mathbf{e}^t_\tau$ alone), so the predicted world no longer depends on the preliminary plan; refinement stays |
+# | `action_conditioning` (True) | w/o Action Conditioning | the action embedding $\mathbf{e}^a_\tau$ in the world model's modulation (Eq. 24 (`eq:affine_parameters`) uses $\mathbf{e}^t_\tau$ alone), so the predicted world no longer depends on the preliminary plan; refinement stays |
 # | `flow_transport` (True) | w/o Flow Transport | the transport and the mixing: $\hat{\mathbf{O}}_\tau = \hat{\mathbf{O}}^{dir}_\tau$ ($\mu_\tau$ = 1; `occ_transport` mirrors the direct occupancy); flow is still predicted and supervised |
 # | `reliability` (True) | w/o Reliability | $\kappa_t$ and the learned $\mathbf{R}_{spa}$: $\mathbf{R}$ = 1 where a message arrived, $\widetilde{\mathbf{C}}^i = \mathbf{C}^d$ |
 # | `temporal` (True) | w/o Temporal Modeling | the BEV history: the encoder sees $\mathbf{B}_t$ only (3 channels), no differences, no local correlation and no $f_{mot}$; the high-resolution stem sees $\mathbf{B}_t$ only. The ego position history (a condition token) is kept |
@@ -220,7 +220,7 @@ ablation_explorer(outputs, sample, grid, step=6, step_dt=cfg.step_dt)
 #
 # * **Ego Only**: the output is the same whatever the infrastructure inputs hold; the full model's is not;
 # * **w/o Reliability**: $\mathbf{R} = 1$ and $\kappa_t = 1$ where a message arrived, while the full
-#   model's $\kappa_t = \exp(-|\Delta t| / \tau_c)$ (eq:temporal_confidence) comes from the pair geometry;
+#   model's $\kappa_t = \exp(-|\Delta t| / \tau_c)$ (Eq. 10 `eq:temporal_confidence`) comes from the pair geometry;
 # * **w/o Temporal Modeling**: the output is the same whatever the past BEV frames hold; the full model's
 #   is not.
 
@@ -349,8 +349,9 @@ print(f"{held} of {4 * len(verdicts)} paper directions hold beyond the spread on
 # * *Holds, by a few centimetres:* flow EPE is worse without flow transport, without reliability and
 #   without world–action coupling; the full model has the lowest EPE of all seven rows.
 # * *Within the spread:* every occupied-IoU difference, and most L2 differences. At 500 steps every
-#   variant's IoU is between about 4 and 11 %, far below the default checkpoint's 21 % after 1,210
-#   steps, and the two seeds of one variant differ by up to 11 points. The world model has only
+#   variant's IoU is between about 4 and 11 %, far below the shipped default's 29 % (6,480 steps on a
+#   240-scene set, `benchmarks/results/default_run/`), and the two seeds of one variant differ by up
+#   to 11 points. The world model has only
 #   begun to learn occupancy, so this table cannot rank the parts that serve it; that is a property of
 #   the budget, not evidence against the paper.
 # * *Opposite:* without action conditioning the plans collide less than the full model's, beyond
@@ -379,8 +380,10 @@ assert verdict("Ego Only", "collision_avg") == "within spread"
 assert held == 5
 
 # %% [markdown]
-# The shipped seed-0 checkpoints, re-scored here on the shipped validation split (36 samples, so
-# noisier than the table above, which uses 324):
+# The shipped seed-0 checkpoints, re-scored here on the shipped validation split. It holds 20 samples
+# (the table above uses 324), and it was simulated with denser LiDARs than the 48-scene set these
+# checkpoints were trained on (`data_samples/README.md`), so these numbers are both noisier and out of
+# the checkpoints' training distribution: read the table above, not this one.
 
 # %%
 shipped = evaluate_checkpoints(ABL, data_root(), "val")
@@ -396,6 +399,15 @@ assert shipped["Ego Only"]["bytes_per_s"] == 0 and shipped[FULL_NAME]["bytes_per
 assert all(row["seeds"] == budget["seeds"] for row in table.values())
 
 # %% [markdown]
+# ## Takeaways
+#
+# * Each ablation switch removes exactly one part of the model; the paper's Table 4 compares models
+#   retrained without it, not switches flipped on trained weights.
+# * A direction 'holds' only when it is larger than the noise: the seed spread and a paired bootstrap
+#   interval over the same samples.
+# * Results on our small synthetic benchmark and CPU budget are not the paper's results; read them as a
+#   lesson in how to test a claim.
+#
 # ## What we checked
 #
 # * Four switches (action conditioning, flow transport, coupling, dense message) keep the parameter
@@ -414,6 +426,8 @@ assert all(row["seeds"] == budget["seeds"] for row in table.values())
 #   (Ego Only) or 98,400 B/s (the full model).
 #
 # ## Exercises
+#
+# Hints and worked solutions: [`notebooks/solutions/10_teaching_ablations.md`](solutions/10_teaching_ablations.md).
 #
 # 1. Flip `flow_transport` off on the shipped weights and compare the IoU at 3 s over the whole
 #    validation split (`v2xwam_lite.evaluate.evaluate_model`). Why would a model retrained without

@@ -47,7 +47,7 @@ from v2xwam_lite.widgets import corridor_explorer, corridor_figure, draw_corrido
 # effective message $\widetilde{\mathbf{C}}^i = \kappa_t \mathbf{R}_{spa} \odot \mathbf{C}^d$ (notebook 04):
 #
 # $$\mathbf{F}^w = f_{geo}\big([\mathbf{G}^e; \widetilde{\mathbf{C}}^i]\big) + \alpha_w \mathbf{F}^c
-# \quad \text{(eq:world\_feature)}, \qquad
+# \quad \text{(Eq. 14)}, \qquad
 # \mathbf{F}^h = \mathrm{GELU}\big(W_e\, \mathbf{h}^e + \mathrm{up}(W_c \widetilde{\mathbf{C}}^i + W_w \mathbf{F}^w)\big).$$
 #
 # `model(batch, mute_world_message=True)` sets $\widetilde{\mathbf{C}}^i = 0$ in these two places
@@ -258,6 +258,15 @@ print(f"sample {i0}, own lane: corridor IoU {info['iou_full']:.2f} % with the me
 corridor_explorer(ds, runs, grid, sample=i0, lane_id=picks[0][1], step_dt=cfg.step_dt)
 
 # %% [markdown]
+# ## Takeaways
+#
+# * The controlled comparison keeps one model and one preliminary action and mutes the roadside message in
+#   the world branch only, so any change in the predicted future is the message's.
+# * A road-aligned corridor turns the predicted occupancy along a lane into a space-time image: distance
+#   along the lane against the future horizon.
+# * The samples where the message should matter are chosen from the data alone: actors that the roadside
+#   unit sees and the ego does not.
+#
 # ## What we checked
 #
 # * Muting the message in the world branch leaves the preliminary plan identical in every validation
@@ -271,6 +280,8 @@ corridor_explorer(ds, runs, grid, sample=i0, lane_id=picks[0][1], step_dt=cfg.st
 #   outside the corridor never contribute.
 #
 # ## Exercises
+#
+# Hints and worked solutions: [`notebooks/solutions/11_spacetime_corridor.md`](solutions/11_spacetime_corridor.md).
 #
 # 1. Use the roadside unit as the anchor: `sample_corridor(ds, i, anchor_xy=...)` with the RSU position
 #    (`ds.layout.infra_to_vehicle(spec.infra, spec.frame, spec.offset).t[:2]`). Which lane does it pick?
