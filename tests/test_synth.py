@@ -204,7 +204,7 @@ def test_building_hides_a_car_from_the_ego_but_not_from_the_rsu():
 
 
 def test_ego_beams_crowd_into_the_dense_band():
-    even = lidar.ego_beam_elevations(options.SynthOptions(ego_beams=8))
+    even = lidar.ego_beam_elevations(options.SynthOptions(ego_beams=8, ego_dense_fraction=0.0))
     assert np.allclose(even, np.linspace(-25.0, 10.0, 8))
     opt = options.SynthOptions(ego_beams=32, ego_dense_fraction=0.6, ego_dense_band_deg=(-8.0, 2.0))
     el = lidar.ego_beam_elevations(opt)
@@ -215,7 +215,7 @@ def test_ego_beams_crowd_into_the_dense_band():
     assert np.allclose(np.diff(el[band]), 10.0 / (band.sum() - 1))           # evenly inside the band
     below, above = (el < -8.0).sum(), (el > 2.0).sum()
     assert below + above == 32 - band.sum() and below == round((32 - band.sum()) * 17 / 25)
-    assert lidar.ego_beam_dirs(opt).shape == (32 * 180, 3)
+    assert lidar.ego_beam_dirs(opt).shape == (32 * round(360 / opt.ego_az_step_deg), 3)
 
 
 def test_parse_options_types_each_value_by_its_field():
