@@ -106,3 +106,21 @@ def test_button_mode_redraws_only_on_click():
     assert box.readout.value == "a = 1"  # no redraw on value change
     box.children[0].children[-1].click()
     assert box.readout.value == "a = 3" and calls == [1, 3]
+
+
+def test_future_explorer_steps_through_the_horizon_and_scores_each_step():
+    T = 3
+    occ = torch.zeros(T, 16, 16)
+    occ[0, 4:6, 4:6] = 0.9                  # step 1: a 2 x 2 blob, exactly where the truth is
+    occ[1, 8:10, 4:6] = 0.9                 # step 2: the blob moved 4 cells; the truth did not
+    gt = torch.zeros(T, 16, 16)
+    gt[:2, 4:6, 4:6] = 1.0
+    out = {"occ": occ, "flow": torch.zeros(T, 2, 16, 16), "traj": torch.zeros(T, 2)}
+    w = widgets.future_explorer(out, GRID, gt=gt)
+    assert isinstance(w.figure, Figure)
+    assert "t = 0.5 s: 4 cells predicted occupied, 4 truly occupied, occupied IoU 100.0 %" in w.readout.value
+    first = w.figure
+    w.controls["step"].value = 2
+    assert "t = 1 s" in w.readout.value and "occupied IoU 0.0 %" in w.readout.value and w.figure is not first
+    w.controls["step"].value = 3
+    assert "0 cells predicted occupied, none truly occupied" in w.readout.value

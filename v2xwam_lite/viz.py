@@ -952,6 +952,33 @@ def mode_split_figure(modes, cv_prior, scaled_prior, rho_k: float, k: int,
     return fig
 
 
+def future_step_figure(occ, flow, grid, step: int, gt=None, background=None, dt: float = 0.5,
+                       threshold: float = 0.30, plan=None) -> Figure:
+    """The predicted world at one future step: occupancy (with the truth) and flow, zoomed on the actors.
+
+    Args:
+        occ: (X, Y) probabilities at that step. flow: (2, X, Y) metres moved in the step.
+        step: 1-based future step (time ``step * dt``). gt: (X, Y) true occupancy (optional).
+        background: (X, Y) map underneath (e.g. the drivable area). plan: (T, 2) refined plan,
+            drawn up to the step.
+    """
+    o = as_numpy(occ)
+    fig = Figure(figsize=(10.0, 4.8))
+    ax = fig.subplots(1, 2)
+    t = step * dt
+    occupancy_panel(ax[0], o, grid, gt=gt, threshold=threshold, background=background,
+                    title=f"occupancy $\\hat{{O}}_\\tau$ at {t:g} s", colorbar=True)
+    flow_panel(ax[1], flow, grid, mask=o > threshold, stride=1, background=o,
+               title=f"flow $\\hat{{V}}_\\tau$ at {t:g} s (m per {dt:g} s)")
+    actors = (o > threshold) | (as_numpy(gt) > 0.5 if gt is not None else False)
+    for a in ax:
+        if plan is not None:
+            _line(a, as_numpy(plan)[:step], "o-", COLORS["refined"], "refined plan", lw=1.2)
+        zoom_to_cells(a, actors, grid)
+    fig.tight_layout()
+    return fig
+
+
 def corridor_bev(ax, lanes: dict, grid, corridor, gt, step: int, step_dt: float = 0.5, rsu_boxes=None):
     """Lanes (grey, the corridor's lane darker), the corridor, true occupancy at ``step``, RSU-only actors.
 

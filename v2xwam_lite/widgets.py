@@ -165,6 +165,34 @@ def correlation_figure(corr, radius: int, grid, di: int, dj: int) -> Figure:
     return viz.correlation_slice_figure(viz.as_numpy(corr)[displacement_index(radius, di, dj)], grid, di, dj)
 
 
+def future_explorer(out: dict, grid, gt=None, background=None, dt: float = 0.5, threshold: float = 0.30):
+    """Widget: step through the predicted future of one sample (Eq. 2's world output).
+
+    Args:
+        out: one sample's outputs (``notebooks.pick``): ``occ`` (T, X, Y), ``flow`` (T, 2, X, Y), ``traj``.
+        gt: (T, X, Y) true occupancy (optional). background: (X, Y) map underneath.
+    """
+    occ, flow = viz.as_numpy(out["occ"]), viz.as_numpy(out["flow"])
+    truth = None if gt is None else viz.as_numpy(gt)
+    controls = {"step": _int_slider("future step tau", 1, 1, occ.shape[0])}
+
+    def draw(step):
+        o = occ[step - 1]
+        text = f"t = {step * dt:g} s: {int((o > threshold).sum())} cells predicted occupied"
+        if truth is not None:
+            g = truth[step - 1] > 0.5
+            p = o > threshold
+            union = int((g | p).sum())
+            text += (f", {int(g.sum())} truly occupied, occupied IoU "
+                     f"{100 * (g & p).sum() / union:.1f} %" if union else ", none truly occupied")
+        now = None if truth is None else truth[step - 1]
+        fig = viz.future_step_figure(o, flow[step - 1], grid, step, now, background, dt, threshold,
+                                     plan=out.get("traj"))
+        return fig, text
+
+    return _live(controls, draw)
+
+
 def correlation_explorer(corr, radius: int, grid):
     """Widget: browse the displacements delta of a correlation volume (eq:local_correlation).
 

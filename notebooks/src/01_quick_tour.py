@@ -23,12 +23,14 @@ setup()
 # %%
 import matplotlib.pyplot as plt
 import torch
+from IPython.display import display
 
 from v2xwam_lite import viz
 from v2xwam_lite.geometry import BEVGrid
 from v2xwam_lite.metrics import l2_error
 from v2xwam_lite.model.comm import dequantize_int8, message_nbytes
 from v2xwam_lite.notebooks import batch_of, load_default_model, open_dataset, pick, sample_commands
+from v2xwam_lite.widgets import future_explorer
 
 # %% [markdown]
 # ## 1. The trained model and one validation sample
@@ -202,6 +204,20 @@ viz.flow_panel(ax[3], one["flow"][last], grid, mask=one["occ"][last] > 0.3, stri
                title=f"flow at {cfg.report_steps[-1] * cfg.step_dt:g} s")
 fig.tight_layout()
 plt.show()
+
+# %% [markdown]
+# **Widget.** Step through the ten future steps: the predicted occupancy with the true occupancy
+# outlined, and the flow where the model predicts occupancy, both zoomed onto the actors, with the
+# refined plan up to that step. The readout scores the step. The static figure shows 3 s.
+
+# %%
+s3 = cfg.report_steps[-1]
+display(viz.future_step_figure(one["occ"][s3 - 1], one["flow"][s3 - 1], grid, s3, gt=sample["occ"][s3 - 1],
+                               background=sample["drivable"][0], dt=cfg.step_dt, plan=one["traj"]))
+
+# %%
+# NBVAL_IGNORE_OUTPUT
+future_explorer(one, grid, gt=sample["occ"], background=sample["drivable"][0], dt=cfg.step_dt)
 
 # %% [markdown]
 # ## 7. Checks
