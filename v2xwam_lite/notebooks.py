@@ -138,11 +138,9 @@ _UNBATCHED = ("mu_mix",)  # (T,) mixing weights shared by the whole batch
 def show_code(fn) -> str:
     """The source of a function without its docstring, as a notebook prints it beside the equation."""
     src = textwrap.dedent(inspect.getsource(fn))
-    body = ast.parse(src).body[0].body
-    lines = src.splitlines()
-    if body and isinstance(body[0], ast.Expr) and isinstance(getattr(body[0], "value", None), ast.Constant) \
-            and isinstance(body[0].value.value, str):
-        del lines[body[0].lineno - 1:body[0].end_lineno]
+    node, lines = ast.parse(src).body[0], src.splitlines()
+    if ast.get_docstring(node, clean=False) is not None:  # then the docstring is the first statement
+        del lines[node.body[0].lineno - 1:node.body[0].end_lineno]
     return "\n".join(lines)
 
 
