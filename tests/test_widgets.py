@@ -124,3 +124,32 @@ def test_future_explorer_steps_through_the_horizon_and_scores_each_step():
     assert "t = 1 s" in w.readout.value and "occupied IoU 0.0 %" in w.readout.value and w.figure is not first
     w.controls["step"].value = 3
     assert "0 cells predicted occupied, none truly occupied" in w.readout.value
+
+
+def test_fault_explorer_applies_the_fault_and_reports_kappa(spd_folder):
+    """A flagged delay d makes kappa_t exp(-|dt - d| / tau_c); a calibration shift leaves it alone."""
+    from v2xwam_lite import V2XWAM, ModelConfig
+    from v2xwam_lite.data import SPDDataset
+    from v2xwam_lite.data.pair import temporal_confidence
+    from v2xwam_lite.faults import Fault
+
+    cfg = ModelConfig.tiny()
+    ds = SPDDataset(spd_folder, "val", grid=cfg.grid, history=cfg.history, horizon=cfg.horizon,
+                    step_dt=cfg.step_dt, img_size=cfg.img_size, tau_c=cfg.tau_c, verbose=False)
+    index = next(i for i, s in enumerate(ds.specs) if s.infra is not None)
+    torch.manual_seed(0)
+    model = V2XWAM(cfg).eval()
+    clean = widgets.fault_sample(model, ds, index)
+    shifted = widgets.fault_sample(model, ds, index, Fault("calib_m", 2.0))
+    assert abs(shifted["kappa"] - clean["kappa"]) < 1e-6
+    spec = ds.specs[index]
+    dt = ds.layout.timestamp("infrastructure", spec.infra) - ds.layout.timestamp("vehicle", spec.frame)
+    assert math.isclose(clean["kappa"], float(temporal_confidence(dt, cfg.tau_c)), rel_tol=1e-5)
+    w = widgets.fault_explorer(model, ds, index, kind="delay", magnitude=0.5)
+    want = float(temporal_confidence(dt - 0.5, cfg.tau_c))
+    assert isinstance(w.figure, Figure)
+    assert f"kappa_t {want:.2f} (clean {clean['kappa']:.2f})" in w.readout.value
+    w.controls["kind"].value, w.controls["magnitude"].value = "calib_m", 2.0
+    w.refresh()
+    assert f"kappa_t {clean['kappa']:.2f} (clean" in w.readout.value
+    assert f"L2 {shifted['l2']:.2f} m" in w.readout.value

@@ -166,3 +166,25 @@ def test_loss_balance_shares():
     w = widgets.loss_balance_explorer(parts)
     w.controls["world"].value = 0.0
     assert "total 10.000" in w.readout.value and "occ 0.0 %" in w.readout.value
+
+
+def test_with_condition_replaces_the_command_and_scales_the_ego_state(run):
+    _, batch, *_ = run
+    edited = widgets.with_condition(batch, 3, 2.0)
+    assert torch.equal(edited["command"], torch.full_like(batch["command"], 3))
+    assert torch.equal(edited["ego_state"], 2.0 * batch["ego_state"])
+    assert edited["bev_ego"] is batch["bev_ego"]                 # the sensors are left as they are
+
+
+def test_command_explorer_reruns_the_model_with_the_command(run):
+    model, batch, *_ = run
+    w = widgets.command_explorer(model, batch, command=0)
+    with torch.no_grad():
+        want = model(widgets.with_condition(batch, 0))["traj"][0, -1]
+    assert isinstance(w.figure, Figure)
+    assert f"({float(want[0]):+.1f}, {float(want[1]):+.1f}) m" in w.readout.value
+    first = w.figure
+    w.controls["speed_scale"].value = 0.0
+    with torch.no_grad():
+        still = model(widgets.with_condition(batch, 0, 0.0))["traj"][0, -1]
+    assert f"({float(still[0]):+.1f}, {float(still[1]):+.1f}) m" in w.readout.value and w.figure is not first

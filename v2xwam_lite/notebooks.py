@@ -23,7 +23,7 @@ from .config import ModelConfig
 from .data import SPDDataset, collate
 from .data.raster import box_id_raster
 from .data.samples import route_command
-from .data.visibility import above_ground, clouds_in_ego, ground_height  # noqa: F401  (notebook helpers)
+from .data.visibility import above_ground, clouds_in_ego, ground_height, path_distance, seen_by  # noqa: F401
 from .evaluate import model_from_checkpoint
 
 REPO = Path(__file__).resolve().parent.parent
@@ -87,8 +87,8 @@ def setup(seed: int = 0, threads: int = 2) -> None:
     torch.set_num_threads(threads)
     np.set_printoptions(precision=3, suppress=True)
     torch.set_printoptions(precision=3, sci_mode=False)
-    matplotlib.rcParams.update({"figure.figsize": (6.0, 4.0), "figure.dpi": 80,
-                                "savefig.dpi": 80, "figure.max_open_warning": 0})
+    matplotlib.rcParams.update({"figure.figsize": (6.0, 4.0), "figure.dpi": 110,
+                                "savefig.dpi": 110, "figure.max_open_warning": 0})
     os.environ.setdefault("TQDM_DISABLE", "1")
 
 
@@ -173,6 +173,97 @@ def samples_by_command(cfg=None, commands=(1, 0, 2), splits=("val", "train")) ->
                 best = max(pool, key=lambda i: abs(end[i][1]) if c in (1, 2) else end[i][0])
                 found[c] = (split, best, ds[best])
     return {c: found[c] for c in commands if c in found}
+
+
+def running_example(dataset) -> dict:
+    """The running example of notebooks 01-08: the sample whose true ego path comes closest to an
+    actor that only the roadside unit sees now.
+
+    Chosen from the data alone (labels, both LiDAR clouds, the logged ego path), never from a
+    prediction. An actor is roadside-only when the RSU's current cloud sees it and the ego's does not
+    (:func:`~v2xwam_lite.data.visibility.seen_by`); it is followed into the future by its track id.
+    Among the samples with such an actor, the one with the smallest distance between the actor's
+    centre and the true ego path (now, then the future waypoints), at any step, is chosen.
+
+    Returns:
+        dict: index (in ``dataset``), track, type (class), distance (metres, the closest approach),
+        step (0 = now, tau = tau * step_dt s ahead), boxes ((T + 1, 5) the actor's box at each step in
+        the current ego frame, NaN where it is not labelled); None when no sample has such an actor.
+    """
+    best = None
+    for index, spec in enumerate(dataset.specs):
+        if spec.infra is None:
+            continue
+        now = dataset.step_labels(spec, spec.frame)
+        if now is None or not len(now.boxes):
+            continue
+        ego_pts, rsu_pts = clouds_in_ego(dataset, spec)
+        ground = ground_height(ego_pts)
+        only = seen_by(rsu_pts, now.boxes, ground) & ~seen_by(ego_pts, now.boxes, ground)
+        if not only.any():
+            continue
+        steps = [now] + [dataset.step_labels(spec, f) for f in spec.future]
+        path = np.concatenate([np.zeros((1, 2)), [dataset.to_ego(spec, f).t[:2] for f in spec.future]])
+        for k in np.flatnonzero(only):
+            track = now.tracks[k]
+            boxes = np.full((len(steps), 5), np.nan)
+            for s, lab in enumerate(steps):
+                if lab is not None and track in lab.tracks:
+                    boxes[s] = lab.boxes[lab.tracks.index(track)]
+            ok = ~np.isnan(boxes[:, 0])
+            dist = np.where(ok, path_distance(np.nan_to_num(boxes[:, :2]), path), np.inf)
+            step = int(np.argmin(dist))
+            if best is None or dist[step] < best["distance"]:
+                best = {"index": index, "track": track, "type": now.types[k], "distance": float(dist[step]),
+                        "step": step, "boxes": boxes}
+    return best
+
+
+def example_cells(example: dict, grid, step: int) -> np.ndarray:
+    """(X, Y) bool: the cells under the running example's actor at ``step`` (0 = now; none if unlabelled)."""
+    box = example["boxes"][step]
+    if np.isnan(box[0]):
+        return np.zeros(grid.shape, bool)
+    return box_id_raster(box[None], grid) >= 0
+
+
+def clearance(traj, example: dict) -> np.ndarray:
+    """(T,) metres from each waypoint (T, 2) of a plan to the actor's centre at the same future step."""
+    plan = traj.detach().cpu().numpy() if isinstance(traj, torch.Tensor) else np.asarray(traj)
+    return np.linalg.norm(plan.reshape(-1, 2) - example["boxes"][1:len(plan) + 1, :2], axis=-1)
+
+
+def actor_probability(occ, example: dict, grid) -> np.ndarray:
+    """(T,) mean predicted occupancy (T, X, Y) on the running example's actor's true cells at each
+    future step (NaN where it is not labelled or off the grid)."""
+    o = occ.detach().cpu().numpy() if isinstance(occ, torch.Tensor) else np.asarray(occ)
+    out = np.full(len(o), np.nan)
+    for tau in range(1, len(o) + 1):
+        cells = example_cells(example, grid, tau)
+        if cells.any():
+            out[tau - 1] = float(o[tau - 1][cells].mean())
+    return out
+
+
+def running_example_run(model, dataset) -> dict:
+    """The running example (:func:`running_example`), its sample, and the model's outputs for it with
+    the roadside message and with the message dropped (the input of a frame without a partner).
+
+    Returns:
+        dict: example, sample, batch (of one), out and out_dropped (one sample's outputs, ``pick``).
+    """
+    from .faults import Fault, FaultyDataset
+
+    ex = running_example(dataset)
+    if ex is None:
+        raise ValueError(f"no sample of {dataset.root} has an actor that only the roadside unit sees")
+    sample = dataset[ex["index"]]
+    dropped = FaultyDataset.from_dataset(dataset, Fault("drop"))[ex["index"]]
+    batch = collate([sample])
+    with torch.no_grad():
+        out, out_dropped = model(batch), model(collate([dropped]))
+    return {"example": ex, "sample": sample, "batch": batch, "out": pick(out),
+            "out_dropped": pick(out_dropped)}
 
 
 def synth_meta() -> dict:

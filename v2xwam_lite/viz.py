@@ -104,13 +104,14 @@ def ego_marker(ax, color: str = "k"):
     return ax.figure
 
 
-def boxes_bev(ax, boxes, color: str = "k", lw: float = 0.8, fill: bool = False, label: str | None = None):
-    """Oriented boxes (N, 5) x, y, length, width, yaw (ego frame, metres) as outlines."""
+def boxes_bev(ax, boxes, color: str = "k", lw: float = 0.8, fill: bool = False, label: str | None = None,
+              ls: str = "-"):
+    """Oriented boxes (N, 5) x, y, length, width, yaw (ego frame, metres) as outlines (line style ``ls``)."""
     b = as_numpy(boxes).reshape(-1, 5)
     corners = box_corners_2d(b[:, 0], b[:, 1], b[:, 2], b[:, 3], b[:, 4])  # (N, 4, 2)
     for k, c in enumerate(corners):
         ax.add_patch(Polygon(c[:, ::-1], closed=True, fill=fill, edgecolor=color, facecolor=color,
-                             lw=lw, alpha=0.9, label=label if k == 0 else None))
+                             lw=lw, ls=ls, alpha=0.9, label=label if k == 0 else None))
     return ax.figure
 
 
@@ -618,7 +619,8 @@ def occupancy_paths(axes, direct, transport, mixed, grid, steps, gt=None, dt: fl
         o = as_numpy(occ)
         for c, s in enumerate(steps):
             occupancy_panel(axes[r, c], o[s - 1], grid, gt=None if g is None else g[s - 1],
-                            background=background, title=f"{name}, {s * dt:g} s")
+                            background=background, title=f"{name}, {s * dt:g} s", legend=False)
+    occupancy_legend(axes[0, 0], gt=g is not None, loc="upper left")  # one legend for the whole grid
     return _figure(axes)
 
 
@@ -922,6 +924,90 @@ def reliability_kappa_figure(r_spa, reliability, grid, tau_c: float, dt: float, 
     reliability_map(ax[2], reliability, grid, infra_xy, title="R = kappa R_spa")
     fig.tight_layout()
     return fig
+
+
+def fault_sample_figure(reliability, occ, grid, gt=None, plan=None, gt_traj=None, infra_xy=None,
+                        title: str = "", step: int = 3, dt: float = 0.5) -> Figure:
+    """One sample under a roadside fault: R = kappa R_spa, and the predicted world and plan it leads to.
+
+    Args:
+        reliability: (h, w) R = kappa R_spa of the faulted input. occ: (X, Y) predicted occupancy at
+            ``step``; gt: (X, Y) its truth. plan, gt_traj: (T, 2) refined plan and logged future.
+        infra_xy: the roadside LiDAR (x, y) the ego believes, ego frame. title: the fault's name.
+    """
+    fig = Figure(figsize=(10.0, 4.6))
+    ax = fig.subplots(1, 2)
+    reliability_map(ax[0], reliability, grid, infra_xy, title=f"R = kappa R_spa ({title})")
+    occupancy_panel(ax[1], occ, grid, gt=gt, title=f"predicted occupancy at {step * dt:g} s", legend=False)
+    if gt_traj is not None:
+        _line(ax[1], gt_traj, "o-", COLORS["gt"], "logged future", lw=1.0)
+    if plan is not None:
+        _line(ax[1], plan, "^-", COLORS["refined"], "refined plan", lw=1.2)
+    truth = None if gt is None else as_numpy(gt) > 0.5
+    zoom_to_cells(ax[1], (as_numpy(occ) > 0.30) | (truth if truth is not None else False), grid)
+    occupancy_legend(ax[1], gt=gt is not None, loc="lower left")
+    ax[1].add_artist(ax[1].get_legend())              # keep it beside the plans' legend
+    ax[1].legend(loc="upper right", fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def command_plan_figure(out: dict, gt=None, title: str = "") -> Figure:
+    """One sample's K candidates, plans and mode scores (Eq. 17-20, 37), from a one-sample forward pass.
+
+    Args:
+        out: the model's outputs for a batch of one (modes, mode_logits, mode_index, rho, cv_prior,
+            traj_prelim, traj). gt: (T, 2) the logged future. title: the condition, e.g. the command.
+    """
+    fig = Figure(figsize=(9.5, 4.4))
+    ax = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.3, 1]})
+    k = int(out["mode_index"][0])
+    trajectories(ax[0], gt=gt, prelim=out["traj_prelim"][0], refined=out["traj"][0], modes=out["modes"][0],
+                 cv_prior=out["cv_prior"][0], selected=k, title=title)
+    mode_scores(ax[1], out["mode_logits"][0], out["rho"][0], selected=k)
+    ax[1].set_title(f"mode scores: k* = {k}", fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def running_example_panel(ax, example: dict, grid, *, occ=None, gt=None, plan=None, gt_traj=None,
+                          step: int | None = None, title: str | None = None, threshold: float = 0.30):
+    """The running example in the ego frame: the roadside-only actor's boxes over the horizon, the ego's
+    true path and plan, and optionally the predicted occupancy (X, Y) with its truth, zoomed on both.
+
+    Args:
+        example: ``notebooks.running_example``'s dict. occ, gt: (X, Y) at ``step``. plan, gt_traj: (T, 2).
+        step: the future step drawn solid (default the closest approach); the others fade.
+    """
+    g = _grid(grid)
+    step = example["step"] if step is None else step
+    if occ is not None:
+        occupancy_panel(ax, occ, g, gt=gt, threshold=threshold, legend=False)
+    else:
+        bev_axes(ax, g)
+    boxes = example["boxes"]
+    for s, box in enumerate(boxes):
+        if np.isnan(box[0]):
+            continue
+        if s == step:
+            boxes_bev(ax, box[None], color="magenta", lw=1.8, label=f"roadside-only {example['type']}, "
+                                                                  f"{s * 0.5:g} s")
+        else:
+            boxes_bev(ax, box[None], color="magenta", lw=0.6, ls=":" if s else "-",
+                      label="its box now and at other steps" if s == 0 else None)
+    if gt_traj is not None:
+        _line(ax, gt_traj, "o-", COLORS["gt"], "ego, logged future", lw=1.0)
+    if plan is not None:
+        _line(ax, plan, "^-", COLORS["refined"], "refined plan", lw=1.2)
+    ego_marker(ax)
+    pts = np.vstack([boxes[~np.isnan(boxes[:, 0]), :2], np.zeros((1, 2))]
+                    + ([as_numpy(gt_traj).reshape(-1, 2)] if gt_traj is not None else []))
+    lo, hi = pts.min(0), pts.max(0)
+    zoom_bev(ax, (lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, max(hi - lo) / 2 + 6.0)
+    ax.legend(loc="lower left", fontsize=6, framealpha=0.85)
+    if title:
+        ax.set_title(title, fontsize=9)
+    return ax.figure
 
 
 def correlation_slice_figure(values, grid, di: int, dj: int) -> Figure:

@@ -155,6 +155,70 @@ def reliability_explorer(r_spa, grid, dt: float = 0.1, tau_c: float = 0.5, infra
     return _live(controls, draw)
 
 
+FAULT_CHOICES = (("delay, flagged (s)", "delay"), ("delay, hidden (s)", "delay_hidden"),
+                 ("calibration shift (m)", "calib_m"), ("calibration rotation (deg)", "calib_deg"))
+
+
+def fault_sample(model, dataset, index: int, fault=None, step: int = 3, threshold: float = 0.30) -> dict:
+    """One sample of ``dataset`` with its roadside input under ``fault``, the model's answer and its scores.
+
+    The fault is applied by :class:`~v2xwam_lite.faults.FaultyDataset` (only the roadside inputs
+    change). Returns:
+        dict: kappa (the faulted input's temporal confidence), reliability ((h, w) R = kappa R_spa),
+        occ and gt ((X, Y) at ``step``), plan and gt_traj ((T, 2)), infra_xy (the believed roadside
+        position), iou (% at ``threshold`` over the valid steps; nan with no occupied cell), l2 (m, avg of
+        1, 2 and 3 s).
+    """
+    from .data import collate
+    from .faults import FaultyDataset
+
+    ds = dataset if fault is None else FaultyDataset.from_dataset(dataset, fault)
+    sample = ds[index]
+    batch = collate([sample])
+    with torch.no_grad():
+        out = model(batch)
+    kappa = float(batch["pair_geometry"][0, 5])
+    valid = sample["world_valid"].bool()
+    pred, truth = out["occ"][0][valid] >= threshold, sample["occ"][valid] > 0.5
+    union = int((pred | truth).sum())
+    err = (out["traj"][0] - sample["traj"]).norm(dim=-1)          # (T,) metres
+    at = [int(round(s / model.cfg.step_dt)) - 1 for s in (1.0, 2.0, 3.0)]
+    return {"kappa": kappa, "reliability": kappa * out["reliability"][0, 0], "occ": out["occ"][0, step - 1],
+            "gt": sample["occ"][step - 1], "plan": out["traj"][0], "gt_traj": sample["traj"],
+            "infra_xy": batch["pair_geometry"][0, :2],
+            "iou": 100.0 * int((pred & truth).sum()) / union if union else float("nan"),
+            "l2": float(err[at].mean())}
+
+
+def fault_explorer(model, dataset, index: int, kind: str = "calib_m", magnitude: float = 1.0, step: int = 3):
+    """Widget: put a delay or a calibration error on one sample's roadside input and watch the model answer.
+
+    Every change re-reads the sample through :class:`~v2xwam_lite.faults.FaultyDataset` and runs the
+    model again (press "Update"): the reliability map, the predicted occupancy at ``step`` and the plan
+    change, and the readout gives kappa_t, the sample's IoU and L2 beside the clean input's.
+    """
+    import ipywidgets as W
+
+    controls = {"kind": W.Dropdown(options=list(FAULT_CHOICES), value=kind, description="fault",
+                                   style=SLIDER_STYLE),
+                "magnitude": _float_slider("magnitude", magnitude, 0.0, 3.0, 0.25)}
+    clean = fault_sample(model, dataset, index, None, step)
+    dt = model.cfg.step_dt
+
+    def draw(kind, magnitude):
+        from .faults import Fault
+
+        fault = Fault(kind, float(magnitude))
+        r = fault_sample(model, dataset, index, fault, step)
+        fig = viz.fault_sample_figure(r["reliability"], r["occ"], dataset.grid, r["gt"], r["plan"],
+                                      r["gt_traj"], r["infra_xy"], fault.name, step, dt)
+        return fig, (f"{fault.name}: kappa_t {r['kappa']:.2f} (clean {clean['kappa']:.2f}); "
+                     f"IoU {r['iou']:.1f} % (clean {clean['iou']:.1f} %); "
+                     f"L2 {r['l2']:.2f} m (clean {clean['l2']:.2f} m)")
+
+    return _live(controls, draw, button=True)
+
+
 def displacement_index(radius: int, di: int, dj: int) -> int:
     """Index of the displacement (di, dj) in ``encoder.displacements(radius)`` (di outer, dj inner)."""
     return (di + radius) * (2 * radius + 1) + (dj + radius)
@@ -216,6 +280,49 @@ def mode_figure(modes, cv_prior, rho, k: int, selected: int | None = None) -> Fi
     m, cv = viz.as_numpy(modes), viz.as_numpy(cv_prior)
     r = float(viz.as_numpy(rho).reshape(-1)[k])
     return viz.mode_split_figure(m, cv, r * cv, r, k, selected)
+
+
+COMMANDS = (("follow (0)", 0), ("left (1)", 1), ("right (2)", 2), ("stop (3)", 3))
+
+
+def with_condition(batch: dict, command: int | None = None, speed_scale: float = 1.0) -> dict:
+    """A copy of a one-sample batch with its route command replaced and its ego state scaled.
+
+    ``speed_scale`` multiplies the whole ego state (velocity, acceleration, yaw rate), as if the
+    ego moved that much faster on the same path; the sensor history is left as it is.
+    """
+    edited = dict(batch)
+    if command is not None:
+        edited["command"] = torch.full_like(batch["command"], int(command))
+    edited["ego_state"] = batch["ego_state"] * float(speed_scale)
+    return edited
+
+
+def command_explorer(model, batch: dict, command: int | None = None):
+    """Widget: change the route command and the ego's speed, and watch the candidates and the plan move.
+
+    Args:
+        batch: a collated batch of one sample. command: the initial command (default the sample's).
+    """
+    import ipywidgets as W
+
+    start = int(batch["command"][0]) if command is None else int(command)
+    controls = {"command": W.Dropdown(options=list(COMMANDS), value=start, description="command",
+                                      style=SLIDER_STYLE),
+                "speed_scale": _float_slider("ego speed scale", 1.0, 0.0, 2.0, 0.25)}
+    names = dict((v, k) for k, v in COMMANDS)
+
+    def draw(command, speed_scale):
+        with torch.no_grad():
+            out = model(with_condition(batch, command, speed_scale))
+        p = torch.softmax(out["mode_logits"][0], 0)
+        end = out["traj"][0, -1]
+        title = f"command {names[command]}, speed x{speed_scale:g}"
+        fig = viz.command_plan_figure(out, batch["traj"][0], title)
+        return fig, (f"k* = {int(out['mode_index'][0])} (p = {float(p.max()):.2f}); refined plan at 5 s "
+                     f"({float(end[0]):+.1f}, {float(end[1]):+.1f}) m")
+
+    return _live(controls, draw)
 
 
 def mode_explorer(modes, cv_prior, rho, selected: int | None = None):

@@ -4,7 +4,8 @@
 # **What this notebook teaches.** The whole V2X-WAM pipeline on one cooperative sample, with the
 # trained lite checkpoint: the inputs of the ego vehicle and the roadside unit (RSU), the compressed
 # message the RSU sends, the multimodal plan, the predicted future world (occupancy and flow) and the
-# refined plan. Later notebooks open each box; this one shows how they fit together.
+# refined plan. Later notebooks open each box; this one shows how they fit together. The sample is
+# the running example of notebooks 01 to 08: its ego path meets a car that only the RSU sees.
 #
 # **Prerequisites.** Python and a little PyTorch. Nothing from the other notebooks.
 #
@@ -22,6 +23,7 @@ setup()
 
 # %%
 import matplotlib.pyplot as plt
+import numpy as np
 import torch
 from IPython.display import display
 
@@ -29,7 +31,10 @@ from v2xwam_lite import viz
 from v2xwam_lite.geometry import BEVGrid
 from v2xwam_lite.metrics import l2_error
 from v2xwam_lite.model.comm import dequantize_int8, message_nbytes
-from v2xwam_lite.notebooks import batch_of, load_default_model, open_dataset, pick, sample_commands
+from v2xwam_lite.data.visibility import returns_in_boxes
+from v2xwam_lite.notebooks import (actor_probability, batch_of, clearance, clouds_in_ego, ground_height,
+                                   load_default_model, open_dataset, pick, running_example,
+                                   running_example_run)
 from v2xwam_lite.widgets import future_explorer
 
 # %% [markdown]
@@ -49,11 +54,15 @@ print(f"parameters: {sum(p.numel() for p in model.parameters()):,}")
 print(grid)
 
 # %% [markdown]
-# We take a left turn if the split has one (route command 1), otherwise the first sample.
+# We take the **running example** of notebooks 01 to 08: the validation sample whose logged ego path
+# comes closest to an actor that only the roadside unit (RSU) sees now. `running_example` chooses it
+# from the labels, both LiDAR clouds and the logged path, never from a prediction. Every notebook
+# comes back to it and asks what its mechanism does for that actor.
 
 # %%
-commands = sample_commands(ds)
-index = next((i for i, c in enumerate(commands) if c == 1), 0)
+example = running_example(ds)
+assert example is not None, "the validation split has an actor that only the roadside unit sees"
+index = example["index"]
 sample = ds[index]
 batch = batch_of([sample])
 names = {0: "follow", 1: "left", 2: "right", 3: "stop"}
@@ -220,7 +229,46 @@ display(viz.future_step_figure(one["occ"][s3 - 1], one["flow"][s3 - 1], grid, s3
 future_explorer(one, grid, gt=sample["occ"], background=sample["drivable"][0], dt=cfg.step_dt)
 
 # %% [markdown]
-# ## 7. Checks
+# ## 7. The running example: a car only the roadside unit sees
+#
+# The actor of this sample that the ego's LiDAR does not see now (no return above the ground in its
+# box) and the RSU's does. Its box is drawn now and at every future step (magenta), solid at the step
+# where it comes closest to the ego's logged path. The model runs twice: with the roadside message,
+# and with the message dropped (the input of a frame without a roadside partner). The mean predicted
+# occupancy on the actor's true cells, per step, says whether the model knows the actor is there.
+
+# %%
+run = running_example_run(model, ds)
+assert run["example"]["index"] == index and torch.equal(run["out"]["traj"], one["traj"])
+spec = ds.specs[index]
+ego_pts, rsu_pts = clouds_in_ego(ds, spec)
+ground = ground_height(ego_pts)
+now_box = example["boxes"][:1]
+print(f"a {example['type']} (track {example['track']}): returns above the ground in its box now: "
+      f"ego {int(returns_in_boxes(ego_pts, now_box, ground)[0])}, RSU {int(returns_in_boxes(rsu_pts, now_box, ground)[0])}")
+print(f"closest approach to the logged ego path: {example['distance']:.1f} m, {example['step'] * cfg.step_dt:g} s ahead")
+p_msg, p_drop = (actor_probability(o["occ"], example, grid) for o in (run["out"], run["out_dropped"]))
+print("predicted occupancy on its cells, 0.5 s .. 5 s:")
+print("  with the message   ", " ".join(f"{p:.2f}" for p in p_msg))
+print("  message dropped    ", " ".join(f"{p:.2f}" for p in p_drop))
+gap = clearance(one["traj"], example)
+print(f"the refined plan passes it at {np.nanmin(gap):.1f} m ({(np.nanargmin(gap) + 1) * cfg.step_dt:g} s ahead)")
+sees = p_msg[0] > 0.30 and p_drop[0] < 0.30
+print("-> at 0.5 s the model " + ("predicts the car only with the message" if sees else
+      "does not predict the car better with the message than without it"))
+
+# %%
+fig, ax = plt.subplots(1, 2, figsize=(10, 5))
+step = 1
+for a, o, name in ((ax[0], run["out"], "with the message"), (ax[1], run["out_dropped"], "message dropped")):
+    viz.running_example_panel(a, example, grid, occ=o["occ"][step - 1], gt=sample["occ"][step - 1], plan=o["traj"],
+                              gt_traj=sample["traj"], step=step, title=f"{name}: occupancy at {step * cfg.step_dt:g} s")
+fig.tight_layout()
+plt.show()
+print("what to see: the red occupancy on the magenta box at 0.5 s, present with the message and absent without it")
+
+# %% [markdown]
+# ## 8. Checks
 #
 # The output keeps the interfaces the rest of the library relies on.
 
@@ -243,6 +291,8 @@ assert out["message_q"].dtype == torch.int8
 # * The world model predicts the future *for the plan the planner proposed*, and the refiner corrects that
 #   plan from the predicted consequences.
 # * Every tensor is in the current ego frame (x forward, y left, metres) on one 128 x 128 BEV grid.
+# * The running example's car is invisible to the ego's LiDAR; whatever the model knows of it comes through
+#   the roadside message, which section 7 measures by dropping the message.
 #
 # ## What we checked
 #

@@ -10,7 +10,8 @@
 # 3. the three BEV channels (occupancy, maximum height, density);
 # 4. the BEV history with its consecutive differences (Eq. 3 `eq:bev_difference`);
 # 5. the local correlation volume between the two latest frames (Eq. 4 `eq:local_correlation`) and the
-#    temporal feature it feeds (Eq. 5 `eq:temporal_feature`).
+#    temporal feature it feeds (Eq. 5 `eq:temporal_feature`);
+# 6. the running example's hidden car in both clouds: why only the RSU sees it.
 #
 # **Prerequisites.** Notebook 01. Frames: ego frame x forward, y left, metres; BEV tensors are indexed
 # `[i, j]` with i along x and j along y; figures are drawn forward-up.
@@ -31,11 +32,13 @@ from IPython.display import display
 
 from v2xwam_lite import viz
 from v2xwam_lite.data import points_to_bev
+from v2xwam_lite.data.raster import box_id_raster
+from v2xwam_lite.data.visibility import returns_in_boxes
 from v2xwam_lite.geometry import BEVGrid, points_in_boxes_2d
 from v2xwam_lite.model.encoder import bev_differences, displacements, local_correlation, temporal_bev_input
 from v2xwam_lite import reference
 from v2xwam_lite.notebooks import (above_ground, clouds_in_ego, data_root, ground_height, load_default_model,
-                                   open_dataset, show_code)
+                                   open_dataset, running_example, show_code)
 from v2xwam_lite.widgets import correlation_explorer, correlation_figure
 
 # %% [markdown]
@@ -134,9 +137,36 @@ plt.show()
 #
 # $$\Delta\mathbf{B}^a_j = \mathbf{B}^a_j - \mathbf{B}^a_{j-1}$$
 #
-# The history holds H = 4 frames, 0.5 s apart, all in the current ego frame: static structure stays
-# in place and moving objects leave a red (new) and blue (vacated) pair in the differences. The
-# encoder input is the channel concatenation of the frames and their differences.
+# The history holds H = 4 frames, 0.5 s apart, all in the current ego frame, so a static object
+# stays in place and a moving object leaves a red (new) and blue (vacated) pair in the differences.
+# But the sensor moves too: the rings its beams draw on the road move with it, and walls come into
+# and out of view. We measure below which of the two the differences mostly show. The encoder input
+# is the channel concatenation of the frames and their differences.
+#
+# For motion we leave the occlusion example and take the validation sample with the most actors
+# that move faster than 2 m/s and that the ego's LiDAR sees now (3 or more returns above the ground
+# in the box). Speeds come from the cooperative labels of now and 0.5 s ago, matched by track id.
+
+# %%
+def ego_seen_movers(spec, min_speed=2.0):
+    """Indices of the labelled actors moving faster than min_speed (m/s) that the ego sees now, and all speeds."""
+    now, before = ds.step_labels(spec, spec.history[-1]), ds.step_labels(spec, spec.history[-2])
+    was = dict(zip(before.tracks, before.boxes))
+    speed = np.array([np.hypot(*(b[:2] - was[t][:2])) / 0.5 if t in was else np.nan
+                      for t, b in zip(now.tracks, now.boxes)])
+    ego = clouds_in_ego(ds, spec)[0]
+    returns = returns_in_boxes(ego, now.boxes, ground_height(ego))
+    on_grid = np.array([(box_id_raster(b[None], grid) >= 0).any() for b in now.boxes], bool)
+    return np.flatnonzero((np.nan_to_num(speed) > min_speed) & (returns >= 3) & on_grid), speed
+
+counts = [len(ego_seen_movers(s)[0]) for s in ds.specs]
+index = int(np.argmax(counts))
+spec, sample = ds.specs[index], ds[index]
+ego_pts = clouds_in_ego(ds, spec)[0]
+movers, speed = ego_seen_movers(spec)
+print(f"sample {index}: {len(movers)} actors faster than 2 m/s that the ego sees "
+      f"(the split's samples have {min(counts)} to {max(counts)})")
+assert len(movers) >= 1
 
 # %%
 bev = sample["bev_ego"][None]  # (1, H, 3, X, Y)
@@ -152,6 +182,52 @@ fig, axes = plt.subplots(2, 4, figsize=(13, 7))
 viz.bev_history(axes, sample["bev_ego"], grid, channel=0)
 fig.tight_layout()
 plt.show()
+
+# %% [markdown]
+# Where do the changes lie? The labelled boxes of now and of 0.5 s ago (the cooperative labels, matched
+# by track id) tell us which actors moved and where. A cell counts as *above the ground* when its
+# highest return lies more than 0.3 m above the road (channel 1, the normalized height).
+
+# %%
+now, before = ds.step_labels(spec, spec.history[-1]), ds.step_labels(spec, spec.history[-2])
+was = dict(zip(before.tracks, before.boxes))
+in_box = (box_id_raster(now.boxes, grid) >= 0) | (box_id_raster(before.boxes, grid) >= 0)
+height_cut = (ground_height(ego_pts) + 0.3 + 4.0) / 8.0           # channel 1 maps z in [-4, 4] m to [0, 1]
+changed_now = diff[0, -1, 0].numpy() != 0
+above = ((bev[0, -1, 1] > height_cut) | (bev[0, -2, 1] > height_cut)).numpy()
+print(f"changed cells between the two latest frames: {int(changed_now.sum())}; "
+      f"above the ground: {int((changed_now & above).sum())}; inside an actor's box: {int((changed_now & in_box).sum())}")
+share_box = (changed_now & in_box).sum() / max(changed_now.sum(), 1)
+where = "outside" if share_box < 0.5 else "inside"
+print(f"-> {100 * share_box:.1f} % of the changes lie in an actor's box: most lie {where} the actors' boxes"
+      + (", in the moving sensor's view of the road and of static structure" if where == "outside" else ""))
+assert (where == "outside") == (2 * (changed_now & in_box).sum() < changed_now.sum())
+
+# %% [markdown]
+# Zoomed onto the fastest of those actors: its box now (solid) and 0.5 s ago (dashed), over the raw
+# difference (left) and over the difference of the above-ground cells only (right).
+
+# %%
+returns = returns_in_boxes(ego_pts, now.boxes, ground_height(ego_pts))
+fast = int(movers[np.argmax(speed[movers])])
+box_now, box_before = now.boxes[fast], was[now.tracks[fast]]
+above_diff = ((bev[0, -1, 0] > 0) & (bev[0, -1, 1] > height_cut)).float() - \
+             ((bev[0, -2, 0] > 0) & (bev[0, -2, 1] > height_cut)).float()
+fig, ax = plt.subplots(1, 2, figsize=(9.5, 4.8))
+for a, field, title in ((ax[0], diff[0, -1, 0], r"$\Delta B_t$ (occupancy)"),
+                        (ax[1], above_diff, r"$\Delta B_t$, above-ground cells only")):
+    viz.bev_image(a, field, grid, cmap="RdBu_r", vmin=-1, vmax=1, title=title, colorbar=a is ax[1],
+                  label="new (+1) / vacated (-1)")
+    viz.boxes_bev(a, box_now[None], color="k", lw=1.4, label="box now")
+    viz.boxes_bev(a, box_before[None], color="0.45", lw=1.0, label="box 0.5 s ago", ls="--")
+    viz.zoom_bev(a, float(box_now[0]), float(box_now[1]), 12.0)
+ax[0].legend(loc="lower left", fontsize=7)
+fig.tight_layout()
+plt.show()
+footprint = box_id_raster(np.stack([box_now, box_before]), grid) >= 0
+print(f"what to see: a {now.types[fast]} at {speed[fast]:.1f} m/s with {int(returns[fast])} ego returns; "
+      f"{int(changed_now[footprint].sum())} of the "
+      f"{int(footprint.sum())} cells under its two boxes changed")
 
 # %% [markdown]
 # ## 5. Local correlation between the two latest frames (Eq. 4 `eq:local_correlation`)
@@ -180,9 +256,11 @@ print(f"{k_toy.shape[1]} displacements; best at (7, 6): delta = {displacements(r
 assert displacements(radius)[best] == (-2, -1) and abs(float(k_toy[0, best, 7, 6]) - 1.0) < 1e-6
 
 # %% [markdown]
-# Now with the trained model's per-frame encoder on our sample. $\mathcal{K}(\mathbf{x}, \mathbf{0})$
-# is high where the scene did not change; its maximum over $\Omega$ is high wherever *some* nearby
-# displacement explains the new frame, which is how motion shows up.
+# Now with the trained model's per-frame encoder on our sample. In the ideal case
+# $\mathcal{K}(\mathbf{x}, \mathbf{0})$ is high where the scene did not change, and at a moving
+# actor the best displacement $\boldsymbol\delta^*(\mathbf{x}) = \arg\max_{\boldsymbol\delta}
+# \mathcal{K}(\mathbf{x}, \boldsymbol\delta)$ points back to where its features were, so
+# $-\boldsymbol\delta^*$ is its motion. We check below how far the trained features follow that.
 
 # %%
 model, cfg = load_default_model()
@@ -207,13 +285,56 @@ with torch.no_grad():
 print(f"largest difference from the library's kernel: {float((readable - corr).abs().max()):.1e}")
 assert torch.allclose(readable, corr, atol=1e-5)
 
+# %% [markdown]
+# The maximum over $\Omega$ is close to 1 almost everywhere (printed above): with 49 displacements,
+# some shift of the previous frame always resembles the new one, so the maximum alone cannot single out
+# motion. The best displacement and the drop of $\mathcal{K}(\mathbf{x}, \mathbf{0})$ are what to
+# read. We compare the feature cells of the moving actors the ego sees (their boxes now, on the
+# 64 x 64 feature grid) with the other cells that hold an above-ground return.
+
 # %%
-fig, ax = plt.subplots(1, 2, figsize=(9, 4.6))
-viz.bev_image(ax[0], corr[centre], grid, cmap="RdBu_r", vmin=-1, vmax=1, title="K(x, delta = 0)")
-viz.bev_image(ax[1], corr.max(0).values, grid, cmap="RdBu_r", vmin=-1, vmax=1, title="max over delta of K(x, delta)",
+pitch = np.array([2 * grid.dx, 2 * grid.dy])                  # metres per feature cell (U is 64 x 64)
+shifts = np.array(displacements(cfg.corr_radius))             # (49, 2) delta in feature cells
+motion_m = -shifts[corr.argmax(0).numpy()] * pitch            # (64, 64, 2): -delta* in metres
+k_zero = corr[centre].numpy()
+feat = lambda m: m.reshape(64, 2, 64, 2).any(axis=(1, 3))     # noqa: E731  grid mask -> feature cells
+mover64 = feat(box_id_raster(now.boxes[movers], grid) >= 0)
+other64 = feat(above & ~in_box)
+print(f"K(x, 0): {k_zero[mover64].mean():.2f} on the {int(mover64.sum())} feature cells of the {len(movers)} moving "
+      f"actors the ego sees, {k_zero[other64].mean():.2f} on {int(other64.sum())} other above-ground cells")
+errors = []
+for n in movers:
+    cells = feat(box_id_raster(now.boxes[n][None], grid) >= 0)
+    est, true_move = motion_m[cells].mean(0), now.boxes[n, :2] - was[now.tracks[n]][:2]
+    errors.append(np.linalg.norm(est - true_move))
+    print(f"  {now.types[n]:10s} {speed[n]:4.1f} m/s: mean -delta* ({est[0]:+.1f}, {est[1]:+.1f}) m, "
+          f"true motion in 0.5 s ({true_move[0]:+.1f}, {true_move[1]:+.1f}) m")
+lower = k_zero[mover64].mean() < k_zero[other64].mean()
+print(f"-> K(x, 0) is {'lower' if lower else 'not lower'} on the moving actors than on the static scene; their mean "
+      f"best displacement is {np.mean(errors):.1f} m from the true motion on average (one feature cell is "
+      f"{pitch[0]:.2f} x {pitch[1]:.2f} m; the window reaches +-{cfg.corr_radius * pitch[0]:.1f} m along x and "
+      f"+-{cfg.corr_radius * pitch[1]:.1f} m along y)")
+
+# %%
+fig, ax = plt.subplots(1, 2, figsize=(9.5, 4.8))
+viz.bev_image(ax[0], corr[centre], grid, cmap="RdBu_r", vmin=-1, vmax=1, title=r"$\mathcal{K}(\mathbf{x}, \mathbf{0})$",
               colorbar=True, label="cosine")
+viz.bev_image(ax[1], corr.max(0).values - corr[centre], grid, cmap="viridis", vmin=0, vmax=1,
+              title=r"$-\boldsymbol{\delta}^*$ over $\max_{\delta} \mathcal{K} - \mathcal{K}(\mathbf{x}, \mathbf{0})$",
+              colorbar=True, label="gain of the best shift")
+cx, cy = grid.cell_centers_np()
+fx, fy = cx.reshape(64, 2, 64, 2).mean(axis=(1, 3)), cy.reshape(64, 2, 64, 2).mean(axis=(1, 3))
+show = (mover64 | other64) & (np.abs(fx - box_now[0]) < 14) & (np.abs(fy - box_now[1]) < 14)
+ax[1].quiver(fy[show], fx[show], motion_m[show][:, 1], motion_m[show][:, 0], color="w", angles="xy",
+             scale_units="xy", scale=1.0, width=0.006)
+for a in ax:
+    viz.boxes_bev(a, box_now[None], color="k", lw=1.4)
+    viz.boxes_bev(a, box_before[None], color="0.45", lw=1.0, ls="--")
+    viz.zoom_bev(a, float(box_now[0]), float(box_now[1]), 12.0)
 fig.tight_layout()
 plt.show()
+print("what to see: arrows are -delta* in metres (where each feature moved); the fast actor's boxes now (solid) "
+      "and 0.5 s ago (dashed)")
 
 # %% [markdown]
 # Each slider picks one displacement $\boldsymbol\delta$ (in 64 x 64 feature cells; one cell is
@@ -249,6 +370,32 @@ viz.bev_image(ax[0], diff[0, -1, 0].abs(), grid, cmap="Greys", vmin=0, vmax=1, t
 viz.bev_image(ax[1], motion, grid, cmap="magma", title="||f_mot(...)|| per location", colorbar=True)
 fig.tight_layout()
 plt.show()
+
+# %% [markdown]
+# ## 7. The running example: why the ego cannot see the car
+#
+# Notebook 01's running example is a car that only the roadside unit sees now. Here are both clouds
+# around it: the ego's returns (blue) stop at whatever stands between the ego and the car; the RSU,
+# mounted high at the junction, looks over it (red). The car's boxes over the next 5 s are dotted.
+
+# %%
+example = running_example(ds)
+ex_spec = ds.specs[example["index"]]
+ex_ego, ex_rsu = clouds_in_ego(ds, ex_spec)
+ex_ground = ground_height(ex_ego)
+car = example["boxes"][:1]
+counts = {name: int(points_in_boxes_2d(q[:, 0], q[:, 1], *car.T).sum()) for name, q in
+          (("ego", above_ground(ex_ego, ex_ground)), ("RSU", above_ground(ex_rsu, ex_ground)))}
+print(f"sample {example['index']}: a {example['type']} at ({car[0, 0]:.1f}, {car[0, 1]:.1f}) m; returns above the "
+      f"ground in its box: ego {counts['ego']}, RSU {counts['RSU']}")
+assert counts["ego"] < 3 <= counts["RSU"], "seen by the roadside unit only (at least 3 returns, notebook 04's rule)"
+fig, ax = plt.subplots(figsize=(6, 6))
+viz.points_bev(ax, above_ground(ex_ego, ex_ground), above_ground(ex_rsu, ex_ground), grid, size=1.5,
+               title="returns above the ground near the running example's car")
+viz.running_example_panel(ax, example, grid, step=0)
+ax.legend(loc="lower left", fontsize=6, markerscale=6)
+plt.show()
+print("what to see: red RSU returns on the car's box now, no blue ego returns there")
 
 # %% [markdown]
 # ## Takeaways

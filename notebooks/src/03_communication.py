@@ -8,7 +8,8 @@
 # 3. the straight-through estimator that lets training pass gradients through the rounding, checked
 #    numerically (Eq. 8 `eq:ste`);
 # 4. bytes per message and per second, against sending the dense float32 feature;
-# 5. an interactive trade-off between bit width, channels sent, error and bandwidth.
+# 5. an interactive trade-off between bit width, channels sent, error and bandwidth;
+# 6. what the message carries about the running example's hidden car.
 #
 # **Prerequisites.** Notebooks 01 and 02.
 #
@@ -33,7 +34,7 @@ from v2xwam_lite.metrics import transmission_cost
 from v2xwam_lite.model.comm import (dense_message_nbytes, dequantize_int8, message_nbytes, quantize_int8,
                                     straight_through)
 from v2xwam_lite import reference
-from v2xwam_lite.notebooks import batch_of, load_default_model, open_dataset, show_code
+from v2xwam_lite.notebooks import batch_of, example_cells, load_default_model, open_dataset, running_example_run, show_code
 from v2xwam_lite.widgets import quantization_explorer, quantization_figure, rate_distortion
 
 # %% [markdown]
@@ -252,6 +253,43 @@ display(fig)
 # %%
 # NBVAL_IGNORE_OUTPUT
 quantization_explorer(c_i[0], grid, hz=cfg.comm_hz)
+
+# %% [markdown]
+# ## 6. The running example: what the message carries about the hidden car
+#
+# The running example's car (notebook 01) is in the RSU's view only, so whatever the ego learns of
+# it travels in these 49,200 bytes. We compare the message's magnitude $\|\mathbf{C}^i(\mathbf{x})\|$
+# (the channel norm) on the car's message cells (its box now, on the 64 x 64 message grid) with the
+# rest of the grid, and the INT8 round trip's error there.
+
+# %%
+run = running_example_run(model, ds)
+ex_batch = run["batch"]
+with torch.no_grad():
+    ex_enc = scene.agents(ex_batch["bev_ego"], ex_batch["img_ego"], ex_batch["bev_inf"], ex_batch["img_inf"])
+    ex_msg = scene.channel.encoder(ex_enc["I"])[0]  # (C_m, 64, 64)
+ex_q, ex_scales = quantize_int8(ex_msg[None])
+ex_rec = dequantize_int8(ex_q, ex_scales)[0]
+norm = ex_msg.norm(dim=0)  # (64, 64)
+car_cells = torch.from_numpy(example_cells(run["example"], grid, 0).reshape(64, 2, 64, 2).any(axis=(1, 3)))
+print(f"message cells under the car now: {int(car_cells.sum())}")
+print(f"||C^i|| on them: {float(norm[car_cells].mean()):.3f}; elsewhere: {float(norm[~car_cells].mean()):.3f} "
+      f"(rank of the car's mean among all cells: top {100 * float((norm > norm[car_cells].mean()).float().mean()):.0f} %)")
+err = (ex_rec - ex_msg).norm(dim=0)
+print(f"INT8 round-trip error on the car's cells: {float(err[car_cells].mean()):.4f} "
+      f"({100 * float(err[car_cells].mean() / norm[car_cells].mean()):.2f} % of the message there)")
+assert bool(((ex_rec - ex_msg).abs() <= ex_scales[0, :, None, None] / 2 + 1e-6).all())  # at most half a step s_c / 2
+
+# %%
+fig, ax = plt.subplots(1, 2, figsize=(10, 5))
+viz.bev_image(ax[0], norm, grid, cmap="magma", title=r"$\|\mathbf{C}^i(\mathbf{x})\|$, the message's norm",
+              colorbar=True, label="channel norm")
+viz.running_example_panel(ax[0], run["example"], grid, step=0)
+viz.bev_image(ax[1], err, grid, cmap="magma", title="INT8 round-trip error", colorbar=True, label="channel norm")
+viz.running_example_panel(ax[1], run["example"], grid, step=0)
+fig.tight_layout()
+plt.show()
+print("what to see: the message over the hidden car (magenta box now) against its surroundings")
 
 # %% [markdown]
 # ## Takeaways

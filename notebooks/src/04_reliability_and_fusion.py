@@ -11,7 +11,8 @@
 # 5. the effective message $\widetilde{\mathbf{C}}^i = \kappa_t \mathbf{R}_{spa} \odot \mathbf{C}^d$;
 # 6. the cooperative scene feature $\mathbf{F}^c$ and the geometry feature $\mathbf{F}^w$ built from it;
 # 7. the model under delayed, hidden-delay and misplaced messages over the validation split;
-# 8. a widget for the timestamp offset and the time constant $\tau_c$.
+# 8. the running example: how much of the message about a hidden car the reliability lets through;
+# 9. a widget that puts a delay or a calibration error on one sample and re-runs the model.
 #
 # **Prerequisites.** Notebooks 01 to 03.
 #
@@ -38,9 +39,9 @@ from v2xwam_lite.data import points_to_bev
 from v2xwam_lite.data.pair import pair_geometry, temporal_confidence
 from v2xwam_lite.geometry import BEVGrid
 from v2xwam_lite.model.fusion import effective_message
-from v2xwam_lite.notebooks import (above_ground, batch_of, calibration_errors, clouds_in_ego, ground_height,
-                                   load_default_model, open_dataset)
-from v2xwam_lite.widgets import reliability_explorer, reliability_figure
+from v2xwam_lite.notebooks import (above_ground, batch_of, calibration_errors, clouds_in_ego, example_cells,
+                                   ground_height, load_default_model, open_dataset, running_example_run)
+from v2xwam_lite.widgets import fault_explorer, fault_sample
 
 # %%
 model, cfg = load_default_model()
@@ -293,17 +294,61 @@ print(f"* planning: avg L2 {clean['l2_avg']:.2f} m with the message, {ego['l2_av
 # `python -m v2xwam_lite evaluate --faults --data ...` runs the whole suite on a larger set.
 
 # %% [markdown]
-# ## 8. Widget: timestamp offset and $\tau_c$
+# ## 8. The running example: how much of the message about the hidden car gets through
 #
-# The learned map $\mathbf{R}_{spa}$ stays fixed; the offset and $\tau_c$ scale the whole message
-# through $\kappa_t$. The static figure is this frame's offset with our $\tau_c$.
+# The running example's car (notebook 01) reaches the ego only through the message. How much of it
+# gets through is $\mathbf{R} = \kappa_t \mathbf{R}_{spa}$ at the car's cells: we compare it there
+# with the rest of the grid, and the effective message $\widetilde{\mathbf{C}}^i = \mathbf{R} \odot
+# \mathbf{C}^d$ likewise.
 
 # %%
-display(reliability_figure(r_spa, grid, dt, cfg.tau_c, infra_xy=g[:2])[0])
+run = running_example_run(model, ds)
+ex_batch = run["batch"]
+with torch.no_grad():
+    ex_enc = scene.agents(ex_batch["bev_ego"], ex_batch["img_ego"], ex_batch["bev_inf"], ex_batch["img_inf"])
+    ex_cd = scene.channel(ex_enc["I"])["C_d"]
+ex_c, ex_r = effective_message(ex_cd, run["out"]["reliability"][None], ex_batch["pair_geometry"][:, 5],
+                               ex_batch["infra_valid"])
+assert torch.allclose(ex_r[0], run["out"]["reliability_total"], atol=1e-6)
+car = torch.from_numpy(example_cells(run["example"], grid, 0).reshape(64, 2, 64, 2).any(axis=(1, 3)))
+r_ex, c_norm = ex_r[0, 0], ex_c[0].norm(dim=0)  # (64, 64) each
+print(f"kappa_t of the pair: {float(ex_batch['pair_geometry'][0, 5]):.3f}")
+print(f"R = kappa R_spa on the car's {int(car.sum())} cells: {float(r_ex[car].mean()):.3f}; on the whole grid "
+      f"{float(r_ex.mean()):.3f}")
+print(f"||C~|| on the car's cells: {float(c_norm[car].mean()):.3f}; elsewhere {float(c_norm[~car].mean()):.3f}")
+passes = "more" if r_ex[car].mean() > r_ex.mean() else "less"
+larger = "larger" if c_norm[car].mean() > c_norm[~car].mean() else "smaller"
+print(f"-> the learned reliability lets {passes} of the message through at the hidden car than on average; the "
+      f"effective message there is still {larger} than elsewhere, because the decoded message C^d is")
+
+# %% [markdown]
+# ## 9. Widget: put a fault on one sample and watch the model answer
+#
+# Section 7 averaged each fault over the split. Here it acts on one sample: the frame of section 3
+# with a correct calibration, so the fault you choose is its only error. Each choice re-reads the
+# sample through `FaultyDataset` and runs the model again: the left panel is the total reliability
+# $\mathbf{R} = \kappa_t \mathbf{R}_{spa}$ the model computes for the faulted input (the star is where
+# the ego believes the roadside unit is), the right panel the predicted occupancy at 1.5 s (truth in
+# blue) with the refined plan and the logged future. A flagged delay lowers $\kappa_t$ and dims the
+# whole map; a hidden delay or a calibration error leaves $\kappa_t$ alone, and only $\mathbf{R}_{spa}$
+# can react. The static figure is a 2 m calibration shift.
+
+# %%
+clean_index = ds.specs.index(next(s for s in same_scene if s.frame not in errors))  # section 3's clean frame
+shift = fault_sample(model, ds, clean_index, Fault("calib_m", 2.0))
+display(viz.fault_sample_figure(shift["reliability"], shift["occ"], grid, shift["gt"], shift["plan"], shift["gt_traj"],
+                                shift["infra_xy"], "calib 2 m"))
+base = fault_sample(model, ds, clean_index)
+for name, r in (("clean", base), ("calibration shift 2 m", shift)):
+    print(f"{name:22s} kappa_t {r['kappa']:.2f}  mean R {float(r['reliability'].mean()):.3f}  "
+          f"IoU {r['iou']:.1f} %  L2 {r['l2']:.2f} m")
+assert abs(shift["kappa"] - base["kappa"]) < 1e-6, "a calibration error does not change the timestamps"
+print("what to see: kappa_t is unchanged; any change of R comes from the learned R_spa, and the occupancy moves "
+      f"by {float((shift['occ'] - base['occ']).abs().max()):.2f} at most in one cell")
 
 # %%
 # NBVAL_IGNORE_OUTPUT
-reliability_explorer(r_spa, grid, dt=round(dt, 2), tau_c=cfg.tau_c, infra_xy=g[:2])
+fault_explorer(model, ds, clean_index, kind="delay", magnitude=0.5)
 
 # %% [markdown]
 # ## Takeaways
@@ -332,8 +377,8 @@ reliability_explorer(r_spa, grid, dt=round(dt, 2), tau_c=cfg.tau_c, infra_xy=g[:
 #
 # 1. Repeat the shift experiment on a frame *without* an injected calibration error, and with shifts
 #    along y. Is the learned reliability more sensitive along one axis?
-# 2. With the widget, find the offset at which $\kappa_t$ halves for $\tau_c = 0.5$ s. Check it against
-#    $\tau_c \ln 2$.
+# 2. With the widget's flagged delay, find the delay at which $\kappa_t$ halves for $\tau_c = 0.5$ s.
+#    Check it against $\tau_c \ln 2$ (mind the frame's own offset).
 # 3. Train a short model with `ModelConfig.lite().replace(reliability=False)` (R = 1) and compare how
 #    much of $\mathbf{F}^w$ the message changes on this frame.
 # 4. Run `python -m v2xwam_lite evaluate --ckpt data_samples/checkpoints/lite_default.pt --faults` for

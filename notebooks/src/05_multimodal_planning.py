@@ -9,6 +9,7 @@
 # 3. the progress factor that stretches or shrinks the prior per mode;
 # 4. the horizon-shaped residual that bends it into a manoeuvre;
 # 5. the mode scores, the selected preliminary plan and its action sequence;
+# 6. a widget that changes the route command and the ego's speed and re-runs the model;
 #
 # on a left-turn, a straight and a right-turn sample.
 #
@@ -26,14 +27,16 @@ setup()
 
 # %%
 import matplotlib.pyplot as plt
+import numpy as np
 import torch
 from IPython.display import display
 
 from v2xwam_lite import viz
 from v2xwam_lite.model.planner import action_sequence, cv_prior, horizon_fraction
 from v2xwam_lite import reference
-from v2xwam_lite.notebooks import batch_of, load_default_model, samples_by_command, show_code
-from v2xwam_lite.widgets import mode_explorer, mode_figure
+from v2xwam_lite.notebooks import (batch_of, clearance, load_default_model, open_dataset, running_example_run,
+                                   samples_by_command, show_code)
+from v2xwam_lite.widgets import COMMANDS, command_explorer, with_condition
 
 # %% [markdown]
 # ## 1. Three samples and their scene latents
@@ -220,17 +223,66 @@ for b, name in enumerate(names):
           f"best mode {per_mode.min():.2f} m (mode {int(per_mode.argmin())})")
 
 # %% [markdown]
-# ## 9. Widget: one candidate taken apart
+# ## 9. Widget: the route command and the ego's speed
 #
-# For the left-turn sample: pick a mode and see its scaled prior $\rho_k \mathbf{p}^{cv}$ (dotted) and
-# the candidate it becomes once the residual is added. The static figure shows the selected mode.
+# The route command enters the scene latents as one of the three condition tokens (Sec. 3.2.3), so
+# the planner can only follow it through $\mathbf{Z}$. Here we give the left-turn sample each command
+# in turn, with its sensors unchanged, and see whether the plan follows. First the numbers: where the
+# refined plan is at 5 s, and which mode is selected, under each command.
 
 # %%
-display(mode_figure(modes[0], prior[0], rho[0], int(k_star[0]), selected=int(k_star[0])))
+one = batch_of([picks[1][2]])
+ends = {}
+for label, c in COMMANDS:
+    with torch.no_grad():
+        o = model(with_condition(one, c))
+    ends[c] = o["traj"][0, -1]
+    print(f"command {label:11s}: k* = {int(o['mode_index'][0])}, refined plan at 5 s "
+          f"({float(ends[c][0]):+5.1f}, {float(ends[c][1]):+5.1f}) m")
+spread = float((ends[1] - ends[2]).norm())
+pairs = [(a, b) for a in ends for b in ends if a < b]
+far = max(pairs, key=lambda ab: float((ends[ab[0]] - ends[ab[1]]).norm()))
+print(f"-> left against right moves the 5 s point by {spread:.1f} m: the plan "
+      + ("turns as it is told" if spread > 2.0 else "does not turn the way it is told; it follows the scene")
+      + f". The two commands that differ most ({dict((c, l) for l, c in COMMANDS)[far[0]]} and "
+      f"{dict((c, l) for l, c in COMMANDS)[far[1]]}) move it by {float((ends[far[0]] - ends[far[1]]).norm()):.1f} m")
+with torch.no_grad():
+    assert torch.equal(model(with_condition(one, int(one["command"][0])))["traj"], model(one)["traj"])
+
+# %% [markdown]
+# The static figure is the left-turn sample told to turn right. The widget changes the command and
+# scales the ego's speed (the whole ego state, as if it drove that much faster on the same path): the
+# six candidates (blue), the constant-velocity prior, the selected and refined plans and the mode
+# scores are recomputed by the model each time.
+
+# %%
+with torch.no_grad():
+    display(viz.command_plan_figure(model(with_condition(one, 2)), one["traj"][0], "left-turn sample, command right (2)"))
 
 # %%
 # NBVAL_IGNORE_OUTPUT
-mode_explorer(modes[0], prior[0], rho[0], selected=int(k_star[0]))
+command_explorer(model, one)
+
+# %% [markdown]
+# ## 10. The running example: which candidates pass the hidden car
+#
+# The running example (notebook 01) is a left turn whose logged path meets a car that only the
+# roadside unit sees. For each of the six candidates: its smallest distance to the car at the same
+# future time (centre to centre; the two boxes touch below about 3 m when side by side), and when.
+
+# %%
+run = running_example_run(model, open_dataset("val", cfg))
+ex, ex_out = run["example"], run["out"]
+gaps = np.stack([clearance(m, ex) for m in ex_out["modes"]])  # (K, T) metres
+k_sel = int(ex_out["mode_index"])
+p_mode = torch.softmax(ex_out["mode_logits"], 0)
+for k in range(gaps.shape[0]):
+    mark = "  <- selected" if k == k_sel else ""
+    print(f"mode {k}: p = {float(p_mode[k]):.2f}, closest {np.nanmin(gaps[k]):5.1f} m at "
+          f"{(np.nanargmin(gaps[k]) + 1) * cfg.step_dt:g} s{mark}")
+truth = clearance(run["sample"]["traj"], ex)
+print(f"logged ego path: closest {np.nanmin(truth):.1f} m at {(np.nanargmin(truth) + 1) * cfg.step_dt:g} s")
+assert torch.equal(ex_out["traj_prelim"], ex_out["modes"][k_sel])
 
 # %% [markdown]
 # ## Takeaways

@@ -8,7 +8,8 @@
 # 2. the action embedding of the preliminary plan and the FiLM modulation it drives;
 # 3. the same scene under different prospective actions: different futures (with a widget);
 # 4. the joint occupancy-flow decoding with its stop-gradient;
-# 5. the motion confidence and the adaptive dead-zone that silence unsupported flow (with a widget).
+# 5. the motion confidence and the adaptive dead-zone that silence unsupported flow (with a widget);
+# 6. the running example's hidden car in the imagined future, with and without the message.
 #
 # **Prerequisites.** Notebook 01 (the forward pass) and notebook 05 (the preliminary plan
 # $\hat{\mathbf{P}}^{(0)}$ and its actions $\hat{\mathbf{A}}$). Flow-guided transport is notebook 07.
@@ -24,6 +25,7 @@ setup()
 
 # %%
 import matplotlib.pyplot as plt
+import numpy as np
 import torch
 import torch.nn.functional as F
 from IPython.display import display
@@ -34,7 +36,8 @@ from v2xwam_lite.geometry import BEVGrid
 from v2xwam_lite.model.planner import action_sequence
 from v2xwam_lite.model.world import adaptive_deadzone, flow_shrinkage, flow_ste
 from v2xwam_lite import reference
-from v2xwam_lite.notebooks import batch_of, load_default_model, samples_by_command, show_code
+from v2xwam_lite.notebooks import (actor_probability, batch_of, load_default_model, open_dataset, running_example_run,
+                                   samples_by_command, show_code)
 from v2xwam_lite.widgets import (action_world_explorer, action_world_figure, deadzone_explorer, deadzone_figure,
                                  edit_plan, occupancy_change, world_features, world_under_plan)
 
@@ -319,6 +322,33 @@ print(f"d0 = {cfg.d0:g} m, d_max = {cfg.d_max:g} m: flow kept on {100 * stats['k
 # %%
 # NBVAL_IGNORE_OUTPUT
 deadzone_explorer(out["flow_raw"][0, s1 - 1], m[s1 - 1], grid, cfg.d0, cfg.d_max)
+
+# %% [markdown]
+# ## 8. The running example: the hidden car in the imagined future
+#
+# The running example (notebook 01): a car only the roadside unit sees, crossing the ego's left turn.
+# The world model imagines its future from $\mathbf{F}^w$, $\mathbf{F}^h$ and $\bar{\mathbf{z}}$, which
+# carry the message, and from the prospective action. We read the mean predicted occupancy on the
+# car's true cells at each step in three conditions: the planner's own $\hat{\mathbf{P}}^{(0)}$; the
+# same scene with the ego's plan slowed to half speed (`edit_plan`); and the message dropped.
+
+# %%
+run = running_example_run(model, open_dataset("val", cfg))
+ex = run["example"]
+with torch.no_grad():
+    ex_scene = model.scene(run["batch"])
+    own = world_under_plan(model, ex_scene, run["out"]["traj_prelim"][None])
+    slow = world_under_plan(model, ex_scene, edit_plan(run["out"]["traj_prelim"][None], 0.5, 0.0))
+conditions = {"P(0), with the message": own["occ"][0], "half-speed plan": slow["occ"][0],
+              "message dropped": run["out_dropped"]["occ"]}
+probs = {name: actor_probability(o, ex, grid) for name, o in conditions.items()}
+print("mean predicted occupancy on the car's cells at " + ", ".join(f"{t * cfg.step_dt:g}" for t in (1, 2, 4, 6)) + " s:")
+for name, p in probs.items():
+    print(f"  {name:24s}", "  ".join(f"{p[t - 1]:.2f}" for t in (1, 2, 4, 6)))
+assert torch.allclose(own["occ"][0], run["out"]["occ"], atol=1e-5)
+lead = probs["P(0), with the message"][:2].mean() - probs["message dropped"][:2].mean()
+print(f"-> over the first second the message adds {lead:+.2f} to the car's predicted occupancy; halving the ego's "
+      f"speed changes it by {float(np.nanmax(np.abs(probs['half-speed plan'] - probs['P(0), with the message']))):.3f} at most")
 
 # %% [markdown]
 # ## Takeaways

@@ -8,7 +8,7 @@
 # 2. a check on real targets: transporting the true occupancy with the true flow reproduces the true
 #    occupancy on the actor's cells, and leaves a trail where it used to be;
 # 3. direct, transported and mixed occupancy over the horizon, and the learned mixing weights
-#    $\mu_\tau$;
+#    $\mu_\tau$, and which branch carries the running example's hidden car;
 # 4. the world tokens that summarize each horizon for the refiner (notebook 08).
 #
 # **Prerequisites.** Notebook 06 (the world model up to the flow $\hat{\mathbf{V}}_\tau$).
@@ -40,8 +40,8 @@ from v2xwam_lite.geometry import BEVGrid
 from v2xwam_lite.metrics import occupied_iou
 from v2xwam_lite.model.world import warp_bev
 from v2xwam_lite import reference
-from v2xwam_lite.notebooks import (batch_of, load_default_model, moving_actor, open_dataset, pick,
-                                   samples_by_command, show_code)
+from v2xwam_lite.notebooks import (actor_probability, batch_of, load_default_model, moving_actor, open_dataset, pick,
+                                   running_example_run, samples_by_command, show_code)
 from v2xwam_lite.widgets import constant_flow, field_centroid, warp_explorer, warp_figure, world_features
 
 # %% [markdown]
@@ -199,13 +199,17 @@ viz.mixing_weights(ax, mu, cfg.step_dt)
 plt.show()
 
 # %% [markdown]
-# The three maps of the straight-driving sample at 1, 2 and 3 s, with the true occupancy in blue.
+# The three maps of the straight-driving sample at 1, 2 and 3 s, with the true occupancy in blue,
+# all nine panels zoomed onto the same window around the actors.
 
 # %%
 one, straight = pick(out, 1), samples[1]
-fig, axes = plt.subplots(3, 3, figsize=(10, 12.5))
+fig, axes = plt.subplots(3, 3, figsize=(10, 10.5))
 viz.occupancy_paths(axes, one["occ_direct"], one["occ_transport"], one["occ"], grid, cfg.report_steps,
                     gt=straight["occ"], dt=cfg.step_dt, background=straight["drivable"][0])
+actors = (straight["occ"][:6] > 0.5).any(0) | (one["occ"][:6] > OCC_THRESHOLD).any(0)  # truth or prediction, 0-3 s
+for a in axes.flat:
+    viz.zoom_to_cells(a, actors, grid)  # the same window in every panel, zoomed onto the actors
 fig.tight_layout()
 plt.show()
 
@@ -246,6 +250,26 @@ wins = sum(iou["transported"][f"{s * cfg.step_dt:g}s"] > iou["direct"][f"{s * cf
 print(f"* the learned mix gives the direct branch {float(mu[0]):.0%} of the weight at 0.5 s and "
       f"{float(mu[-1]):.0%} at 5 s: it leans on flow transport {'early' if mu[0] < mu[-1] else 'late'}")
 print(f"* the transported map scores a higher IoU than the direct one at {wins} of the {len(steps)} horizons")
+
+# %% [markdown]
+# ### The running example: which branch carries the hidden car
+#
+# The running example (notebook 01): a car only the roadside unit sees, crossing the ego's turn. The
+# transported branch can only move what the present-occupancy head put on the map; the direct
+# branch can place the car anew at every step. The mean predicted occupancy on the car's true cells,
+# per branch and step:
+
+# %%
+run = running_example_run(model, val)
+ex = run["example"]
+branch = {name: actor_probability(run["out"][key], ex, grid) for name, key in keys.items()}
+print("step (s):      ", " ".join(f"{s * cfg.step_dt:5g}" for s in steps))
+for name, p in branch.items():
+    print(f"{name:14s}", " ".join(f"{v:5.2f}" for v in p))
+mix_check = mu.numpy() * branch["direct"] + (1 - mu.numpy()) * branch["transported"]
+assert np.allclose(mix_check, branch["mixed"], atol=1e-5)  # the mix is linear, so is its mean on the cells
+carrier = ["transported" if t > d else "direct" for t, d in zip(branch["transported"], branch["direct"])]
+print("-> the branch that holds more of the car, step by step:", ", ".join(carrier))
 
 # %% [markdown]
 # ## 4. World tokens (Eq. 35 `eq:world_token`)

@@ -9,7 +9,8 @@
 # 2. the world consequence that moved it: the same refiner, fed the world tokens of another predicted
 #    world, corrects differently (with a widget that edits the preliminary plan);
 # 3. the gradient-routing operator $\mathcal{G}_\alpha$: the forward value is unchanged and the gradient
-#    is scaled by exactly $\alpha$, on a toy tensor and on the model's three routed connections.
+#    is scaled by exactly $\alpha$, on a toy tensor and on the model's three routed connections;
+# 4. on the running example, how far the refined plan keeps from a car only the RSU sees.
 #
 # **Prerequisites.** Notebooks 05 (the preliminary plan and planning tokens), 06 and 07 (the world
 # model and its world tokens $\mathbf{W}$).
@@ -25,6 +26,7 @@ setup()
 
 # %%
 import matplotlib.pyplot as plt
+import numpy as np
 import torch
 from IPython.display import display
 
@@ -35,7 +37,8 @@ from v2xwam_lite.metrics import l2_error
 from v2xwam_lite.model.planner import action_sequence
 from v2xwam_lite.model.refine import route_gradient
 from v2xwam_lite import reference
-from v2xwam_lite.notebooks import batch_of, load_default_model, open_dataset, samples_by_command, show_code
+from v2xwam_lite.notebooks import (batch_of, clearance, load_default_model, open_dataset, running_example_run,
+                                   samples_by_command, show_code)
 from v2xwam_lite.widgets import refinement_bound, refinement_explorer, refinement_figure, world_under_plan
 
 # %% [markdown]
@@ -185,6 +188,28 @@ print(f"half speed: largest correction {stats['max_correction']:.3f} m")
 # %%
 # NBVAL_IGNORE_OUTPUT
 refinement_explorer(model, one_scene, one_plan, grid, step=step, dt=cfg.step_dt)
+
+# %% [markdown]
+# ### The running example: does refinement keep the ego clear of the hidden car?
+#
+# The running example (notebook 01): a left turn whose logged path meets a car only the roadside unit
+# sees. The refiner reads the world tokens, which carry the predicted car. Below: the distance of the
+# preliminary and the refined plan to the car at each future step, with the message and with it
+# dropped, and the correction the refiner applied.
+
+# %%
+run = running_example_run(model, open_dataset("val", cfg))
+ex = run["example"]
+rows = {"preliminary": run["out"]["traj_prelim"], "refined": run["out"]["traj"],
+        "refined, message dropped": run["out_dropped"]["traj"], "logged path": run["sample"]["traj"]}
+print("step (s):                 ", " ".join(f"{(t + 1) * cfg.step_dt:5g}" for t in range(cfg.horizon)))
+for name, traj in rows.items():
+    print(f"{name:26s}", " ".join(f"{v:5.1f}" for v in clearance(traj, ex)))
+moved = float((run["out"]["traj"] - run["out"]["traj_prelim"]).norm(dim=-1).max())
+gain = np.nanmin(clearance(rows["refined"], ex)) - np.nanmin(clearance(rows["preliminary"], ex))
+print(f"-> the refiner moves the plan by {moved:.2f} m at most, and changes its closest distance to the car by "
+      f"{gain:+.2f} m ({'away from' if gain > 0 else 'towards'} it)")
+assert torch.allclose(run["out"]["traj"], (run["out"]["traj_prelim"] + run["out"]["traj_delta"]).clamp(-100, 100), atol=1e-5)
 
 # %% [markdown]
 # ## 4. Gradient routing (Eq. 38 `eq:gradient_routing`)
