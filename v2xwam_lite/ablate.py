@@ -6,13 +6,15 @@ each is then scored on the validation split by the metric code of :mod:`v2xwam_l
 Several seeds per variant give a spread, so that a difference smaller than the spread is not
 read as an effect.
 
-The budget (:data:`DEFAULT_STEPS` steps of batch 8 per run, two seeds, seven variants) is
-chosen so that the whole suite fits a CPU (its run time is in benchmarks/README.md).
-It is far shorter than the paper's 40 epochs; the table is a teaching measurement on our
-benchmark, not a reproduction of Table 4. The runs are resumable: a finished run (its
-``metrics.json`` exists) is not repeated, so an interrupted suite continues where it stopped.
+The budget (:data:`DEFAULT_STEPS` steps of batch 8 per run, :data:`DEFAULT_SEEDS`, seven variants)
+is the sizing study's budget for the lite width: 20 minutes of training on 2 CPU cores
+(benchmarks/results/sizing/), the largest it measured. The whole suite is 21 such runs, about
+eight hours, so it spans several sittings. It is far shorter than the paper's 40 epochs; the table is
+a teaching measurement on our benchmark, not a reproduction of Table 4. The runs are resumable: a
+finished run (its ``metrics.json`` exists) is not repeated, and an interrupted one resumes from its
+``last.pt``, so an interrupted suite continues where it stopped.
 
-    python -m v2xwam_lite ablate --data /path/to/spd --out runs/ablate --seeds 0 1
+    python -m v2xwam_lite ablate --data /path/to/spd --out runs/ablate
 """
 from __future__ import annotations
 
@@ -55,7 +57,9 @@ PAPER_TABLE4: dict[str, tuple[float, float, float, float]] = {
 }
 METRICS = ("l2_avg", "collision_avg", "iou_avg", "epe_avg")
 PER_HORIZON = tuple(f"{m}_{s}s" for m in ("l2", "collision", "iou", "epe") for s in (1, 2, 3))
-DEFAULT_STEPS = 500
+# the lite width's 20-minute sizing budget: 0.82 s per step on 2 cores (benchmarks/results/sizing)
+DEFAULT_STEPS = 1464
+DEFAULT_SEEDS = (0, 1, 2)
 # the default checkpoint's learning rate (README): 10x the paper's 2e-4, for CPU-sized budgets
 DEFAULT_LR = 2e-3
 BOOTSTRAP_RESAMPLES = 1000   # paired bootstrap over the val samples (intervals)
@@ -161,7 +165,7 @@ def table_markdown(table: dict, title: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def run_ablations(data_root, out_dir, *, seeds=(0, 1), variants=None, base: ModelConfig | None = None,
+def run_ablations(data_root, out_dir, *, seeds=DEFAULT_SEEDS, variants=None, base: ModelConfig | None = None,
                   steps: int = DEFAULT_STEPS, lr: float = DEFAULT_LR, val_split: str = "val", cache_dir=None,
                   device=None, progress: bool | None = False, log=print, split_file=None,
                   resamples: int = BOOTSTRAP_RESAMPLES) -> dict:

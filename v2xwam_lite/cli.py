@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 from torch.utils.flop_counter import FlopCounterMode
 
-from .ablate import ABLATIONS, DEFAULT_LR, DEFAULT_STEPS, run_ablations
+from .ablate import ABLATIONS, DEFAULT_LR, DEFAULT_SEEDS, DEFAULT_STEPS, run_ablations
 from .checkpoint import (
     CheckpointMismatchError,
     configs_from_checkpoint,
@@ -787,11 +787,11 @@ def _add_ablate(sub):
     _common(p, data_required=True)
     _model_opts(p)
     p.add_argument("--out", default="runs/ablate", help="output folder (default: runs/ablate)")
-    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1],
-                   help="seeds, one run each per variant (default 0 1)")
+    p.add_argument("--seeds", type=int, nargs="+", default=list(DEFAULT_SEEDS),
+                   help=f"seeds, one run each per variant (default {' '.join(map(str, DEFAULT_SEEDS))})")
     p.add_argument("--steps", type=int, default=DEFAULT_STEPS,
-                   help=f"training steps per run, batch 8 "
-                        f"(default {DEFAULT_STEPS}: the suite fits ~90 min on 2 CPU cores)")
+                   help=f"training steps per run, batch 8 (default {DEFAULT_STEPS}: 20 min of the lite "
+                        "model on 2 CPU cores; the 21 runs take about 8 hours and resume)")
     p.add_argument("--lr", type=float, default=DEFAULT_LR, help=f"base learning rate (default {DEFAULT_LR})")
     p.add_argument("--split", default="val", help="split every variant is scored on (default: val)")
     p.add_argument("--variant", action="append", default=[], metavar="NAME",
