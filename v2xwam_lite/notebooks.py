@@ -25,6 +25,7 @@ from .data.raster import box_id_raster
 from .data.samples import route_command
 from .data.visibility import above_ground, clouds_in_ego, ground_height, path_distance, seen_by  # noqa: F401
 from .evaluate import model_from_checkpoint
+from .faults import Fault, FaultyDataset
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -252,8 +253,6 @@ def running_example_run(model, dataset) -> dict:
     Returns:
         dict: example, sample, batch (of one), out and out_dropped (one sample's outputs, ``pick``).
     """
-    from .faults import Fault, FaultyDataset
-
     ex = running_example(dataset)
     if ex is None:
         raise ValueError(f"no sample of {dataset.root} has an actor that only the roadside unit sees")

@@ -21,7 +21,9 @@ import torch
 
 from . import corridor as C
 from . import viz
+from .data import collate
 from .data.pair import temporal_confidence
+from .faults import Fault, FaultyDataset
 from .metrics import occupied_iou
 from .model.comm import (
     dense_message_nbytes,
@@ -169,9 +171,6 @@ def fault_sample(model, dataset, index: int, fault=None, step: int = 3, threshol
         position), iou (% at ``threshold`` over the valid steps; nan with no occupied cell), l2 (m, avg of
         1, 2 and 3 s).
     """
-    from .data import collate
-    from .faults import FaultyDataset
-
     ds = dataset if fault is None else FaultyDataset.from_dataset(dataset, fault)
     sample = ds[index]
     batch = collate([sample])
@@ -206,8 +205,6 @@ def fault_explorer(model, dataset, index: int, kind: str = "calib_m", magnitude:
     dt = model.cfg.step_dt
 
     def draw(kind, magnitude):
-        from .faults import Fault
-
         fault = Fault(kind, float(magnitude))
         r = fault_sample(model, dataset, index, fault, step)
         fig = viz.fault_sample_figure(r["reliability"], r["occ"], dataset.grid, r["gt"], r["plan"],
