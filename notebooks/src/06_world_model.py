@@ -259,17 +259,28 @@ plt.show()
 
 # %% [markdown]
 # Predicted flow (arrows where the model predicts occupancy) and the target flow (where the target has
-# a moving actor) at 1 s, over the corresponding occupancy.
+# a moving actor) at 1 s, over the corresponding occupancy. The straight sample above has hardly
+# anything moving, so we draw the running example of notebook 01 (a car crossing the junction), zoomed
+# onto its moving actors.
 
 # %%
+run = running_example_run(model, open_dataset("val", cfg))
+ex_out, ex_sample = run["out"], run["sample"]
 s1 = cfg.report_steps[0]
+moving = ex_sample["flow_valid"][s1 - 1].bool() & (ex_sample["flow"][s1 - 1].norm(dim=0) > 0.1)
 fig, ax = plt.subplots(1, 2, figsize=(10, 5))
-viz.flow_panel(ax[0], out["flow"][0, s1 - 1], grid, mask=out["occ"][0, s1 - 1] > 0.3, stride=2,
-               background=out["occ"][0, s1 - 1], title="predicted flow V-hat, 1 s")
-viz.flow_panel(ax[1], sample["flow"][s1 - 1], grid, mask=sample["flow_valid"][s1 - 1], stride=2,
-               background=sample["occ"][s1 - 1], title="target flow V*, 1 s")
+viz.flow_panel(ax[0], ex_out["flow"][s1 - 1], grid, mask=ex_out["occ"][s1 - 1] > 0.3, stride=1,
+               background=ex_out["occ"][s1 - 1], title=r"predicted flow $\hat{\mathbf{V}}$, 1 s")
+viz.flow_panel(ax[1], ex_sample["flow"][s1 - 1], grid, mask=moving, stride=1,
+               background=ex_sample["occ"][s1 - 1], title=r"target flow $\mathbf{V}^*$, 1 s")
+for a in ax:
+    viz.zoom_to_cells(a, moving, grid)  # the same window, around the moving actors
 fig.tight_layout()
 plt.show()
+pred_len = ex_out["flow"][s1 - 1].norm(dim=0)[moving]
+true_len = ex_sample["flow"][s1 - 1].norm(dim=0)[moving]
+print(f"what to see: on the {int(moving.sum())} cells of moving actors the target flow is {float(true_len.mean()):.2f} m "
+      f"per 0.5 s on average, the predicted flow {float(pred_len.mean()):.2f} m")
 
 # %% [markdown]
 # ## 7. Motion confidence and the adaptive dead-zone (Eq. 28 `eq:motion_confidence` .. Eq. 31 `eq:flow_ste`)
@@ -333,8 +344,7 @@ deadzone_explorer(out["flow_raw"][0, s1 - 1], m[s1 - 1], grid, cfg.d0, cfg.d_max
 # same scene with the ego's plan slowed to half speed (`edit_plan`); and the message dropped.
 
 # %%
-run = running_example_run(model, open_dataset("val", cfg))
-ex = run["example"]
+ex = run["example"]  # the running example, run above
 with torch.no_grad():
     ex_scene = model.scene(run["batch"])
     own = world_under_plan(model, ex_scene, run["out"]["traj_prelim"][None])
