@@ -125,3 +125,40 @@ def test_setup_shows_figures_inline_even_when_the_environment_exports_agg(monkey
     NotebookClient(book, timeout=120, kernel_name="python3").execute()
     outputs = book.cells[1].outputs
     assert any("image/png" in o.get("data", {}) for o in outputs), outputs
+
+
+def test_clearance_and_actor_probability_of_a_hand_made_example():
+    """An actor 10 m ahead, moving 1 m per step along +x; a plan that stands still at the origin."""
+    from v2xwam_lite.geometry import BEVGrid
+
+    grid = BEVGrid()
+    T = 4
+    boxes = np.array([[10.0 + s, 0.0, 4.0, 2.0, 0.0] for s in range(T + 1)])
+    boxes[3] = np.nan                                            # not labelled at step 3
+    example = {"boxes": boxes}
+    gap = nb.clearance(np.zeros((T, 2)), example)
+    assert np.allclose(gap[[0, 1, 3]], [11.0, 12.0, 14.0]) and np.isnan(gap[2])
+    occ = np.zeros((T,) + grid.shape, np.float32)
+    cells1 = nb.example_cells(example, grid, 1)
+    occ[0][cells1] = 0.8                                          # the actor's cells at step 1
+    prob = nb.actor_probability(occ, example, grid)
+    assert cells1.sum() > 0 and prob[0] == pytest.approx(0.8) and prob[1] == 0.0 and np.isnan(prob[2])
+    assert not nb.example_cells(example, grid, 3).any()
+
+
+def test_running_example_is_roadside_only_and_its_distance_is_to_the_logged_path(spd_folder):
+    from v2xwam_lite.data import SPDDataset
+    from v2xwam_lite.data.visibility import clouds_in_ego, ground_height, path_distance, seen_by
+
+    ds = SPDDataset(spd_folder, "all", verbose=False)
+    ex = nb.running_example(ds)
+    assert ex is not None, "the fixture's scenes hold an actor only the roadside unit sees"
+    spec = ds.specs[ex["index"]]
+    now = ds.step_labels(spec, spec.frame)
+    k = now.tracks.index(ex["track"])
+    ego, rsu = clouds_in_ego(ds, spec)
+    g = ground_height(ego)
+    assert seen_by(rsu, now.boxes[k:k + 1], g)[0] and not seen_by(ego, now.boxes[k:k + 1], g)[0]
+    path = np.concatenate([np.zeros((1, 2)), [ds.to_ego(spec, f).t[:2] for f in spec.future]])
+    assert np.allclose(ex["boxes"][0], now.boxes[k])
+    assert ex["distance"] == pytest.approx(float(path_distance(ex["boxes"][ex["step"], :2], path)))
