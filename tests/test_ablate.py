@@ -18,6 +18,7 @@ from v2xwam_lite.ablate import (
     intervals,
     mean_spread,
     run_ablations,
+    run_variant,
     score_suite,
     slug,
     summarize,
@@ -164,3 +165,14 @@ def test_interaction_samples_by_hand():
     b["agents"][2, 1, 0, :2] = torch.tensor([4.0, 1.0])   # sample 2: close, but an invalid entry
     b["agents_valid"][2, 1, 0] = False
     assert interaction_samples(b).tolist() == [True, False, False]
+
+
+def test_loader_workers_do_not_change_what_a_run_trains(spd_folder, tmp_path):
+    """Workers only read samples: the order and the augmentation are drawn in the trainer."""
+    weights = []
+    for workers in (0, 1):
+        run_variant(FULL, 0, spd_folder, tmp_path / f"w{workers}", base=TINY, steps=2, num_workers=workers)
+        weights.append(torch.load(tmp_path / f"w{workers}" / "checkpoints" / f"{slug(FULL)}_s0.pt",
+                                  weights_only=False)["model"])
+    assert weights[0].keys() == weights[1].keys()
+    assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])

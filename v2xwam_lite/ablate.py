@@ -79,19 +79,23 @@ def variant_config(variant: str, base: ModelConfig | None = None) -> ModelConfig
     return (base or ModelConfig.lite()).replace(**ABLATIONS[variant])
 
 
-def train_config(steps: int = DEFAULT_STEPS, seed: int = 0, lr: float = DEFAULT_LR) -> TrainConfig:
+def train_config(steps: int = DEFAULT_STEPS, seed: int = 0, lr: float = DEFAULT_LR,
+                 num_workers: int = 0) -> TrainConfig:
     """The shared recipe: Sec. 4.1.2's optimizer and schedule over ``steps`` steps, no early stop.
 
     It is :meth:`TrainConfig.lite` (with the EMA warm-up of short runs) at learning rate ``lr``.
+    ``num_workers`` DataLoader processes only read samples: the batches, their order and their
+    augmentation (drawn in the trainer) are the same for any number.
     """
     if steps < 1:
         raise ValueError(f"ablation steps must be >= 1, got {steps}")
-    return TrainConfig.lite().replace(lr=lr, max_steps=steps, epochs=10 ** 6, patience=10 ** 6, seed=seed)
+    return TrainConfig.lite().replace(lr=lr, max_steps=steps, epochs=10 ** 6, patience=10 ** 6, seed=seed,
+                                      num_workers=num_workers)
 
 
 def run_variant(variant: str, seed: int, data_root, out_dir, *, base: ModelConfig | None = None,
                 steps: int = DEFAULT_STEPS, lr: float = DEFAULT_LR, val_split: str = "val", cache_dir=None,
-                device=None, progress: bool | None = False, split_file=None) -> dict:
+                device=None, progress: bool | None = False, split_file=None, num_workers: int = 0) -> dict:
     """Train one variant for one seed and score its final EMA weights on ``val_split``.
 
     ``split_file``: the cooperative split JSON, when not inside ``data_root``.
@@ -110,7 +114,8 @@ def run_variant(variant: str, seed: int, data_root, out_dir, *, base: ModelConfi
         return json.loads(done.read_text())
     cfg = variant_config(variant, base)
     resume = run / "last.pt" if (run / "last.pt").is_file() else None
-    summary = train(data_root, run, cfg, train_config(steps, seed, lr), AugmentConfig(), device=device,
+    recipe = train_config(steps, seed, lr, num_workers)
+    summary = train(data_root, run, cfg, recipe, AugmentConfig(), device=device,
                     resume=resume, checkpoint_every=50, progress=progress, val_split=None,
                     cache_dir=cache_dir, split_file=split_file)
     summary.pop("trainer")
@@ -168,11 +173,11 @@ def table_markdown(table: dict, title: str) -> str:
 def run_ablations(data_root, out_dir, *, seeds=DEFAULT_SEEDS, variants=None, base: ModelConfig | None = None,
                   steps: int = DEFAULT_STEPS, lr: float = DEFAULT_LR, val_split: str = "val", cache_dir=None,
                   device=None, progress: bool | None = False, log=print, split_file=None,
-                  resamples: int = BOOTSTRAP_RESAMPLES) -> dict:
+                  resamples: int = BOOTSTRAP_RESAMPLES, num_workers: int = 0) -> dict:
     """Retrain and score every variant for every seed; write ``ablation.json`` and ``ablation.md``.
 
     ``split_file``: the cooperative split JSON, when not inside ``data_root``. ``resamples``: of
-    the paired bootstrap.
+    the paired bootstrap. ``num_workers``: DataLoader processes of each run (:func:`train_config`).
 
     With the full model among the variants, every run is also scored per sample
     (:func:`score_suite`), and the result gains "intervals" (:func:`intervals`), "directions"
@@ -190,7 +195,7 @@ def run_ablations(data_root, out_dir, *, seeds=DEFAULT_SEEDS, variants=None, bas
             log(f"ablation {variant!r}, seed {seed}: {steps} steps")
             runs.append(run_variant(variant, seed, data_root, out, base=base, steps=steps, lr=lr,
                                     val_split=val_split, cache_dir=cache_dir, device=device,
-                                    progress=progress, split_file=split_file))
+                                    progress=progress, split_file=split_file, num_workers=num_workers))
     table = summarize(runs)
     budget = {"steps": steps, "batch_size": TrainConfig().batch_size, "lr": lr, "seeds": list(seeds),
               "data": Path(data_root).name, "val_split": val_split}

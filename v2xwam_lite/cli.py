@@ -671,12 +671,14 @@ def cmd_ablate(args) -> int:
         raise UserError(f"unknown --variant {unknown}; choose from: {', '.join(ABLATIONS)}")
     if args.steps < 1:
         raise UserError(f"--steps must be >= 1, got {args.steps}")
+    if args.num_workers < 0:
+        raise UserError(f"--num-workers must be >= 0, got {args.num_workers}")
     _device(args.device)
     t0 = time.perf_counter()
     result = _guarded(run_ablations, data, out, seeds=args.seeds, variants=args.variant or None,
                       base=_preset(args.preset, args.set), steps=args.steps, lr=args.lr, val_split=args.split,
                       cache_dir=args.cache_dir, device=args.device, progress=_progress(args),
-                      split_file=args.split_file)
+                      split_file=args.split_file, num_workers=args.num_workers)
     print((out / "ablation.md").read_text())
     print(f"tables: {', '.join(result['files'])}\ncheckpoints: {out / 'checkpoints'}\n"
           f"total time {time.perf_counter() - t0:.0f} s")
@@ -794,6 +796,9 @@ def _add_ablate(sub):
                         "model on 2 CPU cores; the 21 runs take about 8 hours and resume)")
     p.add_argument("--lr", type=float, default=DEFAULT_LR, help=f"base learning rate (default {DEFAULT_LR})")
     p.add_argument("--split", default="val", help="split every variant is scored on (default: val)")
+    p.add_argument("--num-workers", type=int, default=0,
+                   help="DataLoader processes per run (default 0; they only read samples: the training "
+                        "is the same for any number)")
     p.add_argument("--variant", action="append", default=[], metavar="NAME",
                    help=f"only this Table 4 row (repeatable; default all: {'; '.join(ABLATIONS)})")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (also: TQDM_DISABLE=1)")
