@@ -792,8 +792,8 @@ def _add_ablate(sub):
     p.add_argument("--seeds", type=int, nargs="+", default=list(DEFAULT_SEEDS),
                    help=f"seeds, one run each per variant (default {' '.join(map(str, DEFAULT_SEEDS))})")
     p.add_argument("--steps", type=int, default=DEFAULT_STEPS,
-                   help=f"training steps per run, batch 8 (default {DEFAULT_STEPS}: 20 min of the lite "
-                        "model on 2 CPU cores; the 21 runs take about 8 hours and resume)")
+                   help=f"training steps per run, batch 8 (default {DEFAULT_STEPS}: about 28 min of the lite "
+                        "model on 2 CPU cores; the 21 runs take about 10 hours and resume)")
     p.add_argument("--lr", type=float, default=DEFAULT_LR, help=f"base learning rate (default {DEFAULT_LR})")
     p.add_argument("--split", default="val", help="split every variant is scored on (default: val)")
     p.add_argument("--num-workers", type=int, default=0,
