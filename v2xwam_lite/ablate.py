@@ -9,8 +9,9 @@ read as an effect.
 The budget (:data:`DEFAULT_STEPS` steps of batch 8 per run, :data:`DEFAULT_SEEDS`, seven variants)
 is the sizing study's budget for the lite width: 20 minutes of optimizer steps on 2 CPU cores
 (benchmarks/results/sizing/), the largest it measured, about 28 minutes of wall time per
-run. The whole suite is 21 such runs, about ten hours, so it spans several sittings. It is far shorter than the paper's 40 epochs; the table is
-a teaching measurement on our benchmark, not a reproduction of Table 4. The runs are resumable: a
+run. The whole suite is 21 such runs, about ten hours, so it spans several sittings. It is far
+shorter than the paper's 40 epochs; the table is a teaching measurement on our benchmark, not a
+reproduction of Table 4. The runs are resumable: a
 finished run (its ``metrics.json`` exists) is not repeated, and an interrupted one resumes from its
 ``last.pt``, so an interrupted suite continues where it stopped.
 
