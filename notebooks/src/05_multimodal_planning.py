@@ -163,6 +163,9 @@ for a, axis, label in ((ax[0], 0, "x (forward)"), (ax[1], 1, "y (left)")):
     a.set_title(f"left-turn sample, all {cfg.modes} modes", fontsize=9)
 fig.tight_layout()
 plt.show()
+use = (residual[0].abs() / bound.clamp_min(1e-9)).amax(dim=(0, 1))  # (2,) largest share of the bound used
+print(f"what to see: no curve rises above its dashed bound; the modes use at most {100 * float(use[0]):.0f} % "
+      f"of it along x and {100 * float(use[1]):.0f} % along y")
 
 # %% [markdown]
 # ## 6. Mode scores and the selected plan (Eq. 20 `eq:mode_selection`)
@@ -183,6 +186,9 @@ for b, name in enumerate(names):
     ax[b].set_title(f"{name}: k* = {int(k_star[b])}", fontsize=9)
 fig.tight_layout()
 plt.show()
+p_top = torch.softmax(logits, dim=-1).amax(dim=-1)
+print("what to see: the red bar is the selected mode; its probability is "
+      + ", ".join(f"{float(p):.2f} ({name})" for p, name in zip(p_top, names)))
 
 # %% [markdown]
 # ## 7. The action sequence (Eq. 21 `eq:action_sequence`)
@@ -214,6 +220,9 @@ for b, name in enumerate(names):
                      cv_prior=prior[b], selected=int(k_star[b]), title=name, legend=b == 0)
 fig.tight_layout()
 plt.show()
+final = (out["traj"][:, -1] - batch["traj"][:, -1]).norm(dim=-1)
+print("what to see: how far the refined plan (red) ends from the true path (green) at 5 s: "
+      + ", ".join(f"{float(d):.1f} m ({name})" for d, name in zip(final, names)))
 
 # %%
 err = (modes - batch["traj"][:, None]).norm(dim=-1)  # (B, K, T) metres

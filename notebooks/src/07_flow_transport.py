@@ -104,6 +104,8 @@ plt.show()
 # %%
 fig, stats = warp_figure(car, grid, 0.5, 0.3, center=(20.0, 5.0), radius=8.0)
 display(fig)
+print(f"what to see: the car's centroid moved by ({stats['shift'][0]:.2f}, {stats['shift'][1]:.2f}) m and its mass "
+      f"went from {stats['mass_before']:.1f} to {stats['mass_after']:.1f} cells: blurred, not lost")
 
 # %% [markdown]
 # **Widget.** Move the car by any metric flow and read the centroid shift and the mass.
@@ -168,6 +170,8 @@ for a in ax:
     viz.zoom_bev(a, x, y, 12.0)
 fig.tight_layout()
 plt.show()
+print(f"what to see: the warped field (middle) covers the blue outline of the true 2 s occupancy on the actor's "
+      f"{int(cells.sum())} cells, and leaves a trail where the actor was at 1.5 s")
 
 # %% [markdown]
 # ## 3. Direct, transported and mixed occupancy (Eq. 32 `eq:direct_occupancy`, Eq. 34 `eq:occupancy_fusion`)
@@ -197,6 +201,9 @@ print("mu_tau (share of the direct branch):", " ".join(f"{v:.3f}" for v in mu.to
 fig, ax = plt.subplots(figsize=(5.5, 3.2))
 viz.mixing_weights(ax, mu, cfg.step_dt)
 plt.show()
+print(f"what to see: mu_tau goes from {float(mu[0]):.2f} at 0.5 s to {float(mu[-1]):.2f} at 5 s "
+      f"({'rising' if mu[-1] > mu[0] else 'falling'}: the direct branch gets {'more' if mu[-1] > mu[0] else 'less'} "
+      "weight further ahead)")
 
 # %% [markdown]
 # The three maps of the straight-driving sample at 1, 2 and 3 s, with the true occupancy in blue,

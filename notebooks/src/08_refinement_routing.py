@@ -125,6 +125,8 @@ for b, name in enumerate(names):
     viz.correction_profile(ax[1, b], delta[b], bound, cfg.step_dt)
 fig.tight_layout()
 plt.show()
+print("what to see: the correction (bottom) stays inside its bound; its largest size per sample: "
+      + ", ".join(f"{float(delta[b].norm(dim=-1).max()):.2f} m ({name})" for b, name in enumerate(names)))
 
 # %% [markdown]
 # ## 3. The world consequence that moved it
@@ -172,6 +174,9 @@ for b, name in enumerate(names):
                          alt=muted["traj"][b], alt_label="refined, message muted", title=name)
 fig.tight_layout()
 plt.show()
+apart = (out["traj"] - muted["traj"]).norm(dim=-1).amax(dim=-1)
+print("what to see: where the purple dashed plan leaves the red one; they differ by at most "
+      + ", ".join(f"{float(d):.2f} m ({name})" for d, name in zip(apart, names)))
 
 # %% [markdown]
 # **Widget.** Edit the preliminary plan of the left-turn sample (speed scale, lateral offset): the world
@@ -302,6 +307,8 @@ ax.set_yscale("log")
 ax.set_ylabel("|gradient at the connection|")
 ax.legend(fontsize=7)
 plt.show()
+print("what to see: within each pair the right bar is the left one times that connection's alpha (the ratios "
+      "printed above), a constant step on the log scale")
 
 # %% [markdown]
 # ## Takeaways
