@@ -182,7 +182,7 @@ def fault_sample(model, dataset, index: int, fault=None, step: int = 3, threshol
     union = int((pred | truth).sum())
     err = (out["traj"][0] - sample["traj"]).norm(dim=-1)          # (T,) metres
     at = [int(round(s / model.cfg.step_dt)) - 1 for s in (1.0, 2.0, 3.0)]
-    return {"kappa": kappa, "reliability": kappa * out["reliability"][0, 0], "occ": out["occ"][0, step - 1],
+    return {"kappa": kappa, "reliability": out["reliability_total"][0, 0], "occ": out["occ"][0, step - 1],
             "gt": sample["occ"][step - 1], "plan": out["traj"][0], "gt_traj": sample["traj"],
             "infra_xy": batch["pair_geometry"][0, :2],
             "iou": 100.0 * int((pred & truth).sum()) / union if union else float("nan"),
@@ -196,10 +196,7 @@ def fault_explorer(model, dataset, index: int, kind: str = "calib_m", magnitude:
     model again (press "Update"): the reliability map, the predicted occupancy at ``step`` and the plan
     change, and the readout gives kappa_t, the sample's IoU and L2 beside the clean input's.
     """
-    import ipywidgets as W
-
-    controls = {"kind": W.Dropdown(options=list(FAULT_CHOICES), value=kind, description="fault",
-                                   style=SLIDER_STYLE),
+    controls = {"kind": _dropdown("fault", list(FAULT_CHOICES), kind),
                 "magnitude": _float_slider("magnitude", magnitude, 0.0, 3.0, 0.25)}
     clean = fault_sample(model, dataset, index, None, step)
     dt = model.cfg.step_dt
@@ -301,11 +298,8 @@ def command_explorer(model, batch: dict, command: int | None = None):
     Args:
         batch: a collated batch of one sample. command: the initial command (default the sample's).
     """
-    import ipywidgets as W
-
     start = int(batch["command"][0]) if command is None else int(command)
-    controls = {"command": W.Dropdown(options=list(COMMANDS), value=start, description="command",
-                                      style=SLIDER_STYLE),
+    controls = {"command": _dropdown("command", list(COMMANDS), start),
                 "speed_scale": _float_slider("ego speed scale", 1.0, 0.0, 2.0, 0.25)}
     names = dict((v, k) for k, v in COMMANDS)
 
