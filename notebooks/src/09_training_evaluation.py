@@ -90,6 +90,9 @@ fig, ax = plt.subplots(figsize=(6, 4.2))
 viz.loss_parts(ax, parts, weights.world, weights.flow)
 ax.set_title("each part's contribution to the total (log scale)", fontsize=9)
 plt.show()
+contrib = viz.loss_contributions(parts, weights.world, weights.flow)
+top = sorted(contrib, key=contrib.get, reverse=True)[:3]
+print("what to see: the longest bars; the three largest parts are " + ", ".join(f"{k} ({contrib[k]:.2f})" for k in top))
 
 # %%
 for group, keys in viz.LOSS_GROUPS.items():
@@ -275,6 +278,10 @@ ax[0].set_title("total loss", fontsize=9)
 ax[1].set_title("groups", fontsize=9)
 fig.tight_layout()
 plt.show()
+drops = {g: sum(r[g] for r in rows[:5]) / 5 - sum(r[g] for r in rows[-5:]) / 5 for g in ("plan", "safe", "world")}
+print(f"what to see: the total falls from {rows[0]['loss']:.2f} to {rows[-1]['loss']:.2f} over {len(rows)} steps; "
+      f"the group that falls most is {max(drops, key=drops.get)} ({max(drops.values()):.2f}, first five steps against "
+      "the last five)")
 
 # %% [markdown]
 # ## 6. Evaluation: the shipped checkpoint against the baselines (Sec. 4.1.3, Tables 2 and 3)
@@ -333,6 +340,11 @@ for a, name in zip(ax, ("L2 error (m)", "occupied IoU (%)")):
 fig.suptitle("measured on the synthetic benchmark (validation split)", fontsize=9)
 fig.tight_layout()
 plt.show()
+below_cv = sum(m["model"][f"l2_{h}"] < m["cv"][f"l2_{h}"] for h in hz)
+above_hold = sum(m["model"][f"iou_{h}"] > m["hold"][f"iou_{h}"] for h in hz)
+above_extrap = sum(m["model"][f"iou_{h}"] > m["extrapolate"][f"iou_{h}"] for h in hz)
+print(f"what to see: the model's L2 lies below constant velocity's at {below_cv} of 3 horizons; its IoU lies above "
+      f"the held present occupancy at {above_hold} and above the extrapolation at {above_extrap} of 3 horizons")
 
 # %% [markdown]
 # ## Takeaways
