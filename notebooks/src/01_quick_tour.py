@@ -96,6 +96,9 @@ viz.bev_image(ax[1, 1], inputs["bev_inf"][-1, 0], grid, cmap="Reds", vmin=0, vma
 viz.trajectories(ax[1, 2], gt=inputs["ego_hist"][:-1], title="past ego positions P_hist", legend=False)
 fig.tight_layout()
 plt.show()
+cells = {name: int((inputs[key][-1, 0] > 0).sum()) for name, key in (("ego", "bev_ego"), ("RSU", "bev_inf"))}
+print(f"what to see: the two LiDAR views of one junction; {cells['ego']:,} BEV cells hold an ego return now, "
+      f"{cells['RSU']:,} an RSU return")
 
 # %%
 vx, vy, ax_, ay, yaw_rate = sample["ego_state"].tolist()
@@ -169,6 +172,9 @@ fig, axes = plt.subplots(1, 4, figsize=(12, 3.6))
 viz.message_channels(axes, received, grid)
 fig.tight_layout()
 plt.show()
+spread = received.flatten(1).std(dim=1)  # (C_m,) per-channel spread over the map
+print(f"what to see: features, not points; the channels' spatial spread ranges from {float(spread.min()):.2f} "
+      f"to {float(spread.max()):.2f}")
 nbytes = out["message_bytes"]
 print(f"bytes per message: {nbytes:,}; at {cfg.comm_hz:g} Hz: {nbytes * cfg.comm_hz:,.0f} B/s")
 
@@ -184,6 +190,9 @@ fig, ax = plt.subplots(figsize=(5.5, 6))
 viz.trajectories(ax, gt=sample["traj"], prelim=one["traj_prelim"], refined=one["traj"], modes=one["modes"],
                  cv_prior=one["cv_prior"], selected=int(one["mode_index"]), title="plans, ego frame")
 plt.show()
+end = one["traj"][-1]
+print(f"what to see: the refined plan (red) ends at ({float(end[0]):.1f}, {float(end[1]):.1f}) m at 5 s, the logged "
+      f"future (green) at ({float(sample['traj'][-1, 0]):.1f}, {float(sample['traj'][-1, 1]):.1f}) m")
 
 # %%
 valid = batch["traj_valid"]
@@ -213,6 +222,9 @@ viz.flow_panel(ax[3], one["flow"][last], grid, mask=one["occ"][last] > 0.3, stri
                title=f"flow at {cfg.report_steps[-1] * cfg.step_dt:g} s")
 fig.tight_layout()
 plt.show()
+counts = [(int((one["occ"][s - 1] > 0.3).sum()), int((sample["occ"][s - 1] > 0.5).sum())) for s in cfg.report_steps]
+print("what to see: predicted (red, above 0.30) against true (blue) occupied cells at 1, 2, 3 s: "
+      + ", ".join(f"{p} vs {t}" for p, t in counts))
 
 # %% [markdown]
 # **Widget.** Step through the ten future steps: the predicted occupancy with the true occupancy

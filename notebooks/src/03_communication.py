@@ -114,6 +114,9 @@ ax.hist(step_err.flatten().numpy(), bins=50, range=(-0.5, 0.5), color="tab:blue"
 ax.set_xlabel("(C_bar - C) / s_c")
 ax.set_ylabel("values")
 plt.show()
+flat = abs(float(step_err.std()) - 12 ** -0.5) < 0.03
+print("what to see: every error lies within half a step; the histogram is "
+      + ("close to flat, as for a uniform error" if flat else "not flat: the values bunch within their steps"))
 
 # %% [markdown]
 # ## 3. The straight-through estimator (Eq. 8 `eq:ste`)
@@ -138,6 +141,9 @@ ax.set_xlabel("C / s_0")
 ax.set_ylabel("value / s_0")
 ax.legend(fontsize=8)
 plt.show()
+levels = len(set(round(v / float(scales[0, 0])) for v in stairs))
+print(f"what to see: the forward pass takes {levels} flat steps over the sweep of 6 s_0; the straight-through "
+      "backward pass treats it as the dashed line of slope 1")
 
 # %% [markdown]
 # Training therefore uses the straight-through estimator
