@@ -28,6 +28,7 @@ setup()
 
 # %%
 import dataclasses
+import math
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -80,6 +81,8 @@ fig, ax = plt.subplots(figsize=(6, 7))
 viz.points_bev(ax, ego_pts, rsu_pts, grid, title="ego and RSU; the RSU pose in the ego frame")
 viz.pose_arrow(ax, float(g[0]), float(g[1]), inf_to_ego.yaw, length=12.0)
 plt.show()
+print(f"what to see: the red arrow is the RSU at ({float(g[0]):.1f}, {float(g[1]):.1f}) m, "
+      f"{float(torch.hypot(g[0], g[1])):.1f} m from the ego, heading {math.degrees(inf_to_ego.yaw):.0f} deg in the ego frame")
 
 # %% [markdown]
 # ## 2. Temporal confidence (Eq. 10 `eq:temporal_confidence`)
@@ -107,6 +110,8 @@ ax[0].set_ylabel("pairs")
 viz.kappa_curve(ax[1], cfg.tau_c, dt_max=0.8, dt_mark=dt)
 fig.tight_layout()
 plt.show()
+print(f"what to see: the offsets span {offsets.min():.2f} to {offsets.max():.2f} s; this frame's "
+      f"{dt:.2f} s sits at kappa = {temporal_confidence(dt, cfg.tau_c):.2f} on the curve")
 
 # %% [markdown]
 # ## 3. A frame with a calibration error
@@ -182,6 +187,9 @@ ax[1].set_xlabel("extra RSU shift along x (m)")
 ax[1].set_ylabel("mean R_spa")
 fig.tight_layout()
 plt.show()
+trend = "falls" if means[-1] < means[0] else "does not fall"
+print(f"what to see: the mean of R_spa {trend} with the extra shift, from {means[0]:.3f} to {means[-1]:.3f} at "
+      f"{shifts[-1]:g} m")
 
 # %% [markdown]
 # ## 5. Effective message (Eq. 12 `eq:effective_message`)
@@ -227,6 +235,8 @@ viz.bev_image(ax[0], (f_c - f_c0)[0].norm(dim=0), grid, cmap="magma", title="||F
 viz.bev_image(ax[1], (f_w - f_w0)[0].norm(dim=0), grid, cmap="magma", title="||F^w - F^w(C~ = 0)||", colorbar=True)
 fig.tight_layout()
 plt.show()
+print(f"what to see: where the message changes the fused features; the largest change is "
+      f"{float((f_c - f_c0)[0].norm(dim=0).max()):.2f} in F^c and {float((f_w - f_w0)[0].norm(dim=0).max()):.2f} in F^w")
 
 # %% [markdown]
 # ## 7. The message under faults, over the validation split
