@@ -158,7 +158,8 @@ ax[0, 0].set_title("planner's plan: scale", fontsize=9)
 ax[1, 0].set_title("standing still: scale", fontsize=9)
 fig.tight_layout()
 plt.show()
-print(f"largest scale difference between the two actions: {float((scale - s_still).abs().max()):.3f}")
+print(f"what to see: how far the two rows differ; the largest scale difference between the two actions is "
+      f"{float((scale - s_still).abs().max()):.3f}")
 
 # %% [markdown]
 # ## 5. The same scene, different actions, different futures
@@ -208,7 +209,8 @@ assert torch.equal(blind_occ[0], blind_occ[1])
 fig, stats = action_world_figure(model, scene, traj, grid, speed_scale=0.0, lateral_offset=0.0, step=step,
                                  gt=sample["occ"][step - 1], background=sample["drivable"][0], dt=cfg.step_dt)
 display(fig)
-print(f"standing still: total |dO| at 3 s = {stats['changed']:.3f} cells")
+print(f"what to see: the red and blue of the difference panel; standing still changes the occupancy at 3 s by "
+      f"{stats['changed']:.3f} cells in total")
 
 # %% [markdown]
 # **Widget.** Move the sliders: speed scale, lateral offset at 5 s, and the horizon step shown.
@@ -256,6 +258,8 @@ fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
 viz.flow_operators(ax, cfg.v_max, cfg.d0, cfg.d_max)
 fig.tight_layout()
 plt.show()
+print(f"what to see: the raw flow saturates at v_max = {cfg.v_max:g} m; the dead-zone d = d0 + d_max (1 - m) grows from "
+      f"{cfg.d0:g} m at full confidence to {cfg.d0 + cfg.d_max:g} m at none, and flow shorter than d is shrunk to 0")
 
 # %% [markdown]
 # Predicted flow (arrows where the model predicts occupancy) and the target flow (where the target has
@@ -328,7 +332,8 @@ assert torch.allclose(d_readable, d, atol=1e-6) and torch.allclose(v_readable, o
 # %%
 fig, stats = deadzone_figure(out["flow_raw"][0, s1 - 1], m[s1 - 1], grid, cfg.d0, cfg.d_max)
 display(fig)
-print(f"d0 = {cfg.d0:g} m, d_max = {cfg.d_max:g} m: flow kept on {100 * stats['kept']:.1f} % of the cells")
+print(f"what to see: where the shrunk flow survives; with d0 = {cfg.d0:g} m and d_max = {cfg.d_max:g} m the flow is "
+      f"kept on {100 * stats['kept']:.1f} % of the cells")
 
 # %%
 # NBVAL_IGNORE_OUTPUT
