@@ -39,7 +39,7 @@ from v2xwam_lite.model.encoder import bev_differences, displacements, local_corr
 from v2xwam_lite import reference
 from v2xwam_lite.notebooks import (above_ground, clouds_in_ego, data_root, ground_height, load_default_model,
                                    open_dataset, running_example, show_code)
-from v2xwam_lite.widgets import correlation_explorer, correlation_figure
+from v2xwam_lite.widgets import correlation_explorer, correlation_figure, displacement_index
 
 # %% [markdown]
 # ## 1. The SPD layout
@@ -108,6 +108,8 @@ viz.boxes_bev(ax, boxes[~seen_ego & seen_rsu], color="magenta", lw=2.0, label="s
 viz.boxes_bev(ax, boxes[~seen_ego & ~seen_rsu], color="0.5", lw=1.0, label="seen by neither")
 ax.legend(loc="upper right", fontsize=7, markerscale=12)
 plt.show()
+print(f"what to see: the {int((~seen_ego & seen_rsu).sum())} magenta boxes, where red RSU returns reach objects "
+      f"that the blue ego returns do not ({len(ego_pts):,} ego and {len(rsu_pts):,} RSU points)")
 
 # %%
 assert (~seen_ego & seen_rsu).sum() >= 1, "the chosen frame shows an object only the roadside unit sees"
@@ -131,6 +133,9 @@ ax[0, 0].set_ylabel("ego")
 ax[1, 0].set_ylabel("RSU")
 fig.tight_layout()
 plt.show()
+hit = [int((sample[k][-1, 0] > 0).sum()) for k in ("bev_ego", "bev_inf")]
+print(f"what to see: the ego's channels (top) and the RSU's (bottom) on one grid; {hit[0]:,} and {hit[1]:,} cells "
+      "hold a return")
 
 # %% [markdown]
 # ## 4. History and consecutive differences (Eq. 3 `eq:bev_difference`)
@@ -182,6 +187,8 @@ fig, axes = plt.subplots(2, 4, figsize=(13, 7))
 viz.bev_history(axes, sample["bev_ego"], grid, channel=0)
 fig.tight_layout()
 plt.show()
+print("what to see: the red and blue of the bottom row; " + ", ".join(f"{100 * c:.1f} %" for c in changed)
+      + " of the cells change from frame to frame (the next cells measure where)")
 
 # %% [markdown]
 # Where do the changes lie? The labelled boxes of now and of 0.5 s ago (the cooperative labels, matched
@@ -342,6 +349,8 @@ print("what to see: arrows are -delta* in metres (where each feature moved); the
 
 # %%
 display(correlation_figure(corr, cfg.corr_radius, grid, 1, 0))
+print(f"what to see: one shift's cosine map; its mean is {float(corr[displacement_index(cfg.corr_radius, 1, 0)].mean()):.3f} "
+      f"against {float(corr[centre].mean()):.3f} for no shift")
 
 # %%
 # NBVAL_IGNORE_OUTPUT
@@ -370,6 +379,9 @@ viz.bev_image(ax[0], diff[0, -1, 0].abs(), grid, cmap="Greys", vmin=0, vmax=1, t
 viz.bev_image(ax[1], motion, grid, cmap="magma", title="||f_mot(...)|| per location", colorbar=True)
 fig.tight_layout()
 plt.show()
+pooled = diff[0, -1, 0].abs().reshape(64, 2, 64, 2).mean(dim=(1, 3))  # |dB_t| on the 64 x 64 feature grid
+r = float(torch.corrcoef(torch.stack([pooled.flatten(), motion.flatten()]))[0, 1])
+print(f"what to see: whether the bright places agree; the correlation between the two maps is {r:.2f}")
 
 # %% [markdown]
 # ## 7. The running example: why the ego cannot see the car
