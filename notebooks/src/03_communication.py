@@ -79,6 +79,9 @@ fig, axes = plt.subplots(3, 4, figsize=(10, 9))
 viz.message_channels(axes, c_i[0], grid)
 fig.tight_layout()
 plt.show()
+peak = c_i[0].abs().flatten(1).amax(dim=1)  # (C_m,)
+print(f"what to see: twelve learned maps over the ego's grid, each with its own range: the largest |C^i| per "
+      f"channel runs from {float(peak.min()):.2f} to {float(peak.max()):.2f}, so each needs its own scale s_c")
 
 # %% [markdown]
 # ## 2. Channel-wise symmetric INT8 quantization (Eq. 7 `eq:quantization`)
@@ -255,6 +258,8 @@ assert rate_distortion(c_i[0], 8)["bytes"] == int8_bytes
 # %%
 fig, point = quantization_figure(c_i[0], grid, bits=4, channels=cm, channel=0, hz=cfg.comm_hz)
 display(fig)
+print(f"what to see: the star at 4 bits, {point['bytes']:,} B per message and relative error {point['rel_error']:.3f}, "
+      "on the curve between 2 and 8 bits")
 
 # %%
 # NBVAL_IGNORE_OUTPUT

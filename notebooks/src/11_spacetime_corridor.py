@@ -134,6 +134,8 @@ viz.bev_image(ax, np.where(bins >= 0, bins, np.nan), grid, cmap="viridis", vmin=
 viz.corridor_outline(ax, corridor)
 viz.ego_marker(ax)
 plt.show()
+print(f"what to see: the colour runs from bin 0 to bin {corridor.n_bins() - 1} along lane {corridor.lane_id}, "
+      f"over the {int((bins >= 0).sum())} cells within 3 m of its tangent")
 
 # %% [markdown]
 # ## 3. Samples where the roadside unit sees traffic the ego does not
@@ -178,6 +180,8 @@ for row, (i, lane, _) in zip(axes, picks):
     rows.append((i, lane, info))
 fig.tight_layout()
 plt.show()
+print("what to see: how the middle (muted) and right (full message) panels differ on the red true bins; the IoUs "
+      "below give the difference")
 
 # %%
 for i, lane, info in rows:
