@@ -26,6 +26,7 @@ from .data.samples import route_command
 from .data.visibility import above_ground, clouds_in_ego, ground_height, path_distance, seen_by  # noqa: F401
 from .evaluate import model_from_checkpoint
 from .faults import Fault, FaultyDataset
+from .viz import as_numpy
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -230,14 +231,14 @@ def example_cells(example: dict, grid, step: int) -> np.ndarray:
 
 def clearance(traj, example: dict) -> np.ndarray:
     """(T,) metres from each waypoint (T, 2) of a plan to the actor's centre at the same future step."""
-    plan = traj.detach().cpu().numpy() if isinstance(traj, torch.Tensor) else np.asarray(traj)
+    plan = as_numpy(traj)
     return np.linalg.norm(plan.reshape(-1, 2) - example["boxes"][1:len(plan) + 1, :2], axis=-1)
 
 
 def actor_probability(occ, example: dict, grid) -> np.ndarray:
     """(T,) mean predicted occupancy (T, X, Y) on the running example's actor's true cells at each
     future step (NaN where it is not labelled or off the grid)."""
-    o = occ.detach().cpu().numpy() if isinstance(occ, torch.Tensor) else np.asarray(occ)
+    o = as_numpy(occ)
     out = np.full(len(o), np.nan)
     for tau in range(1, len(o) + 1):
         cells = example_cells(example, grid, tau)

@@ -523,6 +523,12 @@ def zoom_bev(ax, x: float, y: float, radius: float):
     return ax.figure
 
 
+def occupied_cells(occ, gt=None, threshold: float = 0.30) -> np.ndarray:
+    """(X, Y) bool: cells predicted occupied (``occ`` above ``threshold``) or truly occupied (``gt``)."""
+    cells = as_numpy(occ) > threshold
+    return cells if gt is None else cells | (as_numpy(gt) > 0.5)
+
+
 def zoom_to_cells(ax, mask, grid, margin: float = 6.0, min_radius: float = 12.0, include_ego: bool = True):
     """Zoom a BEV Axes onto the cells of ``mask`` (X, Y), so small actors fill the panel.
 
@@ -943,8 +949,7 @@ def fault_sample_figure(reliability, occ, grid, gt=None, plan=None, gt_traj=None
         _line(ax[1], gt_traj, "o-", COLORS["gt"], "logged future", lw=1.0)
     if plan is not None:
         _line(ax[1], plan, "^-", COLORS["refined"], "refined plan", lw=1.2)
-    truth = None if gt is None else as_numpy(gt) > 0.5
-    zoom_to_cells(ax[1], (as_numpy(occ) > 0.30) | (truth if truth is not None else False), grid)
+    zoom_to_cells(ax[1], occupied_cells(occ, gt), grid)
     occupancy_legend(ax[1], gt=gt is not None, loc="lower left")
     ax[1].add_artist(ax[1].get_legend())              # keep it beside the plans' legend
     ax[1].legend(loc="upper right", fontsize=7)
@@ -971,13 +976,15 @@ def command_plan_figure(out: dict, gt=None, title: str = "") -> Figure:
 
 
 def running_example_panel(ax, example: dict, grid, *, occ=None, gt=None, plan=None, gt_traj=None,
-                          step: int | None = None, title: str | None = None, threshold: float = 0.30):
+                          step: int | None = None, title: str | None = None, threshold: float = 0.30,
+                          dt: float = 0.5):
     """The running example in the ego frame: the roadside-only actor's boxes over the horizon, the ego's
     true path and plan, and optionally the predicted occupancy (X, Y) with its truth, zoomed on both.
 
     Args:
         example: ``notebooks.running_example``'s dict. occ, gt: (X, Y) at ``step``. plan, gt_traj: (T, 2).
         step: the future step drawn solid (default the closest approach); the others fade.
+        dt: seconds per step.
     """
     g = _grid(grid)
     step = example["step"] if step is None else step
@@ -991,7 +998,7 @@ def running_example_panel(ax, example: dict, grid, *, occ=None, gt=None, plan=No
             continue
         if s == step:
             boxes_bev(ax, box[None], color="magenta", lw=1.8, label=f"roadside-only {example['type']}, "
-                                                                  f"{s * 0.5:g} s")
+                                                                  f"{s * dt:g} s")
         else:
             boxes_bev(ax, box[None], color="magenta", lw=0.6, ls=":" if s else "-",
                       label="its box now and at other steps" if s == 0 else None)
@@ -1056,7 +1063,7 @@ def future_step_figure(occ, flow, grid, step: int, gt=None, background=None, dt:
                     title=f"occupancy $\\hat{{O}}_\\tau$ at {t:g} s", colorbar=True)
     flow_panel(ax[1], flow, grid, mask=o > threshold, stride=1, background=o,
                title=f"flow $\\hat{{V}}_\\tau$ at {t:g} s (m per {dt:g} s)")
-    actors = (o > threshold) | (as_numpy(gt) > 0.5 if gt is not None else False)
+    actors = occupied_cells(o, gt, threshold)
     for a in ax:
         if plan is not None:
             _line(a, as_numpy(plan)[:step], "o-", COLORS["refined"], "refined plan", lw=1.2)

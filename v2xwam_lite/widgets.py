@@ -24,7 +24,7 @@ from . import viz
 from .data import collate
 from .data.pair import temporal_confidence
 from .faults import Fault, FaultyDataset
-from .metrics import occupied_iou
+from .metrics import l2_error, occupied_iou
 from .model.comm import (
     dense_message_nbytes,
     dequantize_symmetric,
@@ -168,8 +168,8 @@ def fault_sample(model, dataset, index: int, fault=None, step: int = 3, threshol
     change). Returns:
         dict: kappa (the faulted input's temporal confidence), reliability ((h, w) R = kappa R_spa),
         occ and gt ((X, Y) at ``step``), plan and gt_traj ((T, 2)), infra_xy (the believed roadside
-        position), iou (% at ``threshold`` over the valid steps; nan with no occupied cell), l2 (m, avg of
-        1, 2 and 3 s).
+        position), iou and l2: the sample's occupied IoU (%, at ``threshold``) and L2 (m), each the
+        average over 1, 2 and 3 s of :mod:`v2xwam_lite.metrics`, as in the evaluation tables.
     """
     ds = dataset if fault is None else FaultyDataset.from_dataset(dataset, fault)
     sample = ds[index]
@@ -177,16 +177,13 @@ def fault_sample(model, dataset, index: int, fault=None, step: int = 3, threshol
     with torch.no_grad():
         out = model(batch)
     kappa = float(batch["pair_geometry"][0, 5])
-    valid = sample["world_valid"].bool()
-    pred, truth = out["occ"][0][valid] >= threshold, sample["occ"][valid] > 0.5
-    union = int((pred | truth).sum())
-    err = (out["traj"][0] - sample["traj"]).norm(dim=-1)          # (T,) metres
-    at = [int(round(s / model.cfg.step_dt)) - 1 for s in (1.0, 2.0, 3.0)]
+    dt = model.cfg.step_dt
+    iou = occupied_iou(out["occ"], batch["occ"], batch["world_valid"], threshold, dt=dt)["avg"]
+    l2 = l2_error(out["traj"], batch["traj"], batch["traj_valid"], dt=dt)["avg"]
     return {"kappa": kappa, "reliability": out["reliability_total"][0, 0], "occ": out["occ"][0, step - 1],
             "gt": sample["occ"][step - 1], "plan": out["traj"][0], "gt_traj": sample["traj"],
             "infra_xy": batch["pair_geometry"][0, :2],
-            "iou": 100.0 * int((pred & truth).sum()) / union if union else float("nan"),
-            "l2": float(err[at].mean())}
+            "iou": float(iou), "l2": float(l2)}
 
 
 def fault_explorer(model, dataset, index: int, kind: str = "calib_m", magnitude: float = 1.0, step: int = 3):
