@@ -154,6 +154,8 @@ def test_refinement_bound_and_figure(run):
     finally:
         torch.nn.init.zeros_(model.refiner.f_ref[-1].weight)
     assert 0.0 < s["max_correction"] <= float(bound.max()) + 1e-6
+    assert 1 <= s["max_step"] <= TINY.horizon
+    assert s["max_correction"] <= float(bound[s["max_step"] - 1].max()) + 1e-6  # the bound of its own step
     assert all(abs(v) <= float(bound[-1].max()) + 1e-6 for v in s["final"])
     assert "largest correction" in w.readout.value
 

@@ -820,7 +820,7 @@ def save_qualitative_figure(panels, grid, path, step: int = 6, dt: float = 0.5, 
 FAULT_PANELS = (("delay (s)", ("delay", "delay_hidden")), ("calibration error (m)", ("calib_m",)),
                 ("calibration error (deg)", ("calib_deg",)))
 FAULT_METRICS = (("l2_avg", "L2 avg (m)"), ("iou_avg", "occupied IoU avg (%)"))
-FAULT_LABELS = {"delay": "delay (kappa_t falls)", "delay_hidden": "delay, hidden (kappa_t clean)"}
+FAULT_LABELS = {"delay": r"delay ($\kappa_t$ falls)", "delay_hidden": r"delay, hidden ($\kappa_t$ clean)"}
 
 
 def fault_curves(axes, curves: dict):
@@ -907,8 +907,9 @@ def quantization_error_figure(channel, recon, grid, k: int, bits: int, table, po
     fig = Figure(figsize=(11.0, 3.2))
     ax = fig.subplots(1, 4, gridspec_kw={"width_ratios": [1, 1, 1, 1.6]})
     lim = max(float(np.abs(c).max()), 1e-12)
-    bev_image(ax[0], c, grid, cmap="RdBu_r", vmin=-lim, vmax=lim, title=f"C^i channel {k}", labels=False)
-    bev_image(ax[1], r, grid, cmap="RdBu_r", vmin=-lim, vmax=lim, title=f"{bits}-bit C_bar", labels=False)
+    scale = dict(cmap="RdBu_r", vmin=-lim, vmax=lim, labels=False)
+    bev_image(ax[0], c, grid, title=f"$\\mathbf{{C}}^i$ channel {k}", **scale)
+    bev_image(ax[1], r, grid, title=f"{bits}-bit $\\bar{{\\mathbf{{C}}}}$", **scale)
     bev_image(ax[2], r - c, grid, cmap="RdBu_r", vmin=-lim / 8, vmax=lim / 8, title="error (x8 colour scale)",
               labels=False)
     rate_distortion_plot(ax[3], table, point, dense_bytes=dense_bytes)
@@ -926,8 +927,8 @@ def reliability_kappa_figure(r_spa, reliability, grid, tau_c: float, dt: float, 
     fig = Figure(figsize=(10.0, 3.6))
     ax = fig.subplots(1, 3, gridspec_kw={"width_ratios": [1.3, 1, 1]})
     kappa_curve(ax[0], tau_c, dt_mark=dt)
-    reliability_map(ax[1], r_spa, grid, infra_xy, title="R_spa (learned)", colorbar=False)
-    reliability_map(ax[2], reliability, grid, infra_xy, title="R = kappa R_spa")
+    reliability_map(ax[1], r_spa, grid, infra_xy, title="$\\mathbf{R}_{spa}$ (learned)", colorbar=False)
+    reliability_map(ax[2], reliability, grid, infra_xy, title="$\\mathbf{R} = \\kappa\\,\\mathbf{R}_{spa}$")
     fig.tight_layout()
     return fig
 
@@ -943,7 +944,8 @@ def fault_sample_figure(reliability, occ, grid, gt=None, plan=None, gt_traj=None
     """
     fig = Figure(figsize=(10.0, 4.6))
     ax = fig.subplots(1, 2)
-    reliability_map(ax[0], reliability, grid, infra_xy, title=f"R = kappa R_spa ({title})")
+    reliability_map(ax[0], reliability, grid, infra_xy,
+                    title=f"$\\mathbf{{R}} = \\kappa\\,\\mathbf{{R}}_{{spa}}$ ({title})")
     occupancy_panel(ax[1], occ, grid, gt=gt, title=f"predicted occupancy at {step * dt:g} s", legend=False)
     if gt_traj is not None:
         _line(ax[1], gt_traj, "o-", COLORS["gt"], "logged future", lw=1.0)
@@ -1172,9 +1174,9 @@ def deadzone_maps_figure(motion_conf, deadzone, raw_norm, shrunk_norm, grid, d_t
               labels=False)
     bev_image(ax[1], deadzone, grid, cmap="viridis", vmin=0, vmax=d_top, title="dead-zone d (m)",
               colorbar=True, labels=False)
-    bev_image(ax[2], raw_norm, grid, cmap="magma", vmin=0, vmax=vmax, title="||V^r|| (m)", labels=False)
-    bev_image(ax[3], shrunk_norm, grid, cmap="magma", vmin=0, vmax=vmax, title="||V^s|| (m)", colorbar=True,
-              labels=False)
+    speed = dict(cmap="magma", vmin=0, vmax=vmax, labels=False)
+    bev_image(ax[2], raw_norm, grid, title="$\\|\\mathbf{V}^r\\|$ (m)", **speed)
+    bev_image(ax[3], shrunk_norm, grid, title="$\\|\\mathbf{V}^s\\|$ (m)", colorbar=True, **speed)
     fig.tight_layout()
     return fig
 
@@ -1184,7 +1186,7 @@ def warp_compare_figure(field, warped, flow, mask, grid, title: str, center=(0.0
     """A field (X, Y) before and after warping, the flow (2, X, Y) where ``mask``, zoomed on ``center``."""
     fig = Figure(figsize=(8.4, 4.2))
     ax = fig.subplots(1, 2)
-    bev_image(ax[0], field, grid, cmap="Reds", vmin=0, vmax=1, title="O_prev")
+    bev_image(ax[0], field, grid, cmap="Reds", vmin=0, vmax=1, title="$\\mathbf{O}_{prev}$")
     bev_image(ax[1], warped, grid, cmap="Reds", vmin=0, vmax=1, title=title)
     flow_panel(ax[1], flow, grid, mask=mask, stride=2)
     for a in ax:

@@ -655,7 +655,8 @@ def refinement_figure(model, scene: dict, plan: dict, grid, speed_scale: float =
         model: V2XWAM. scene: ``model.scene(batch)``. plan: ``model.planner(...)`` output (traj_prelim,
             q_selected). speed_scale, lateral_offset: the edit (:func:`edit_plan`). step: occupancy shown.
     Returns:
-        (Figure, stats): max_correction (m), final (Delta p at the last step, metres).
+        (Figure, stats): max_correction (m, the largest component of Delta p), max_step (the 1-based
+        step where it is), final (Delta p at the last step, metres).
     """
     prelim = edit_plan(plan["traj_prelim"], speed_scale, lateral_offset)  # (1, T, 2)
     world = world_under_plan(model, scene, prelim)
@@ -664,7 +665,9 @@ def refinement_figure(model, scene: dict, plan: dict, grid, speed_scale: float =
     fig = viz.refinement_correction_figure(prelim[0], ref["traj"][0], world["occ"][0, step - 1], delta,
                               refinement_bound(model.refiner, prelim.shape[1]), grid,
                               f"occupancy at {step * dt:g} s under the edited P(0)", dt)
-    return fig, {"max_correction": float(delta.abs().max()), "final": tuple(float(v) for v in delta[-1])}
+    per_step = delta.abs().amax(-1)  # (T,)
+    return fig, {"max_correction": float(per_step.max()), "max_step": int(per_step.argmax()) + 1,
+                 "final": tuple(float(v) for v in delta[-1])}
 
 
 def refinement_explorer(model, scene: dict, plan: dict, grid, step: int = 6, dt: float = 0.5):

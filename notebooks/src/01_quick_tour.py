@@ -88,12 +88,12 @@ assert all(torch.equal(v, sample[k]) for k, v in inputs.items())
 fig, ax = plt.subplots(2, 3, figsize=(12, 7.5))
 viz.camera_image(ax[0, 0], inputs["img_ego"], "ego camera I^e")
 viz.camera_image(ax[0, 1], inputs["img_inf"], "roadside camera I^i")
-viz.bev_image(ax[0, 2], inputs["drivable"][0], grid, cmap="Greys", vmin=0, vmax=1.5, title="drivable area M_drv")
+viz.bev_image(ax[0, 2], inputs["drivable"][0], grid, cmap="Greys", vmin=0, vmax=1.5, title="drivable area $\\mathbf{M}_{drv}$")
 viz.bev_image(ax[1, 0], inputs["bev_ego"][-1, 0], grid, cmap="Blues", vmin=0, vmax=1,
               title="ego LiDAR BEV (occupancy, now)")
 viz.bev_image(ax[1, 1], inputs["bev_inf"][-1, 0], grid, cmap="Reds", vmin=0, vmax=1,
               title="RSU LiDAR BEV in the ego frame")
-viz.trajectories(ax[1, 2], gt=inputs["ego_hist"][:-1], title="past ego positions P_hist", legend=False)
+viz.trajectories(ax[1, 2], gt=inputs["ego_hist"][:-1], title="past ego positions $\\mathbf{P}_{hist}$", legend=False)
 fig.tight_layout()
 plt.show()
 cells = {name: int((inputs[key][-1, 0] > 0).sum()) for name, key in (("ego", "bev_ego"), ("RSU", "bev_inf"))}
@@ -235,6 +235,14 @@ print("what to see: predicted (red, above 0.30) against true (blue) occupied cel
 s3 = cfg.report_steps[-1]
 display(viz.future_step_figure(one["occ"][s3 - 1], one["flow"][s3 - 1], grid, s3, gt=sample["occ"][s3 - 1],
                                background=sample["drivable"][0], dt=cfg.step_dt, plan=one["traj"]))
+pred3 = viz.as_numpy(one["occ"][s3 - 1]) > 0.3
+moved3 = np.linalg.norm(viz.as_numpy(one["flow"][s3 - 1]), axis=0)[pred3]  # metres per step, predicted cells
+fast = moved3 > 0.5
+assert fast.any() and (~fast).any(), "the running example has moving and standing predicted actors at 3 s"
+cx, cy = (c[pred3][fast] for c in grid.cell_centers_np())
+print(f"what to see: {int(fast.sum())} of the {int(pred3.sum())} predicted cells move more than 0.5 m per step "
+      f"(up to {moved3.max():.1f} m), around (x, y) = ({cx.mean():.0f}, {cy.mean():.0f}) m; the other "
+      f"{int((~fast).sum())} move {moved3[~fast].mean():.2f} m on average")
 
 # %%
 # NBVAL_IGNORE_OUTPUT

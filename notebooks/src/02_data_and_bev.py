@@ -375,8 +375,8 @@ print(f"G: {tuple(g.shape[1:])}; motion term / G_base (mean norms): {motion.mean
 
 # %%
 fig, ax = plt.subplots(1, 2, figsize=(9, 4.6))
-viz.bev_image(ax[0], diff[0, -1, 0].abs(), grid, cmap="Greys", vmin=0, vmax=1, title="|dB_t| (occupancy)")
-viz.bev_image(ax[1], motion, grid, cmap="magma", title="||f_mot(...)|| per location", colorbar=True)
+viz.bev_image(ax[0], diff[0, -1, 0].abs(), grid, cmap="Greys", vmin=0, vmax=1, title="$|d\\mathbf{B}_t|$ (occupancy)")
+viz.bev_image(ax[1], motion, grid, cmap="magma", title="$\\|f_{mot}(\\cdot)\\|$ per location", colorbar=True)
 fig.tight_layout()
 plt.show()
 pooled = diff[0, -1, 0].abs().reshape(64, 2, 64, 2).mean(dim=(1, 3))  # |dB_t| on the 64 x 64 feature grid

@@ -132,14 +132,25 @@ def elevated_bev(spec):
 same_scene = [s for s in ds.specs if s.sequence == spec.sequence and s.infra is not None]
 clean = next((s for s in same_scene if s.frame not in errors), None)
 assert clean is not None, "the scene of the chosen frame also has a frame with a correct calibration"
+bev_wrong, bev_right = elevated_bev(spec), elevated_bev(clean)
 fig, ax = plt.subplots(1, 2, figsize=(10, 6))
-viz.bev_overlay(ax[0], *elevated_bev(spec), grid, title=f"frame {spec.frame}: calibration error")
-viz.bev_overlay(ax[1], *elevated_bev(clean), grid, title=f"frame {clean.frame}: correct calibration")
+viz.bev_overlay(ax[0], *bev_wrong, grid, title=f"frame {spec.frame}: calibration error")
+viz.bev_overlay(ax[1], *bev_right, grid, title=f"frame {clean.frame}: correct calibration")
 for a in ax:
     a.set_xlim(40, -40)
     a.set_ylim(-30, 70)
 fig.tight_layout()
 plt.show()
+
+
+def agreement(bevs):
+    """Share of the RSU's elevated cells that also hold an ego elevated return (the magenta share)."""
+    ego, rsu = (viz.as_numpy(b) > 0 for b in bevs)
+    return float((ego & rsu).sum() / rsu.sum())
+
+
+print(f"what to see: {100 * agreement(bev_wrong):.0f} % of the RSU's elevated cells are magenta with the "
+      f"calibration error, {100 * agreement(bev_right):.0f} % with the correct calibration")
 
 # %% [markdown]
 # ## 4. Learned spatial reliability (Eq. 11 `eq:spatial_reliability`)
@@ -181,7 +192,7 @@ print("mean R_spa:        ", "  ".join(f"{m:5.3f}" for m in means))
 
 # %%
 fig, ax = plt.subplots(1, 2, figsize=(10, 4.6))
-viz.reliability_map(ax[0], r_spa, grid, infra_xy=g[:2], title="R_spa on the frame with a calibration error")
+viz.reliability_map(ax[0], r_spa, grid, infra_xy=g[:2], title="$\\mathbf{R}_{spa}$ on the frame with a calibration error")
 ax[1].plot(shifts, means, "o-")
 ax[1].set_xlabel("extra RSU shift along x (m)")
 ax[1].set_ylabel("mean R_spa")
@@ -231,8 +242,8 @@ print(f"message share: ||F^c - F^c(0)|| / ||F^c|| = {(f_c - f_c0).norm() / f_c.n
 
 # %%
 fig, ax = plt.subplots(1, 2, figsize=(10, 4.6))
-viz.bev_image(ax[0], (f_c - f_c0)[0].norm(dim=0), grid, cmap="magma", title="||F^c - F^c(C~ = 0)||", colorbar=True)
-viz.bev_image(ax[1], (f_w - f_w0)[0].norm(dim=0), grid, cmap="magma", title="||F^w - F^w(C~ = 0)||", colorbar=True)
+viz.bev_image(ax[0], (f_c - f_c0)[0].norm(dim=0), grid, cmap="magma", title="$\\|\\mathbf{F}^c - \\mathbf{F}^c(\\tilde{\\mathbf{C}} = 0)\\|$", colorbar=True)
+viz.bev_image(ax[1], (f_w - f_w0)[0].norm(dim=0), grid, cmap="magma", title="$\\|\\mathbf{F}^w - \\mathbf{F}^w(\\tilde{\\mathbf{C}} = 0)\\|$", colorbar=True)
 fig.tight_layout()
 plt.show()
 print(f"what to see: where the message changes the fused features; the largest change is "
@@ -262,8 +273,14 @@ rows = {r["name"]: r for r in fault_result["rows"]}
 for name, r in rows.items():
     m = r["metrics"]
     print(f"{name:30s} kappa {r['kappa']:.2f}  L2 {m['l2_avg']:.2f} m  IoU {m['iou_avg']:.1f} %")
-plot_fault_curves(fault_result)
-plt.show()
+display(plot_fault_curves(fault_result))
+ego_row = "ego-only (message dropped)"
+faulted = {n: r["metrics"] for n, r in rows.items() if n not in ("clean", ego_row)}
+worst = min(faulted, key=lambda n: faulted[n]["iou_avg"])
+below = [n for n, m in faulted.items() if m["iou_avg"] < rows[ego_row]["metrics"]["iou_avg"]]
+print(f"what to see: the IoU curves fall from {rows['clean']['metrics']['iou_avg']:.1f} % (clean) to "
+      f"{faulted[worst]['iou_avg']:.1f} % at the worst fault ({worst}); below the ego-only level "
+      f"({rows[ego_row]['metrics']['iou_avg']:.1f} %): {', '.join(below) or 'none of them'}")
 
 # %%
 assert all(r["finite"] for r in fault_result["rows"]), "no fault may produce NaN or inf"

@@ -266,7 +266,14 @@ with torch.no_grad():
 
 # %%
 with torch.no_grad():
-    display(viz.command_plan_figure(model(with_condition(one, 2)), one["traj"][0], "left-turn sample, command right (2)"))
+    told_right = model(with_condition(one, 2))
+display(viz.command_plan_figure(told_right, one["traj"][0], "left-turn sample, command right (2)"))
+end, logged_end = told_right["traj"][0, -1], one["traj"][0, -1]
+p_top = float(told_right["mode_logits"][0].softmax(-1).max())
+print(f"what to see: told to turn right, the refined plan ends {float((end - logged_end).norm()):.1f} m from the "
+      f"logged left turn's 5 s point, at y = {float(end[1]):+.1f} m (left is +y; the logged path ends at "
+      f"{float(logged_end[1]):+.1f} m); the selected mode k* = {int(told_right['mode_index'][0])} holds "
+      f"{100 * p_top:.0f} % of the mode probability")
 
 # %%
 # NBVAL_IGNORE_OUTPUT

@@ -91,12 +91,16 @@ assert abs(float(readable.sum()) - float(part.sum())) < 1e-3  # the whole moved 
 
 # %%
 fig, ax = plt.subplots(1, 2, figsize=(8.4, 4.2))
-viz.occupancy_panel(ax[0], car, grid, title="O_prev")
+viz.occupancy_panel(ax[0], car, grid, title="$\\mathbf{O}_{prev}$")
 viz.occupancy_panel(ax[1], whole, grid, gt=car, title="moved by 3 cells along x, -2 along y")
 for a in ax:
     viz.zoom_bev(a, 20.0, 5.0, 8.0)
 fig.tight_layout()
 plt.show()
+(wx, wy) = field_centroid(whole, grid)
+print(f"what to see: the moved car is the same {int(whole.round().sum())} cells, its centroid moved by "
+      f"({wx - x0:.2f}, {wy - y0:.2f}) m and no cell is blurred: {int(((whole > 1e-6) & (whole < 1 - 1e-6)).sum())} "
+      "cells hold a fraction")
 
 # %% [markdown]
 # A fraction of a cell, (0.5, 0.3) m: bilinear interpolation spreads the car over its neighbours.
@@ -219,6 +223,12 @@ for a in axes.flat:
     viz.zoom_to_cells(a, actors, grid)  # the same window in every panel, zoomed onto the actors
 fig.tight_layout()
 plt.show()
+sample_iou = {name: occupied_iou(one[key][None], straight["occ"][None], straight["world_valid"][None], OCC_THRESHOLD,
+                                 cfg.report_steps, cfg.step_dt)
+              for name, key in (("direct", "occ_direct"), ("transported", "occ_transport"), ("mixed", "occ"))}
+print("what to see: on this sample the IoU at 1, 2, 3 s is "
+      + "; ".join(f"{name} " + "/".join(f"{r[f'{s * cfg.step_dt:g}s']:.0f}" for s in cfg.report_steps)
+                  for name, r in sample_iou.items()) + " %")
 
 # %% [markdown]
 # How well does each branch match the true occupancy, horizon by horizon? Occupied IoU (threshold
@@ -248,6 +258,11 @@ viz.horizon_profile(ax, [[table[f"{s * cfg.step_dt:g}s"] for s in steps] for tab
 ax.set_ylim(0, 100)
 ax.set_title(f"{len(val)} validation samples", fontsize=9)
 plt.show()
+at = {s: max(iou, key=lambda name: iou[name][f"{s * cfg.step_dt:g}s"]) for s in (steps[0], steps[-1])}
+print(f"what to see: the mixed map goes from {iou['mixed'][f'{steps[0] * cfg.step_dt:g}s']:.1f} % at "
+      f"{steps[0] * cfg.step_dt:g} s to {iou['mixed'][f'{steps[-1] * cfg.step_dt:g}s']:.1f} % at "
+      f"{steps[-1] * cfg.step_dt:g} s; the highest line is {at[steps[0]]} at the first horizon and "
+      f"{at[steps[-1]]} at the last")
 
 # %% [markdown]
 # What this trained model does with the two branches, computed from the numbers above:

@@ -188,7 +188,10 @@ one_scene = {k: scene[k][:1] for k in ("Z", "F_w", "F_h")}
 one_plan = {k: plan[k][:1] for k in ("traj_prelim", "q_selected")}
 fig, stats = refinement_figure(model, one_scene, one_plan, grid, speed_scale=0.5, step=step, dt=cfg.step_dt)
 display(fig)
-print(f"half speed: largest correction {stats['max_correction']:.3f} m")
+_, as_planned = refinement_figure(model, one_scene, one_plan, grid, step=step, dt=cfg.step_dt)
+print(f"what to see: at half speed the largest correction is {stats['max_correction']:.3f} m, at "
+      f"{stats['max_step'] * cfg.step_dt:g} s; for the plan as planned it is {as_planned['max_correction']:.3f} m "
+      f"(at {as_planned['max_step'] * cfg.step_dt:g} s)")
 
 # %%
 # NBVAL_IGNORE_OUTPUT

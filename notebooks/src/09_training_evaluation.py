@@ -223,6 +223,11 @@ assert torch.allclose(readable["total"], loss, rtol=1e-4)
 fig, shares = loss_balance_figure(parts, weights.world, weights.flow)
 display(fig)
 print("shares of the total:", ", ".join(f"{g} {100 * shares[g]:.1f} %" for g in viz.LOSS_GROUPS))
+_, doubled = loss_balance_figure(parts, 2 * weights.world, weights.flow)
+top = max(viz.LOSS_GROUPS, key=lambda g: shares[g])
+print(f"what to see: the largest bar is {top} ({100 * shares[top]:.1f} %); the world terms (occ + flow) hold "
+      f"{100 * (shares['occ'] + shares['flow']):.1f} % of the total, and doubling lambda_world would raise that "
+      f"to {100 * (doubled['occ'] + doubled['flow']):.1f} %")
 
 # %%
 # NBVAL_IGNORE_OUTPUT

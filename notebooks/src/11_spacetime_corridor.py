@@ -254,8 +254,11 @@ fig, info = corridor_figure(sample_corridor(ds, i0), sample_lanes(ds, i0), grid,
                             runs["occ_muted"][n0], runs["gt"][n0], steps=steps, world_valid=runs["world_valid"][n0],
                             rsu_boxes=rsu_only_boxes(ds, i0), step_dt=cfg.step_dt)
 display(fig)
-print(f"sample {i0}, own lane: corridor IoU {info['iou_full']:.2f} % with the message, "
-      f"{info['iou_muted']:.2f} % muted; roadside-only actors in it now: {info['rsu_in_corridor']}")
+gap = info["iou_full"] - info["iou_muted"]
+print(f"what to see: sample {i0}, own lane: corridor IoU {info['iou_full']:.2f} % with the message, "
+      f"{info['iou_muted']:.2f} % muted ("
+      + ("the two rows agree" if abs(gap) < 0.005 else f"the message {'adds' if gap > 0 else 'costs'} {abs(gap):.2f} points")
+      + f"); roadside-only actors in the corridor now: {info['rsu_in_corridor']}")
 
 # %%
 # NBVAL_IGNORE_OUTPUT

@@ -236,6 +236,19 @@ for k in (0, last):
     plt.close(fig)
 roadside_only = [int((np.asarray(f["seen"]) == "roadside").sum()) for f in panels[0].frames]
 print(f"actors seen only by the roadside unit, per keyframe of the message episode: {roadside_only}")
+a, b = (ep.world for ep in panels)
+n = min(a.filled, b.filled)
+apart = np.hypot(a.x[0, :n] - b.x[0, :n], a.y[0, :n] - b.y[0, :n]) > 1.0  # ego centres more than 1 m apart
+t_part = cl.SIM_START + int(np.argmax(apart)) * cl.FRAME_DT if apart.any() else None
+if t_part is None:
+    print("what to see: the two drives never part by more than 1 m")
+else:
+    f = [f for f in panels[0].frames if f["t"] <= t_part + 1e-9 and f["plan"] is not None][-1]
+    rsu = f["boxes"][f["seen"] == "roadside", :2]
+    near = (np.linalg.norm(f["plan"][:, None] - rsu[None], axis=-1).min() if len(rsu) else float("nan"))
+    print(f"what to see: the two drives part (ego centres more than 1 m apart) at t = {t_part:.1f} s; at the "
+          f"keyframe before, {len(rsu)} roadside-only actors are on the map, the nearest "
+          f"{near:.1f} m from the message episode's plan")
 
 # %% [markdown]
 # What to see: where the two episodes part, and whether a red (roadside-only) actor is near the plan
