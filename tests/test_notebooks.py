@@ -61,6 +61,22 @@ def test_stored_notebooks_match_their_sources():
             f"--execute {src.stem}`")
 
 
+FIGURE_CALL = re.compile(r"plt\.show\(\)|display\([^)]*(figure|plot_)\w*\(")
+
+
+def test_every_stored_figure_cell_shows_a_figure():
+    """A cell that shows a figure stores a PNG (a pyplot-free Figure given to plt.show() draws nothing)."""
+    import nbformat
+
+    for path in sorted((nb.REPO / "notebooks").glob("[0-9]*.ipynb")):
+        for i, cell in enumerate(nbformat.read(path, as_version=4).cells):
+            shown = cell.cell_type == "code" and FIGURE_CALL.search(cell.source)
+            if not shown or "NBVAL_IGNORE_OUTPUT" in cell.source:
+                continue
+            assert any("image/png" in o.get("data", {}) for o in cell.outputs), (
+                f"{path.name} cell {i} shows a figure but stored none: display() a pyplot-free Figure")
+
+
 def _documented(x):
     """A docstring
     over two lines."""
