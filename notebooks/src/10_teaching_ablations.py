@@ -78,6 +78,11 @@ axes[0].invert_yaxis()
 fig.suptitle("Paper Table 4 (real V2X-Seq-SPD, retrained variants), quoted", fontsize=10)
 fig.tight_layout()
 plt.show()
+paper_worse = {m: {v: (row[k] - FULL[k]) * (-1 if k == 2 else 1) for v, row in TABLE4.items()}
+               for k, m in enumerate(metrics)}
+print("what to see: the longest bar of each panel: " + "; ".join(
+    f"{m} {max(w, key=w.get)} ({w[max(w, key=w.get)]:+.2f})" for m, w in paper_worse.items())
+    + f"; {sum(x > 0 for w in paper_worse.values() for x in w.values())} of 24 bars are red (worse than full)")
 
 # %% [markdown]
 # ## 2. The switches, and what each removes in our code
@@ -205,6 +210,9 @@ for name, out in outputs.items():
 # %%
 fig, info = ablation_figure(outputs, "w/o Flow Transport", sample, grid, step=6, step_dt=cfg.step_dt)
 display(fig)
+print(f"what to see: switching transport off on these weights changes an occupancy probability by "
+      f"{info['max_abs_occ_diff']:.3f} at most at 3 s; the IoU goes from {info['iou_reference']:.2f} % to "
+      f"{info['iou_variant']:.2f} % and the final waypoint moves {info['traj_shift_m']:.2f} m")
 
 # %%
 # NBVAL_IGNORE_OUTPUT
@@ -328,6 +336,12 @@ fig.suptitle("Change from the full model: paper Table 4 vs our retrained suite (
              fontsize=10)
 fig.tight_layout()
 plt.show()
+worse_than_full = sum(verdicts[v][m]["change"] * (-1 if HIGHER_IS_BETTER[m] else 1) > 0
+                      for v in variants for m in METRICS)
+beyond = sum(verdicts[v][m]["holds"] for v in variants for m in METRICS)
+print(f"what to see: whether each blue bar points the way of its grey one; {worse_than_full} of our "
+      f"{len(variants) * len(METRICS)} blue bars point right (worse than full), {beyond} of them with an error "
+      "bar that clears zero")
 
 # %% [markdown]
 # **Which of the paper's directions hold here?** A direction "holds" when our change from the full
