@@ -12,6 +12,7 @@ from v2xwam_lite.ablate import (
     ABLATIONS,
     FULL,
     PAPER_TABLE4,
+    direction_counts,
     directions,
     evaluate_checkpoints,
     interaction_samples,
@@ -85,6 +86,7 @@ def test_suite_writes_table_and_checkpoints_and_resumes(spd_folder, tmp_path):
     stored = json.loads(table_json)
     assert set(stored["directions"]) == {"Ego Only", "w/o Reliability"}
     assert "decided_by" in stored["directions"]["Ego Only"]["l2_avg"]
+    assert stored["counts"]["total"] == 8 and stored["counts"]["either"] <= 8  # two variants x four metrics
     assert "95 % paired bootstrap interval" in (tmp_path / "ablation.md").read_text()
     assert str(tmp_path) not in table_json and str(spd_folder) not in table_json  # names, not paths
     done = tmp_path / "ego_only_s0" / "metrics.json"
@@ -150,6 +152,23 @@ def test_verdict_needs_both_the_spread_and_the_interval_to_exclude_zero():
     assert reversed_["ours"] == "better" and reversed_["paper"] == "worse" and not reversed_["holds"]
     higher = verdict("Ego Only", "iou_avg", -2.0, 0.5, (-3.0, -1.0))  # lower IoU is worse
     assert higher["ours"] == "worse" and higher["holds"]
+
+
+def test_direction_counts_map_targeted_rows_to_their_average_metric():
+    # paper: w/o Flow Transport is worse on L2, IoU and EPE; Ego Only worse on L2 and IoU
+    holds = verdict("w/o Flow Transport", "l2_avg", 0.3, 0.1, (0.1, 0.5))
+    fails = verdict("w/o Flow Transport", "iou_avg", 0.3, 0.1, (0.1, 0.5))  # a higher IoU: not worse
+    assert holds["holds"] and not fails["holds"]
+    verdicts = {"w/o Flow Transport": {"l2_avg": holds, "iou_avg": fails},
+                "Ego Only": {"l2_avg": verdict("Ego Only", "l2_avg", 0.0, 0.1), "iou_avg": fails}}
+    ft = "w/o Flow Transport"
+    targeted = {ft: {"all": {"iou_2s": verdict(ft, "iou_2s", -2.0, 0.5, (-3, -1)),
+                             "iou_3s": verdict(ft, "iou_3s", -2.0, 0.5, (-3, 1)), "l2_avg": holds}},
+                "Ego Only": {"roadside_critical": {"l2_avg": verdict("Ego Only", "l2_avg", 0.05, 0.1)}}}
+    n = direction_counts(verdicts, targeted)
+    # whole: flow-transport L2; targeted: its IoU (from iou_2s, iou_3s failing does not undo it) and L2
+    assert (n["whole"], n["targeted"], n["either"], n["targeted_tested"], n["total"]) == (1, 2, 2, 3, 4)
+    assert n["held"]["targeted"] == [["w/o Flow Transport", "iou_avg"], ["w/o Flow Transport", "l2_avg"]]
 
 
 def test_interaction_samples_by_hand():

@@ -211,6 +211,7 @@ def run_ablations(data_root, out_dir, *, seeds=DEFAULT_SEEDS, variants=None, bas
         ivals = intervals(scored, seeds, resamples)
         result.update(intervals=ivals, directions=directions(table, ivals),
                       targeted=targeted_directions(ivals))
+        result["counts"] = direction_counts(result["directions"], result["targeted"])
         text += "\n" + changes_markdown(result["directions"], result["targeted"], resamples)
     (out / "ablation.json").write_text(json.dumps(json_safe(result), indent=1))
     (out / "ablation.md").write_text(text)
@@ -357,6 +358,34 @@ SUBSET_NOTES = {
     **{f"fault {n}": f"the first samples of the split (score_suite's fault_samples) under the {k} {m:g} fault"
        for n, (k, m) in RELIABILITY_FAULTS.items()},
 }
+
+
+def direction_counts(verdicts: dict, targeted: dict) -> dict:
+    """How many of the paper's (variant, metric) directions hold, on the whole split and targeted.
+
+    A direction is a Table 4 variant and one of :data:`METRICS`; a targeted row counts for the
+    direction of its metric's average (``iou_2s`` for ``iou_avg``), and the direction holds there when
+    any of the variant's targeted rows of that metric holds.
+
+    Args:
+        verdicts: :func:`directions` (with intervals). targeted: :func:`targeted_directions`.
+    Returns:
+        {"whole", "targeted", "either": directions that hold (counts), "targeted_tested": directions
+        with at least one targeted row, "total": all directions, "held": {"whole", "targeted"}: the
+        holding [variant, metric] pairs}.
+    """
+    whole = {(v, m) for v, per in verdicts.items() for m, d in per.items() if d["holds"]}
+    tested, held = set(), set()
+    for v, subsets in targeted.items():
+        for per in subsets.values():
+            for metric, d in per.items():
+                key = (v, metric.split("_")[0] + "_avg")
+                tested.add(key)
+                if d["holds"]:
+                    held.add(key)
+    return {"whole": len(whole), "targeted": len(held), "either": len(whole | held),
+            "targeted_tested": len(tested), "total": sum(len(per) for per in verdicts.values()),
+            "held": {"whole": sorted(map(list, whole)), "targeted": sorted(map(list, held))}}
 
 
 def interaction_samples(batch: dict, radius: float = INTERACTION_RADIUS, steps: int = INTERACTION_STEPS):
@@ -508,9 +537,9 @@ def changes_markdown(verdicts: dict, targeted: dict, resamples: int = BOOTSTRAP_
         for subset, per in targeted.get(variant, {}).items():
             for metric, v in per.items():
                 row(variant, subset, metric, v)
-    held = sum(v["holds"] for per in verdicts.values() for v in per.values())
-    held_t = sum(any(v["holds"] for v in per.values()) for t in targeted.values() for per in t.values())
-    lines += ["", f"{held} of {sum(len(p) for p in verdicts.values())} directions hold on the whole split; "
-              f"{held_t} targeted subsets have at least one direction that holds. Subsets: "
+    n = direction_counts(verdicts, targeted)
+    lines += ["", f"Of the paper's {n['total']} directions (variant, metric), {n['whole']} hold on the whole "
+              f"split and {n['targeted']} on the variant's targeted subsets ({n['targeted_tested']} are "
+              f"tested there); {n['either']} hold on one or the other. Subsets: "
               + "; ".join(f"{k}: {SUBSET_NOTES[k]}" for k in SUBSET_NOTES) + "."]
     return "\n".join(lines) + "\n"
