@@ -200,6 +200,25 @@ def test_sizing_figure_draws_each_run_against_its_training_hours():
     assert [line.get_ydata()[0] for line in fig.axes[2].get_lines()] == [21.0, 21.0, 22.0, 22.0]
 
 
+def test_ablation_changes_figure_orients_worse_to_the_right():
+    def d(change, lo, hi, margin, holds):
+        return {"change": change, "interval": [lo, hi], "margin": margin, "holds": holds}
+
+    verdicts = {"A": {"l2_avg": d(0.3, 0.1, 0.5, 0.05, True), "iou_avg": d(-2.0, -3.0, -1.0, 0.5, True)},
+                "B": {"l2_avg": d(-0.1, -0.2, 0.1, 0.2, False), "iou_avg": d(1.0, 0.5, 1.5, 0.1, False)}}
+    paper = {"A": {"l2_avg": 0.14, "iou_avg": -3.27}, "B": {"l2_avg": 0.05, "iou_avg": -0.5}}
+    fig = viz.ablation_changes_figure(verdicts, paper, {"l2_avg": "L2 (m)", "iou_avg": "IoU (points)"},
+                                      {"l2_avg": False, "iou_avg": True})
+    l2, iou = fig.axes[:2]
+    dots = [ln for ln in iou.get_lines() if ln.get_marker() == "o" and len(ln.get_xdata())]
+    assert [float(ln.get_xdata()[0]) for ln in dots] == [2.0, -1.0]  # a lower IoU is worse: drawn right
+    bars = [ln for ln in l2.get_lines() if ln.get_linewidth() == 3 and len(ln.get_xdata())]
+    assert np.allclose(bars[0].get_xdata(), [0.1, 0.5]) and np.allclose(bars[1].get_xdata(), [-0.2, 0.1])
+    diamonds = [ln for ln in iou.get_lines() if ln.get_marker() == "D" and len(ln.get_xdata())]
+    assert [float(ln.get_xdata()[0]) for ln in diamonds] == [3.27, 0.5]
+    assert [t.get_text() for t in l2.get_yticklabels()] == ["A", "B"]
+
+
 def test_occupancy_panel_has_the_standard_legend_and_an_optional_colorbar():
     occ = np.zeros(GRID.shape)
     occ[10:14, 20:24] = 0.9

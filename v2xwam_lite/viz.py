@@ -1141,6 +1141,52 @@ def ablation_compare_figure(ref: dict, var: dict, reference: str, variant: str, 
     return fig
 
 
+def ablation_changes_figure(verdicts: dict, paper_changes: dict, labels: dict, higher_is_better: dict,
+                            title: str = "") -> Figure:
+    """Each variant's change from the full model with its 95 % interval and seed margin, beside the paper's.
+
+    One panel per metric, one row per variant, oriented so that right is worse than the full model
+    (a higher-is-better metric is negated). Ours: a dot at the seed-mean change (filled where the
+    paper's direction holds), a thick bar over the paired bootstrap interval, a pale band over
+    ± the seed margin around zero. The paper's change: a grey diamond.
+
+    Args:
+        verdicts: ``ablate.directions`` ({variant: {metric: {"change", "interval", "margin", "holds"}}}).
+        paper_changes: {variant: {metric: the paper's change, variant - full}}.
+        labels: {metric: axis label}, in panel order. higher_is_better: {metric: bool}.
+    """
+    variants = list(verdicts)
+    fig = Figure(figsize=(3.6 * len(labels) + 1.8, 0.5 * len(variants) + 1.6))
+    axes = np.atleast_1d(fig.subplots(1, len(labels), sharey=True))
+    y = np.arange(len(variants))
+    for ax, (metric, label) in zip(axes, labels.items()):
+        sign = -1.0 if higher_is_better[metric] else 1.0
+        for i, v in enumerate(variants):
+            d = verdicts[v][metric]
+            ax.fill_betweenx([i - 0.3, i + 0.3], -d["margin"], d["margin"], color="0.88", lw=0)
+            if d["interval"] is not None:
+                lo, hi = sorted(sign * np.asarray(d["interval"], dtype=float))
+                ax.plot([lo, hi], [i, i], color="tab:blue", lw=3, solid_capstyle="butt")
+            face = "tab:blue" if d["holds"] else "white"
+            ax.plot(sign * d["change"], i, "o", color="tab:blue", mfc=face, ms=6)
+            ax.plot(sign * paper_changes[v][metric], i + 0.3, "D", color="0.45", ms=4)
+        ax.axvline(0.0, color="k", lw=0.8)
+        ax.set_xlabel(f"{label}: worse than full →")
+        ax.grid(True, axis="x", alpha=0.3)
+    axes[0].set_yticks(y, variants)
+    axes[0].invert_yaxis()
+    axes[0].plot([], [], "o", color="tab:blue", label="ours: direction holds")
+    axes[0].plot([], [], "o", color="tab:blue", mfc="white", label="ours: does not hold")
+    axes[0].plot([], [], color="tab:blue", lw=3, label="95 % paired bootstrap interval")
+    axes[0].fill_between([], [], [], color="0.88", label="± seed margin")
+    axes[0].plot([], [], "D", color="0.45", ms=4, label="paper (real data)")
+    fig.legend(*axes[0].get_legend_handles_labels(), loc="lower center", ncol=5, fontsize=7, frameon=False)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
+    return fig
+
+
 def action_edit_figure(occ_plan, occ_edit, diff, plan, edited, grid, gt=None, background=None,
                        title_plan: str | None = None, title_edit: str | None = None) -> Figure:
     """Occupancy under the planner's plan and under an edited plan, and their difference ``diff`` (X, Y).
