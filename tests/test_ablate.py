@@ -72,7 +72,7 @@ def test_mean_and_spread_over_seeds():
 
 
 def test_suite_writes_table_and_checkpoints_and_resumes(spd_folder, tmp_path):
-    variants = ["Ego Only", "w/o Reliability", FULL]
+    variants = ["Ego Only", "w/o Flow Transport", "w/o Reliability", FULL]
     res = run_ablations(spd_folder, tmp_path, seeds=(0,), variants=variants, base=TINY, steps=2,
                         log=lambda *_: None, resamples=20)
     assert list(res["table"]) == variants
@@ -84,9 +84,12 @@ def test_suite_writes_table_and_checkpoints_and_resumes(spd_folder, tmp_path):
     table_json = (tmp_path / "ablation.json").read_text()
     assert json.loads(table_json)["budget"]["steps"] == 2
     stored = json.loads(table_json)
-    assert set(stored["directions"]) == {"Ego Only", "w/o Reliability"}
+    assert set(stored["directions"]) == {"Ego Only", "w/o Flow Transport", "w/o Reliability"}
     assert "decided_by" in stored["directions"]["Ego Only"]["l2_avg"]
-    assert stored["counts"]["total"] == 8 and stored["counts"]["either"] <= 8  # two variants x four metrics
+    # w/o Flow Transport's targeted rows (horizons) lie on the whole split: its averages keep intervals
+    assert all(d["interval"] is not None for per in stored["directions"].values() for d in per.values())
+    assert set(stored["targeted"]["w/o Flow Transport"]["all"]) == {"iou_2s", "iou_3s", "epe_2s", "epe_3s"}
+    assert stored["counts"]["total"] == 12 and stored["counts"]["either"] <= 12  # 3 variants x 4 metrics
     assert "95 % paired bootstrap interval" in (tmp_path / "ablation.md").read_text()
     assert str(tmp_path) not in table_json and str(spd_folder) not in table_json  # names, not paths
     done = tmp_path / "ego_only_s0" / "metrics.json"

@@ -498,9 +498,11 @@ def intervals(scored: dict, seeds, resamples: int = BOOTSTRAP_RESAMPLES, seed: i
     for variant in ABLATIONS:
         if variant == FULL or any((variant, s) not in tallies for s in seeds):
             continue
-        plan = [("all", METRICS + PER_HORIZON)] + list(TARGETED.get(variant, ()))
+        plan = {"all": METRICS + PER_HORIZON}  # a targeted row on "all" joins the whole split's metrics
+        for subset, metrics in TARGETED.get(variant, ()):
+            plan[subset] = tuple(dict.fromkeys(plan.get(subset, ()) + tuple(metrics)))
         out[variant] = {}
-        for subset, metrics in plan:
+        for subset, metrics in plan.items():
             source = subset if subset in CELL_SUBSETS or subset.startswith("fault") else "all"
             base = [tallies[(FULL, s)].get(source) for s in seeds]
             other = [tallies[(variant, s)].get(source) for s in seeds]
