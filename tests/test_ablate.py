@@ -11,6 +11,7 @@ from v2xwam_lite import ModelConfig
 from v2xwam_lite.ablate import (
     ABLATIONS,
     FULL,
+    MOVING_MIN_STEP,
     PAPER_TABLE4,
     direction_counts,
     directions,
@@ -18,6 +19,7 @@ from v2xwam_lite.ablate import (
     interaction_samples,
     intervals,
     mean_spread,
+    moving_cells,
     run_ablations,
     run_variant,
     score_suite,
@@ -31,6 +33,7 @@ from v2xwam_lite.ablate import (
 from v2xwam_lite.cli import main
 from v2xwam_lite.geometry import BEVGrid
 from v2xwam_lite.losses import total_loss
+from v2xwam_lite.metrics import SampleTallies
 from v2xwam_lite.model.wam import V2XWAM
 
 TINY = ModelConfig.tiny()
@@ -117,6 +120,12 @@ def test_suite_writes_table_and_checkpoints_and_resumes(spd_folder, tmp_path):
     stamp = (tmp_path / "tallies" / "ego_only_s0_all.npz").stat().st_mtime_ns
     score_suite(tmp_path, spd_folder, seeds=(0,), variants=variants, log=lambda *_: None)
     assert (tmp_path / "tallies" / "ego_only_s0_all.npz").stat().st_mtime_ns == stamp  # read back
+    # a tally file of another cell mask (an older definition of the subset) is scored anew
+    moving = tmp_path / "tallies" / "ego_only_s0_moving.npz"
+    moving.write_bytes((tmp_path / "tallies" / "ego_only_s0_all.npz").read_bytes())
+    again = score_suite(tmp_path, spd_folder, seeds=(0,), variants=variants, log=lambda *_: None)
+    assert again["tallies"][("Ego Only", 0)]["moving"].cells == "occ_moving"
+    assert SampleTallies.load(moving).cells == "occ_moving"
 
 
 def test_cli_rejects_an_unknown_variant(spd_folder, tmp_path, capsys):
@@ -172,6 +181,19 @@ def test_direction_counts_map_targeted_rows_to_their_average_metric():
     # whole: flow-transport L2; targeted: its IoU (from iou_2s, iou_3s failing does not undo it) and L2
     assert (n["whole"], n["targeted"], n["either"], n["targeted_tested"], n["total"]) == (1, 2, 2, 3, 4)
     assert n["held"]["targeted"] == [["w/o Flow Transport", "iou_avg"], ["w/o Flow Transport", "l2_avg"]]
+
+
+def test_moving_cells_are_matched_cells_displaced_beyond_the_static_threshold():
+    b = random_batch(TINY, 1)
+    b["flow"] = torch.zeros_like(b["flow"])                      # (B, T, 2, X, Y) metres per step
+    b["flow_valid"] = torch.zeros_like(b["flow_valid"], dtype=torch.bool)
+    b["flow_valid"][0, 0, 1:4, 2] = True                         # three matched cells at step 1 ...
+    b["flow"][0, 0, 0, 2, 2] = MOVING_MIN_STEP * 3.0             # ... one moves along x,
+    b["flow"][0, 0, :, 3, 2] = torch.tensor([0.6, 0.8]) * MOVING_MIN_STEP * 0.5  # one creeps (half of it)
+    b["flow"][0, 1, 1, 5, 5] = 1.0                               # a moving cell that is not matched
+    moving = moving_cells(b)
+    assert moving.shape == b["flow_valid"].shape
+    assert moving.nonzero().tolist() == [[0, 0, 2, 2]]
 
 
 def test_interaction_samples_by_hand():

@@ -28,7 +28,7 @@ import torch
 from torch.utils.data import DataLoader, Subset
 
 from .checkpoint import export_weights
-from .config import AugmentConfig, ModelConfig, TrainConfig
+from .config import AugmentConfig, LossWeights, ModelConfig, TrainConfig
 from .data import collate
 from .evaluate import OCC_THRESHOLD, evaluate_model, json_safe, model_from_checkpoint, split_loader
 from .faults import Fault, FaultyDataset
@@ -337,7 +337,10 @@ def evaluate_checkpoints(folder, data_root, split: str = "val", seed: int = 0, d
 # actors' cells, or the split under a cooperative fault; with the metrics read there.
 INTERACTION_RADIUS = 5.0   # metres: another actor's centre this close to the true ego position ...
 INTERACTION_STEPS = 6      # ... at the same step, within the first 3 s
-CELL_SUBSETS = {"roadside_only": "occ_roadside_only", "moving": "flow_valid"}
+# a moving actor's cell: matched (flow_valid) and displaced by more than what the motion target of
+# Eq. 50 (eq:motion_target) calls static, delta_m metres per step
+MOVING_MIN_STEP = LossWeights().motion_delta
+CELL_SUBSETS = {"roadside_only": "occ_roadside_only", "moving": "occ_moving"}  # subset: its batch key
 SAMPLE_SUBSETS = ("roadside_critical", "interaction")
 RELIABILITY_FAULTS = {"delay_0.5s": ("delay", 0.5), "calib_1m": ("calib_m", 1.0)}
 TARGETED: dict[str, tuple] = {
@@ -352,7 +355,7 @@ SUBSET_NOTES = {
     "all": "the whole split",
     "roadside_critical": "samples where an actor the ego cannot see now comes within 10 m of its true path",
     "roadside_only": "IoU on the cells of actors only the roadside LiDAR sees now",
-    "moving": "IoU on the cells of moving actors (flow_valid)",
+    "moving": f"IoU on the cells of moving actors (true flow above {MOVING_MIN_STEP:g} m per step)",
     "interaction": f"samples where another actor comes within {INTERACTION_RADIUS:g} m of the true ego "
                    f"position within {INTERACTION_STEPS * 0.5:g} s",
     **{f"fault {n}": f"the first samples of the split (score_suite's fault_samples) under the {k} {m:g} fault"
@@ -398,6 +401,12 @@ def interaction_samples(batch: dict, radius: float = INTERACTION_RADIUS, steps: 
     return ((d < radius) & av & tv[..., None]).flatten(1).any(1)
 
 
+def moving_cells(batch: dict, min_step: float = MOVING_MIN_STEP) -> torch.Tensor:
+    """(B, T, X, Y) bool: the cells of matched actors whose true flow into the step exceeds
+    ``min_step`` metres (``flow_valid`` alone also holds the actors that stand still)."""
+    return batch["flow_valid"].bool() & (torch.linalg.vector_norm(batch["flow"], dim=2) > min_step)
+
+
 def _tally_models(models: dict, loader, cfg) -> dict:
     """{key: {"all" | cell subset: SampleTallies}} of every model over ``loader``, plus the flags."""
     def fresh(cells=None):
@@ -407,6 +416,7 @@ def _tally_models(models: dict, loader, cfg) -> dict:
     flags = {n: [] for n in SAMPLE_SUBSETS}
     with torch.no_grad():
         for batch in loader:
+            batch = {**batch, "occ_moving": moving_cells(batch)}
             flags["roadside_critical"].append(batch["roadside_critical"].bool())
             flags["interaction"].append(interaction_samples(batch))
             for k, model in models.items():
@@ -443,8 +453,14 @@ def score_suite(out_dir, data_root, seeds, split: str = "val", cache_dir=None, s
 
     faulted = (FULL, "w/o Reliability") if "w/o Reliability" in rows else ()
 
+    def stored(file, subset):  # a tally file of the subset's current cell mask (an older one is rescored)
+        if not file.is_file():
+            return False
+        with np.load(file) as f:
+            return str(f["cells"]) == CELL_SUBSETS.get(subset, "")
+
     def needs(key, subset):
-        return (not subset.startswith("fault") or key[0] in faulted) and not path(key, subset).is_file()
+        return (not subset.startswith("fault") or key[0] in faulted) and not stored(path(key, subset), subset)
 
     models, cfg = {}, None
     for key in keys:
