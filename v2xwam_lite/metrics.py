@@ -465,7 +465,7 @@ class SampleTallies:
     ``bytes_per_s``). :func:`paired_bootstrap` resamples two models' tallies of the same samples.
 
     ``cells``: a batch key of a (B, T, X, Y) bool mask of some actors' cells (``occ_roadside_only``,
-    ``occ_ego_seen``, ``ablate.moving_cells``); the IoU shares are then those of
+    ``occ_ego_seen``, ``occ_moving`` of ``ablate.moving_cells``); the IoU shares are then those of
     :class:`SubsetIoUAccumulator` on that subset, the other metrics are unchanged.
     """
 
