@@ -10,8 +10,8 @@
 #    the forward pass (this is NOT a retrained ablation);
 # 4. the switches that change the architecture, checked on a freshly initialised tiny model: what
 #    the variant can no longer see;
-# 5. the retrained ablation suite: seven models, two seeds, beside the paper's Table 4, and which of
-#    the paper's directions hold on our benchmark.
+# 5. the retrained ablation suite: seven models, three seeds each, beside the paper's Table 4, and
+#    which of the paper's directions hold on our benchmark.
 #
 # **Prerequisites.** Notebooks 01 to 08 (each switch removes a part explained there).
 #
@@ -282,122 +282,215 @@ assert out_ego["message_bytes"] == 0 and out_ego["message_q"] is None
 # ## 5. The retrained ablations
 #
 # A row of Table 4 is a model trained from scratch with its switch, under the same recipe, data and
-# evaluation as the full model, compared over several seeds: a single short run cannot separate
-# variants whose differences are a few tenths of a metre or a point of IoU. One command retrains all
-# seven and writes the table (`v2xwam_lite/ablate.py`):
+# evaluation as the full model, compared over several seeds. One command retrains all seven, three
+# seeds each, and writes the table (`v2xwam_lite/ablate.py`):
 #
 # ```bash
-# python -m v2xwam_lite synth --out train48 --scenes 48 --seed 1 --duration 20
-# python -m v2xwam_lite ablate --data train48 --cache-dir cache48 --out runs/ablate --seeds 0 1
+# python -m v2xwam_lite synth --out sim272 --scenes 272 --seed 11 --duration 20 --val-fraction 0.1177
+# python -m v2xwam_lite ablate --data sim272 --cache-dir cache272 --out runs/ablate
 # ```
 #
-# Every variant gets the same 972 training samples, the same seeds (0 and 1: initialisation, data
-# order, augmentation), the same number of steps and the same optimizer and schedule, and is scored
-# with its final EMA weights on the 324 validation samples of that set. The budget (below) is what
-# fits 90 minutes on a 2-core CPU: about 4 epochs of our small training set, against the paper's 40
-# epochs of the real one (the suite took 76 minutes here). We ship the seed-0
-# checkpoints and the table in `data_samples/checkpoints/ablations/`.
+# Every variant gets the shipped default's own training set (6,480 samples of 240 scenes), the same
+# seeds (0, 1 and 2: initialisation, data order, augmentation), 1,464 steps of batch 8 (the lite width's
+# budget in the sizing study, `benchmarks/results/sizing/`: 20 minutes of optimizer steps on 2 cores),
+# the same optimizer and schedule, and is scored with its final EMA weights on the 864 validation
+# samples of 32 held-out scenes. The 21 runs took about 12 process-hours on this 2-core CPU, two
+# one-thread runs side by side (about 30 minutes of wall time each, about 6 h 40 min in all). The table and
+# the seed-0 checkpoints are shipped in `data_samples/checkpoints/ablations/`; its README gives the
+# details.
 
 # %%
 import json
 
-from v2xwam_lite.ablate import ABLATIONS, HIGHER_IS_BETTER, METRICS, directions, evaluate_checkpoints
-from v2xwam_lite.notebooks import data_root
+from v2xwam_lite import viz
+from v2xwam_lite.ablate import ABLATIONS, HIGHER_IS_BETTER, METRICS, SUBSET_NOTES, evaluate_checkpoints, slug
+from v2xwam_lite.evaluate import joint_criterion, model_from_checkpoint
+from v2xwam_lite.notebooks import REPO, data_root
 
 ABL = data_root() / "checkpoints" / "ablations"
 suite = json.loads((ABL / "ablation.json").read_text())
-budget = suite["budget"]
-table = suite["table"]  # {variant: {metric: [mean, spread], "seeds": [...]}}
+budget, table = suite["budget"], suite["table"]  # table: {variant: {metric: [mean, half-range], "seeds"}}
 print(f"budget: {budget['steps']} steps x batch {budget['batch_size']}, lr {budget['lr']}, seeds {budget['seeds']}, "
-      f"scored on {budget['data']} split {budget['val_split']!r}")
-print(f"{'variant':28s}{'L2 (m)':>14s}{'col. (%)':>14s}{'IoU (%)':>14s}{'EPE (m)':>14s}   paper: L2 / col. / IoU / EPE")
+      f"scored on {budget['data']} split {budget['val_split']!r}; mean ± half-range over the seeds")
+print(f"{'variant':28s}{'L2 (m)':>13s}{'col. (%)':>13s}{'IoU (%)':>14s}{'EPE (m)':>13s}   paper: L2 / col. / IoU / EPE")
 for v, row in table.items():
-    cells = "".join(f"{row[m][0]:8.2f} ± {row[m][1]:.2f}" for m in METRICS)
+    cells = "".join(f"{row[m][0]:7.2f} ± {row[m][1]:.2f}" for m in METRICS)
     print(f"{v:28s}{cells}   " + " / ".join(f"{x:.2f}" for x in PAPER_TABLE4[v]))
 
-# %%
-verdicts = directions(table)  # per variant and metric: our change from the full model and its spread
-fig, axes = plt.subplots(1, 4, figsize=(15, 3.6), sharey=True)
-variants = list(verdicts)
-for k, (ax, metric, label) in enumerate(zip(axes, METRICS, metrics)):
-    sign = -1 if HIGHER_IS_BETTER[metric] else 1  # plotted as "worse than full" > 0
-    paper = [sign * (PAPER_TABLE4[v][k] - FULL[k]) for v in variants]
-    ours = [sign * verdicts[v][metric]["change"] for v in variants]
-    spread = [verdicts[v][metric]["margin"] for v in variants]
-    y = range(len(variants))
-    ax.barh([i - 0.2 for i in y], paper, height=0.4, color="0.6", label="paper (real data)")
-    ax.barh([i + 0.2 for i in y], ours, height=0.4, xerr=spread, color="tab:blue", label="ours (synthetic)")
-    ax.axvline(0, color="k", lw=0.8)
-    ax.set_title(f"{label}: worse than full →", fontsize=9)
-axes[0].set_yticks(list(range(len(variants))), variants)
-axes[0].invert_yaxis()
-axes[0].legend(fontsize=7)
-fig.suptitle("Change from the full model: paper Table 4 vs our retrained suite (bars ± summed seed spreads)",
-             fontsize=10)
-fig.tight_layout()
-plt.show()
-worse_than_full = sum(verdicts[v][m]["change"] * (-1 if HIGHER_IS_BETTER[m] else 1) > 0
-                      for v in variants for m in METRICS)
-beyond = sum(verdicts[v][m]["holds"] for v in variants for m in METRICS)
-print(f"what to see: whether each blue bar points the way of its grey one; {worse_than_full} of our "
-      f"{len(variants) * len(METRICS)} blue bars point right (worse than full), {beyond} of them with an error "
-      "bar that clears zero")
-
 # %% [markdown]
-# **Which of the paper's directions hold here?** A direction "holds" when our change from the full
-# model has the paper's sign and is larger than the two rows' summed seed spreads; a smaller change
-# is "within spread" and is not read as an effect.
+# Is the budget long enough? We measure it on the joint validation criterion of notebook 09 (lower is
+# better) on this validation split: the untrained lite model scores 3.18 and the shipped default,
+# trained 6,480 steps, 1.90. The full model of the suite should cover at least 70 % of that way.
 
 # %%
-for v, per_metric in verdicts.items():
-    print(f"{v:28s}" + "  ".join(f"{m[:-4]}: paper {d['paper']}, ours {d['ours']}" for m, d in per_metric.items()))
-held = sum(d["holds"] for per_metric in verdicts.values() for d in per_metric.values())
-print(f"{held} of {4 * len(verdicts)} paper directions hold beyond the spread on our benchmark")
+untrained = json.loads((REPO / "benchmarks/results/sizing/untrained.json").read_text())["0"]["criterion"]
+val_log = (REPO / "benchmarks/results/default_run/val_log.csv").read_text().split()
+default = dict(zip(val_log[0].split(","), map(float, val_log[-1].split(","))))  # the shipped default's last row
+cv, extrapolate = {"l2_avg": default["cv_l2_avg"]}, {"iou_avg": default["extrapolate_iou_avg"]}
+progress = {r["seed"]: (untrained - joint_criterion(r["metrics"], cv, extrapolate))
+            / (untrained - default["criterion"]) for r in suite["runs"] if r["variant"] == FULL_NAME}
+mean_progress = sum(progress.values()) / len(progress)
+print(f"criterion: untrained {untrained:.3f}, default {default['criterion']:.3f}; the suite's full model covers "
+      + ", ".join(f"{100 * p:.0f} % (seed {s})" for s, p in progress.items())
+      + f" of the way, {100 * mean_progress:.0f} % on average")
+
+# %%
+assert mean_progress >= 0.70
 
 # %% [markdown]
-# **What this says, on our benchmark and at this budget.** In the paper every variant is worse than
-# the full model on every metric. Here:
+# **When is a change an effect?** Two kinds of noise sit between a variant's row and the full model's:
+# the seeds (another initialisation and data order gives another model) and the samples (another
+# validation set gives other numbers). We report both for every change:
 #
-# * *Holds:* without temporal modelling the plan is worse in L2 and in collisions, beyond the spread:
-#   with only the present frame, the model cannot tell where the other actors are going.
-# * *Holds, by a few centimetres:* flow EPE is worse without flow transport, without reliability and
-#   without world–action coupling; the full model has the lowest EPE of all seven rows.
-# * *Within the spread:* every occupied-IoU difference, and most L2 differences. At 500 steps every
-#   variant's IoU is between about 4 and 11 %, far below the shipped default's 29 % (6,480 steps on a
-#   240-scene set, `benchmarks/results/default_run/`), and the two seeds of one variant differ by up
-#   to 11 points. The world model has only
-#   begun to learn occupancy, so this table cannot rank the parts that serve it; that is a property of
-#   the budget, not evidence against the paper.
-# * *Opposite:* without action conditioning the plans collide less than the full model's, beyond
-#   the spread. Collision rates here are 0.5–2 %, rare events on 324 samples, and two seeds are a
-#   thin estimate of their spread. Ego Only's collision change equals its spread
-#   exactly and is not counted.
+# * the **seed margin**: the two rows' half-ranges over the three seeds, summed;
+# * a **95 % paired bootstrap interval** over the validation samples: 1,000 times, draw 864 samples with
+#   replacement, the same draw for both models, and recompute the seed-averaged change; the interval
+#   holds the middle 95 % of the draws.
 #
-# The likely reasons are the budget (500 steps, about 4 epochs, against the paper's 40), the two
-# seeds, and a benchmark on which even the full model is still far from the physical baselines
-# (notebook 09). We did not tune the benchmark or the variants to make a direction appear.
-# A longer schedule with more seeds is one command (`ablate --steps ... --seeds ...`).
+# A paper direction **holds** only when our change has the paper's sign and both the interval and the
+# seed margin exclude zero. In the figure each dot is our change, its bar the interval and the grey band
+# the seed margin; the grey diamond is the paper's change. Right is worse than the full model on every
+# panel.
 
 # %%
-def verdict(variant, metric):
-    return verdicts[variant][metric]["ours"]
+verdicts, targeted, counts = suite["directions"], suite["targeted"], suite["counts"]
+paper_changes = {v: {m: PAPER_TABLE4[v][k] - FULL[k] for k, m in enumerate(METRICS)} for v in verdicts}
+display(viz.ablation_changes_figure(verdicts, paper_changes, dict(zip(METRICS, metrics)), HIGHER_IS_BETTER,
+                                    title="Change from the full model: our retrained suite (synthetic) beside "
+                                          "the paper's Table 4 (real data)"))
+worse = sum(d["change"] * (-1 if HIGHER_IS_BETTER[m] else 1) > 0 for per in verdicts.values() for m, d in per.items())
+print(f"what to see: {worse} of our {counts['total']} dots lie right of zero (worse than full), like all of the "
+      f"paper's diamonds; {counts['whole']} dots are filled: the direction holds, its bar and band both clear zero")
 
-
-assert verdict("w/o Temporal Modeling", "l2_avg") == verdict("w/o Temporal Modeling", "collision_avg") == "worse"
-assert all(verdict(v, "epe_avg") == "worse" for v in ("w/o Flow Transport", "w/o Reliability", "w/o World-Action Coupling"))
-assert min(table, key=lambda v: table[v]["epe_avg"][0]) == FULL_NAME
-assert all(verdict(v, "iou_avg") == "within spread" for v in verdicts)
-assert all(3.5 <= row["iou_avg"][0] <= 11.5 for row in table.values())
-assert max(2 * row["iou_avg"][1] for row in table.values()) > 10.0
-assert verdict("w/o Action Conditioning", "collision_avg") == "better"
-assert verdict("Ego Only", "collision_avg") == "within spread"
-assert held == 5
+# %%
+OURS = {"worse": "worse", "better": "better", "within spread": "noise", "within interval": "noise"}
+print(f"{'variant':27s}{'metric':15s}{'change':>8s}  {'95 % interval':17s}{'margin':>7s}  {'paper':7s}{'ours':16s}"
+      "decided by")
+for v, per in verdicts.items():
+    for m, d in per.items():
+        lo, hi = d["interval"]
+        print(f"{v:27s}{m:15s}{d['change']:+8.2f}  [{lo:+6.2f}, {hi:+6.2f}]  {d['margin']:6.2f}  {d['paper']:7s}"
+              f"{d['ours']:16s}{d['decided_by']}")
+print(f"\n{counts['whole']} of the paper's {counts['total']} directions hold on the whole split")
+for v, per in verdicts.items():
+    by = {k: [m[:-4] for m, d in per.items() if OURS[d["ours"]] == k] for k in ("worse", "better", "noise")}
+    print(f"  {v:27s} worse: {', '.join(by['worse']) or '-':24s} better: {', '.join(by['better']) or '-':14s} "
+          f"within the noise: {', '.join(by['noise']) or '-'}")
 
 # %% [markdown]
-# The shipped seed-0 checkpoints, re-scored here on the shipped validation split. It holds 20 samples
-# (the table above uses 324), and it was simulated with denser LiDARs than the 48-scene set these
-# checkpoints were trained on (`data_samples/README.md`), so these numbers are both noisier and out of
-# the checkpoints' training distribution: read the table above, not this one.
+# **Why the seed margin decides almost every row.** The bootstrap interval excludes zero for most
+# changes: 864 samples pin down the average of *these* 21 models well. What they cannot pin down is
+# how another seed would have trained. Compare each variant with the full model of the same seed (same
+# data order and augmentation): one row per variant, the three seeds' changes per metric, positive =
+# worse, and the full model's own three values on top.
+
+# %%
+runs = {(r["variant"], r["seed"]): r["metrics"] for r in suite["runs"]}
+seeds = budget["seeds"]
+print(f"{'':27s}" + "".join(f"{m:>23s}" for m in METRICS))
+print(f"{'full model, seeds ' + ', '.join(map(str, seeds)):27s}"
+      + "".join(f"{' '.join(f'{runs[FULL_NAME, s][m]:6.2f}' for s in seeds):>23s}" for m in METRICS))
+every_seed = []  # directions worse than the same-seed full model in every seed
+for v in verdicts:
+    cells = []
+    for m in METRICS:
+        sign = -1 if HIGHER_IS_BETTER[m] else 1
+        pair = [sign * (runs[v, s][m] - runs[FULL_NAME, s][m]) for s in seeds]
+        if all(c > 0 for c in pair):
+            every_seed.append((v, m))
+        cells.append(" ".join(f"{c:+6.2f}" for c in pair))
+    print(f"{v:27s}" + "".join(f"{c:>23s}" for c in cells))
+by_chance = counts["total"] / 2 ** len(seeds)
+print(f"\n{len(every_seed)} of the {counts['total']} directions are worse in all {len(seeds)} same-seed pairs: "
+      + ", ".join(f"{v} {m[:-4]}" for v, m in every_seed)
+      + f". If no variant changed anything, a direction would be so with probability 1/{2 ** len(seeds)}: "
+      f"{by_chance:.0f} of {counts['total']} by chance alone")
+
+# %%
+assert {tuple(d) for d in counts["held"]["whole"]} <= set(every_seed)  # what holds is worse in every seed
+
+# %% [markdown]
+# ### Where each mechanism should matter: targeted subsets
+#
+# An average over every sample can hide a part that acts on a few of them. Each variant is also scored
+# where its part should matter. The subsets were fixed before the runs (`ablate.TARGETED`):
+#
+# * Ego Only: the roadside-critical samples, and IoU on the actors that only the roadside unit sees;
+# * w/o Temporal Modeling: IoU on moving actors;
+# * w/o Flow Transport: IoU and EPE at 2 s and 3 s;
+# * w/o Action Conditioning and w/o World-Action Coupling: samples where another actor comes within
+#   5 m of the ego's true path within 3 s;
+# * w/o Reliability: under a 0.5 s delay and a 1 m calibration error (the fault suite of notebook 04),
+#   where the reliability weights are meant to help.
+
+# %%
+print(f"{'variant':27s}{'subset':18s}{'n':>4s} {'metric':15s}{'change':>7s}  {'95 % interval':17s}{'margin':>6s}  "
+      f"{'paper':7s}ours")
+for v, subsets in targeted.items():
+    for subset, per in subsets.items():
+        n = suite["intervals"][v][subset][next(iter(per))]["samples"]
+        for m, d in per.items():
+            lo, hi = d["interval"]
+            print(f"{v:27s}{subset:18s}{n:4d} {m:15s}{d['change']:+7.2f}  [{lo:+6.2f}, {hi:+6.2f}]  "
+                  f"{d['margin']:5.2f}  {d['paper']:7s}{d['ours']}")
+print(f"\n{counts['whole']} of the paper's {counts['total']} directions hold on the whole split, {counts['targeted']} "
+      f"on the targeted subsets ({counts['targeted_tested']} directions are tested there), {counts['either']} on "
+      "one or the other")
+for k in ("roadside_critical", "roadside_only", "moving", "interaction"):
+    print(f"{k}: {SUBSET_NOTES[k]}")
+
+# %% [markdown]
+# w/o Flow Transport is worse at 2 s and better at 3 s (neither beyond the spread). The full model's
+# learned mix $\mu_\tau$ (Eq. 34 `eq:occupancy_fusion`, the weight of the direct occupancy) shows how
+# much of each step it takes from the transported occupancy, $1 - \mu_\tau$:
+
+# %%
+full_s0, _ = model_from_checkpoint(ABL / f"{slug(FULL_NAME)}_s0.pt")
+mix = torch.sigmoid(full_s0.world.eta_mix.detach().float())
+print("step (s)      " + "".join(f"{cfg.step_dt * (k + 1):6.1f}" for k in range(len(mix))))
+print("1 - mu (seed 0)" + "".join(f"{1 - float(m):6.2f}" for m in mix))
+
+# %% [markdown]
+# **What this says.** On our benchmark, at this budget and with three seeds, 3 of the paper's 24
+# directions hold on the whole split, 2 on the targeted subsets (19 directions are tested there) and 3
+# on one or the other. That is far from the 12 the suite was built to reach; it is the result, and the
+# recipe, the data and the subsets were fixed before the runs. One direction is reversed.
+#
+# * **Ego Only** is the clearest row. Without the roadside unit the predicted world loses 5.9 points of
+#   occupied IoU and 0.07 m of flow EPE, in every seed, and about as much on the roadside-critical
+#   samples (−5.3 points) and on the actors only the roadside LiDAR sees (−5.6 points). Its plans are worse too (L2 +0.09 m, every
+#   seed), but by less than the seed margin (0.16 m); its collisions do not change.
+# * **w/o Temporal Modeling** loses 1.7 points of IoU without history, in every seed. Its flow EPE is
+#   worse by 0.08 m on average, but almost all of it is one seed (seed 1, +0.23 m), so it stays within
+#   the margin. On the moving actors' cells it is not worse (+0.50 points, margin 2.57): the subset is
+#   small and noisy per seed.
+# * **w/o Flow Transport** loses 1.4 points of IoU on average and in every seed, but seed 0 loses only
+#   0.5, so the margin (2.0) covers it. The learned mix above uses transport most at the first steps,
+#   where it is worse without it (2 s), and about half-and-half by 3 s, where it is slightly better.
+# * **w/o Reliability** and **w/o World-Action Coupling** plan worse on average (L2 +0.10 and +0.04 m,
+#   collisions +0.68 and +0.46 points; coupling +1.14 on the interaction samples), but not in every seed.
+#   The full model's seed-1 run is its weakest (L2 0.66 m against 0.50 and 0.49), and most variants
+#   beat it: the full model's half-range alone is 0.08 m.
+# * **The reversal**: under a 0.5 s message delay, w/o Reliability predicts better flow (EPE −0.04 m,
+#   beyond both the interval and the margin). The full model weights the delayed message by
+#   $\kappa_t$ and $\mathbf{R}$; the variant fuses it unweighted and was trained so. We have not traced why
+#   this gives better flow here.
+# * **w/o Action Conditioning** changes nothing beyond the noise: its IoU and EPE are even slightly
+#   better on average. Even the shipped default, trained 4.4 times longer, moves an occupancy
+#   probability by at most 0.06 when its plan is slowed to half speed (section 3, one sample): the world
+#   model reads the plan only a little.
+# * **Seed by seed**, 6 of the 24 directions are worse than the same-seed full model in all three
+#   pairs, twice the 3 that chance alone would give if no variant changed anything; the 3 that hold are
+#   among them.
+#
+# The lesson is the method: a paper direction is a claim about models trained with other seeds too,
+# and here the seed-to-seed spread of a 1,464-step run is as large as most of the effects.
+
+
+# %% [markdown]
+# The shipped seed-0 checkpoints, re-scored here on the shipped validation split. It holds 20 samples of
+# five short scenes (the table above uses 864 of 32 scenes), so one sample moves these numbers a lot:
+# read the table above, not this one.
 
 # %%
 shipped = evaluate_checkpoints(ABL, data_root(), "val")
@@ -410,7 +503,30 @@ for v, m in shipped.items():
 assert list(shipped) == list(ABLATIONS) and list(table) == list(ABLATIONS)
 assert all(math.isfinite(m[k]) for m in shipped.values() for k in METRICS)
 assert shipped["Ego Only"]["bytes_per_s"] == 0 and shipped[FULL_NAME]["bytes_per_s"] == 98_400
-assert all(row["seeds"] == budget["seeds"] for row in table.values())
+assert all(row["seeds"] == budget["seeds"] == [0, 1, 2] for row in table.values())
+# the statements of "What this says", checked against the table
+assert (counts["whole"], counts["targeted"], counts["either"], counts["targeted_tested"]) == (3, 2, 3, 19)
+assert {tuple(d) for d in counts["held"]["whole"]} == {("Ego Only", "iou_avg"), ("Ego Only", "epe_avg"),
+                                                       ("w/o Temporal Modeling", "iou_avg")}
+assert {(v, m) for v, m in every_seed if v == "Ego Only"} == {("Ego Only", m) for m in ("l2_avg", "iou_avg", "epe_avg")}
+assert not verdicts["Ego Only"]["l2_avg"]["holds"] and not verdicts["Ego Only"]["collision_avg"]["holds"]
+assert targeted["Ego Only"]["roadside_only"]["iou_avg"]["holds"]
+assert all(targeted["Ego Only"]["roadside_critical"][m]["holds"] for m in ("iou_avg", "epe_avg"))
+temporal_epe = {s: runs["w/o Temporal Modeling", s]["epe_avg"] - runs[FULL_NAME, s]["epe_avg"] for s in seeds}
+assert max(temporal_epe, key=temporal_epe.get) == 1 and temporal_epe[1] > 0.8 * sum(temporal_epe.values())
+assert targeted["w/o Temporal Modeling"]["moving"]["iou_avg"]["ours"] == "within spread"
+assert ("w/o Flow Transport", "iou_avg") in every_seed and not verdicts["w/o Flow Transport"]["iou_avg"]["holds"]
+by_horizon = targeted["w/o Flow Transport"]["all"]
+assert by_horizon["iou_2s"]["change"] < 0 < by_horizon["iou_3s"]["change"]
+assert float(1 - mix[0]) > 0.5 > float(1 - mix[5])  # transport weighs more at 0.5 s than at 3 s
+for v in ("w/o Reliability", "w/o World-Action Coupling"):
+    assert all(verdicts[v][m]["change"] > 0 and not verdicts[v][m]["holds"] for m in ("l2_avg", "collision_avg"))
+assert max(seeds, key=lambda s: runs[FULL_NAME, s]["l2_avg"]) == 1
+assert sum(runs[v, 1]["l2_avg"] < runs[FULL_NAME, 1]["l2_avg"] for v in verdicts) >= len(verdicts) / 2
+assert targeted["w/o Reliability"]["fault delay_0.5s"]["epe_avg"]["ours"] == "better"
+assert len(every_seed) == 6 and by_chance == 3
+assert not any(d["holds"] for d in verdicts["w/o Action Conditioning"].values())
+assert plan_effect["default"] < 0.1
 
 # %% [markdown]
 # ## Takeaways
@@ -418,7 +534,8 @@ assert all(row["seeds"] == budget["seeds"] for row in table.values())
 # * Each ablation switch removes exactly one part of the model; the paper's Table 4 compares models
 #   retrained without it, not switches flipped on trained weights.
 # * A direction 'holds' only when it is larger than the noise: the seed spread and a paired bootstrap
-#   interval over the same samples.
+#   interval over the same samples. On our benchmark the seed spread is the larger of the two: with 864
+#   validation samples the interval is narrow, and another seed trains another model.
 # * Results on our small synthetic benchmark and CPU budget are not the paper's results; read them as a
 #   lesson in how to test a claim.
 #
@@ -432,10 +549,12 @@ assert all(row["seeds"] == budget["seeds"] for row in table.values())
 #   predicted world is the same for any plan.
 # * On untrained tiny models: the Ego Only output does not depend on the infrastructure inputs, the
 #   w/o Temporal output does not depend on the past BEV frames, and without reliability R = 1.
-# * Sections 1 to 4 are not Table 4. Section 5 is: seven models retrained under one budget and two
-#   seeds, where 5 of the paper's 24 directions hold beyond the seed spread (temporal modelling for
-#   planning; flow transport, reliability and coupling for flow EPE), one is reversed (collisions
-#   without action conditioning) and the rest, every occupied-IoU row among them, are within it.
+# * Sections 1 to 4 are not Table 4. Section 5 is: seven models retrained under one budget with three
+#   seeds each, where 3 of the paper's 24 directions hold beyond both the seed spread and the paired
+#   bootstrap interval on the whole split (Ego Only for occupied IoU and flow EPE, temporal modelling for
+#   IoU), 2 on the targeted subsets (Ego Only on roadside-critical samples), one is reversed on a
+#   targeted subset (flow EPE without reliability under a 0.5 s delay), and the rest are within the
+#   seed spread.
 # * The shipped seed-0 checkpoints load, score finitely on the shipped split, and send 0 bytes
 #   (Ego Only) or 98,400 B/s (the full model).
 #
