@@ -451,6 +451,36 @@ print("step (s)      " + "".join(f"{cfg.step_dt * (k + 1):6.1f}" for k in range(
 print("1 - mu (seed 0)" + "".join(f"{1 - float(m):6.2f}" for m in mix))
 
 # %% [markdown]
+# **The reversal under a delay.** A delay does two things to the full model: the roadside content is
+# stale, and $\kappa_t = \exp(-|\Delta t| / \tau_c)$ falls with the larger time gap and turns the
+# message down. `benchmarks/reliability_delay.py` separates the two with the fault suite's hidden delay
+# (notebook 04): the same stale content with clean timestamps, so $\kappa_t$ keeps its clean value. It
+# scored both models of every seed on the suite's 288 fault samples; it needs the suite's data, so we
+# read its shipped result (`benchmarks/results/reliability_delay/`).
+
+# %%
+rd = json.loads((REPO / "benchmarks/results/reliability_delay/reliability_delay.json").read_text())
+conditions = {"none": "clean", "delay_hidden": "hidden", "delay": "delay"}
+pair = (FULL_NAME, "w/o Reliability")
+rd_mean = {(v, c, k): sum(r[k] for r in rd["rows"] if (r["variant"], r["condition"]) == (v, c)) / len(rd["seeds"])
+           for v in pair for c in conditions for k in ("epe_avg", "iou_avg")}
+print(f"{rd['samples']} samples, seeds {rd['seeds']}, delay {rd['delay_s']:g} s; the full model's mean kappa: "
+      + ", ".join(f"{name} {rd['kappa_full'][c]:.3f}" for c, name in conditions.items()))
+stale, fall = {}, {}
+for k, label in (("epe_avg", "flow EPE (m)"), ("iou_avg", "occupied IoU (%)")):
+    print(f"{label:27s}" + "".join(f"{name:>8s}" for name in conditions.values())
+          + f"{'stale content':>15s}{'kappa falls':>13s}")
+    for v in pair:
+        e = [rd_mean[v, c, k] for c in conditions]
+        stale[v, k], fall[v, k] = e[1] - e[0], e[2] - e[1]
+        print(f"{v:27s}" + "".join(f"{x:8.3f}" for x in e) + f"{stale[v, k]:+15.3f}{fall[v, k]:+13.3f}")
+
+# %%
+assert abs(stale[pair[0], "epe_avg"] - stale[pair[1], "epe_avg"]) < 0.005  # the stale content: the same cost
+assert fall[pair[0], "epe_avg"] > 0.02 and abs(fall[pair[1], "epe_avg"]) < 0.002  # kappa: only the full model
+assert fall[pair[0], "iou_avg"] > 0.5 and abs(fall[pair[1], "iou_avg"]) < 0.05
+
+# %% [markdown]
 # **What this says.** On our benchmark, at this budget and with three seeds, 3 of the paper's 24
 # directions hold on the whole split, 2 on the targeted subsets (19 directions are tested there) and 3
 # on one or the other. That is far from the 12 the suite was built to reach; it is the result, and the
@@ -472,9 +502,10 @@ print("1 - mu (seed 0)" + "".join(f"{1 - float(m):6.2f}" for m in mix))
 #   The full model's seed-1 run is its weakest (L2 0.66 m against 0.50 and 0.49), and most variants
 #   beat it: the full model's half-range alone is 0.08 m.
 # * **The reversal**: under a 0.5 s message delay, w/o Reliability predicts better flow (EPE −0.04 m,
-#   beyond both the interval and the margin). The full model weights the delayed message by
-#   $\kappa_t$ and $\mathbf{R}$; the variant fuses it unweighted and was trained so. We have not traced why
-#   this gives better flow here.
+#   beyond both the interval and the margin). The table above traces it. The stale content costs both
+#   models the same (+0.020 m); the fall of $\kappa_t$ costs the full model another 0.029 m of EPE while
+#   it gains 0.64 points of IoU. Turning a stale message down helps where the actors are and hurts how
+#   they move; the variant, with $\kappa_t$ = 1, keeps the message's motion.
 # * **w/o Action Conditioning** changes nothing beyond the noise: its IoU and EPE are even slightly
 #   better on average. Even the shipped default, trained 4.4 times longer, moves an occupancy
 #   probability by at most 0.06 when its plan is slowed to half speed (section 3, one sample): the world
