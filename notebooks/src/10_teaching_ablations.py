@@ -488,12 +488,13 @@ assert fall[pair[0], "iou_avg"] > 0.5 and abs(fall[pair[1], "iou_avg"]) < 0.05
 #
 # * **Ego Only** is the clearest row. Without the roadside unit the predicted world loses 5.9 points of
 #   occupied IoU and 0.07 m of flow EPE, in every seed, and about as much on the roadside-critical
-#   samples (−5.3 points) and on the actors only the roadside LiDAR sees (−5.6 points). Its plans are worse too (L2 +0.09 m, every
-#   seed), but by less than the seed margin (0.16 m); its collisions do not change.
+#   samples (−5.3 points) and on the actors only the roadside LiDAR sees (−5.6 points). Its plans are
+#   worse too (L2 +0.09 m, every seed), but by less than the seed margin (0.16 m); its collisions do
+#   not change.
 # * **w/o Temporal Modeling** loses 1.7 points of IoU without history, in every seed. Its flow EPE is
 #   worse by 0.08 m on average, but almost all of it is one seed (seed 1, +0.23 m), so it stays within
-#   the margin. On the moving actors' cells it is not worse (+0.50 points, margin 2.57): the subset is
-#   small and noisy per seed.
+#   the margin. On the moving actors' cells it is not worse (+0.50 points): there the seeds disagree
+#   most, and its seed margin (2.57 points) is the largest of the suite.
 # * **w/o Flow Transport** loses 1.4 points of IoU on average and in every seed, but seed 0 loses only
 #   0.5, so the margin (2.0) covers it. The learned mix above uses transport most at the first steps,
 #   where it is worse without it (2 s), and about half-and-half by 3 s, where it is slightly better.
@@ -545,7 +546,10 @@ assert targeted["Ego Only"]["roadside_only"]["iou_avg"]["holds"]
 assert all(targeted["Ego Only"]["roadside_critical"][m]["holds"] for m in ("iou_avg", "epe_avg"))
 temporal_epe = {s: runs["w/o Temporal Modeling", s]["epe_avg"] - runs[FULL_NAME, s]["epe_avg"] for s in seeds}
 assert max(temporal_epe, key=temporal_epe.get) == 1 and temporal_epe[1] > 0.8 * sum(temporal_epe.values())
-assert targeted["w/o Temporal Modeling"]["moving"]["iou_avg"]["ours"] == "within spread"
+moving = targeted["w/o Temporal Modeling"]["moving"]["iou_avg"]
+margins = [d["margin"] for per in verdicts.values() for d in per.values()] + \
+    [d["margin"] for subsets in targeted.values() for per in subsets.values() for d in per.values()]
+assert moving["ours"] == "within spread" and moving["change"] > 0 and moving["margin"] == max(margins)
 assert ("w/o Flow Transport", "iou_avg") in every_seed and not verdicts["w/o Flow Transport"]["iou_avg"]["holds"]
 by_horizon = targeted["w/o Flow Transport"]["all"]
 assert by_horizon["iou_2s"]["change"] < 0 < by_horizon["iou_3s"]["change"]
@@ -584,8 +588,8 @@ assert plan_effect["default"] < 0.1
 #   seeds each, where 3 of the paper's 24 directions hold beyond both the seed spread and the paired
 #   bootstrap interval on the whole split (Ego Only for occupied IoU and flow EPE, temporal modelling for
 #   IoU), 2 on the targeted subsets (Ego Only on roadside-critical samples), one is reversed on a
-#   targeted subset (flow EPE without reliability under a 0.5 s delay), and the rest are within the
-#   seed spread.
+#   targeted subset (flow EPE without reliability under a 0.5 s delay, traced to the fall of
+#   $\kappa_t$), and the rest are within the seed spread.
 # * The shipped seed-0 checkpoints load, score finitely on the shipped split, and send 0 bytes
 #   (Ego Only) or 98,400 B/s (the full model).
 #
