@@ -13,24 +13,24 @@ on the first samples of a split, clean and under both faults, on the same sample
 """
 import argparse
 import json
-import math
 from pathlib import Path
 
+import torch
 from torch.utils.data import DataLoader, Subset
 
 from v2xwam_lite.ablate import DEFAULT_SEEDS, FULL, METRICS, slug
 from v2xwam_lite.data import collate
 from v2xwam_lite.evaluate import evaluate_model, model_from_checkpoint, split_loader
 from v2xwam_lite.faults import Fault, FaultyDataset
+from v2xwam_lite.model.fusion import pair_kappa
 
 VARIANTS = (FULL, "w/o Reliability")
 CONDITIONS = ("none", "delay", "delay_hidden")
 
 
-def mean_kappa(batches, tau_c: float) -> float:
-    """Mean kappa_t = exp(-|dt| / tau_c) the full model computes (dt: pair geometry column 4)."""
-    dts = [float(dt) for b in batches for dt, ok in zip(b["pair_geometry"][:, 4], b["infra_valid"]) if ok]
-    return sum(math.exp(-abs(dt) / tau_c) for dt in dts) / len(dts)
+def mean_kappa(batches) -> float:
+    """Mean kappa_t the full model reads from the batches (over the samples whose message arrived)."""
+    return float(torch.cat([pair_kappa(b["pair_geometry"])[b["infra_valid"]] for b in batches]).mean())
 
 
 def score(suite: Path, data, cache_dir, seeds, delay: float, samples: int, split: str = "val") -> dict:
@@ -47,7 +47,7 @@ def score(suite: Path, data, cache_dir, seeds, delay: float, samples: int, split
     for kind in CONDITIONS:
         ds = clean if kind == "none" else FaultyDataset.from_dataset(clean, Fault(kind, delay))
         batches = list(DataLoader(Subset(ds, range(min(samples, len(ds)))), batch_size=8, collate_fn=collate))
-        kappa[kind] = mean_kappa(batches, cfg.tau_c)
+        kappa[kind] = mean_kappa(batches)
         for (v, s), (model, c) in models.items():
             m = evaluate_model(model, batches, c, baselines=False)["metrics"]["model"]
             rows.append({"condition": kind, "variant": v, "seed": s, **{k: m[k] for k in METRICS}})
