@@ -7,7 +7,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from v2xwam_lite import metrics as M
+from v2xwam_lite import metrics
 from v2xwam_lite.config import GridConfig
 from v2xwam_lite.geometry import (
     BEVGrid,
@@ -63,7 +63,7 @@ def test_box_overlap_depth_by_hand():
 # --------------------------------------------------------------------------- L2
 def test_l2_one_metre_off_is_one_everywhere():
     gt = line(2)
-    out = M.l2_error(gt + torch.tensor([0.0, 1.0]), gt, torch.ones(2, T, dtype=torch.bool))
+    out = metrics.l2_error(gt + torch.tensor([0.0, 1.0]), gt, torch.ones(2, T, dtype=torch.bool))
     for k in ("1s", "2s", "3s", "avg"):
         assert out[k] == pytest.approx(1.0)
     assert out["per_step"] == pytest.approx([1.0] * T)
@@ -73,7 +73,7 @@ def test_l2_averages_steps_up_to_the_horizon():
     gt = line(1)
     tau = torch.arange(1, T + 1, dtype=torch.float32)
     pred = gt + torch.stack([tau, torch.zeros(T)], -1)      # error tau at step tau
-    out = M.l2_error(pred, gt)
+    out = metrics.l2_error(pred, gt)
     assert (out["1s"], out["2s"], out["3s"]) == pytest.approx((1.5, 2.5, 3.5))
     assert out["avg"] == pytest.approx(2.5)
     assert out["per_step"] == pytest.approx(tau.tolist())
@@ -85,7 +85,7 @@ def test_l2_skips_invalid_steps():
     pred[0, 1] += 100.0
     valid = torch.ones(1, T, dtype=torch.bool)
     valid[0, 1] = False
-    assert M.l2_error(pred, gt, valid)["1s"] == pytest.approx(1.0)
+    assert metrics.l2_error(pred, gt, valid)["1s"] == pytest.approx(1.0)
 
 
 # --------------------------------------------------------------------------- collision
@@ -93,7 +93,7 @@ def test_a_box_on_the_path_collides_from_its_step_on():
     gt = line(1, (0.0, -1.0))                      # ground truth drives the other way
     pred = line(1)
     agents, av = boxes_on(pred, steps=[3])         # only at step 3 (1.5 s)
-    out = M.collision_rate(pred, gt, agents, av)
+    out = metrics.collision_rate(pred, gt, agents, av)
     assert (out["1s"], out["2s"], out["3s"]) == pytest.approx((0.0, 100.0, 100.0))
     assert out["per_step"] == pytest.approx([0, 0, 100.0, 0, 0, 0])
 
@@ -102,7 +102,7 @@ def test_a_box_the_ground_truth_also_hits_is_excluded():
     pred = line(1)
     gt = pred + torch.tensor([0.0, 0.3])           # lateral 0.3 m: the same box is hit
     agents, av = boxes_on(pred, steps=[3])
-    out = M.collision_rate(pred, gt, agents, av)
+    out = metrics.collision_rate(pred, gt, agents, av)
     assert out["3s"] == 0.0 and out["per_step"][2] != out["per_step"][2]   # excluded: nan at step 3
 
 
@@ -110,8 +110,8 @@ def test_excluded_steps_leave_our_denominator_but_not_univ2x():
     pred = line(2)
     gt = torch.stack([pred[0] + torch.tensor([0.0, 0.3]), pred[1] + torch.tensor([0.0, -20.0])])
     agents, av = boxes_on(pred)                    # sample 0 excluded (gt hits), sample 1 counts
-    assert M.collision_rate(pred, gt, agents, av, protocol="ours")["1s"] == pytest.approx(100.0)
-    assert M.collision_rate(pred, gt, agents, av, protocol="univ2x")["1s"] == pytest.approx(50.0)
+    assert metrics.collision_rate(pred, gt, agents, av, protocol="ours")["1s"] == pytest.approx(100.0)
+    assert metrics.collision_rate(pred, gt, agents, av, protocol="univ2x")["1s"] == pytest.approx(50.0)
 
 
 def test_univ2x_footprint_is_not_rotated():
@@ -119,8 +119,8 @@ def test_univ2x_footprint_is_not_rotated():
     gt = line(1, (0.0, -1.0), speed=2.0)
     # a 1 x 1 m box 2 m to the right side (+x) of every waypoint: x in [1.5, 2.5]
     agents, av = boxes_on(pred, ahead=0.0, dx=2.0)
-    ours = M.collision_rate(pred, gt, agents, av, protocol="ours")
-    univ = M.collision_rate(pred, gt, agents, av, protocol="univ2x")
+    ours = metrics.collision_rate(pred, gt, agents, av, protocol="ours")
+    univ = metrics.collision_rate(pred, gt, agents, av, protocol="univ2x")
     assert ours["per_step"] == pytest.approx([0.0] * T)
     # the unrotated footprint spans x in [-1.542, 2.542] and reaches the box
     assert univ["per_step"] == pytest.approx([100.0] * T)
@@ -139,10 +139,10 @@ def two_offset_boxes():
 
 def test_occupied_iou_two_offset_boxes():
     pred, gt = two_offset_boxes()
-    out = M.occupied_iou(pred, gt, torch.ones(1, T, dtype=torch.bool))
+    out = metrics.occupied_iou(pred, gt, torch.ones(1, T, dtype=torch.bool))
     for k in ("1s", "2s", "3s", "avg"):
         assert out[k] == pytest.approx(100 * 9 / 23)
-    low = M.occupied_iou(pred * 0.3, gt, torch.ones(1, T, dtype=torch.bool), threshold=0.30)
+    low = metrics.occupied_iou(pred * 0.3, gt, torch.ones(1, T, dtype=torch.bool), threshold=0.30)
     assert low["1s"] == pytest.approx(0.0)          # 0.27 < 0.30: nothing predicted
 
 
@@ -152,7 +152,7 @@ def test_flow_epe_two_offset_boxes():
     gt[:, :, 0] = gt_occ                           # 1 m along x on the gt box
     pred = torch.zeros(1, T, 2, 10, 10)
     pred[:, :, 0] = (pred_occ > 0).float()         # on the predicted box
-    out = M.flow_epe(pred, gt, gt_occ > 0, torch.ones(1, T, dtype=torch.bool))
+    out = metrics.flow_epe(pred, gt, gt_occ > 0, torch.ones(1, T, dtype=torch.bool))
     assert out["2s"] == pytest.approx(7 / 16)       # 9 cells exact, 7 cells 1 m off
 
 
@@ -160,7 +160,7 @@ def test_world_metrics_skip_invalid_horizons():
     pred, gt = two_offset_boxes()
     wv = torch.ones(1, T, dtype=torch.bool)
     wv[0, 3] = False                               # step 4 (2 s) unannotated
-    out = M.occupied_iou(pred, gt, wv)
+    out = metrics.occupied_iou(pred, gt, wv)
     assert out["2s"] != out["2s"] and out["1s"] == pytest.approx(100 * 9 / 23)
 
 
@@ -172,17 +172,18 @@ def test_accumulating_over_the_split_is_not_per_sample_averaging():
     gt[1, :, :, :] = 1.0
     pred[1, :, :5, :] = 1.0                        # sample 1: 50 / 100
     wv = torch.ones(2, T, dtype=torch.bool)
-    acc = M.OccupiedIoUAccumulator()
+    acc = metrics.OccupiedIoUAccumulator()
     for b in range(2):
         acc.update(pred[b:b + 1], gt[b:b + 1], wv[b:b + 1])
     split = acc.compute()["1s"]
     assert split == pytest.approx(100 * 54 / 104)
-    per_sample = sum(M.occupied_iou(pred[b:b + 1], gt[b:b + 1], wv[b:b + 1])["1s"] for b in range(2)) / 2
+    per_sample = sum(metrics.occupied_iou(pred[b:b + 1], gt[b:b + 1], wv[b:b + 1])["1s"]
+                     for b in range(2)) / 2
     assert per_sample == pytest.approx(75.0) and abs(split - per_sample) > 20
 
 
 def test_transmission_cost_of_the_paper_message():
-    assert M.transmission_cost(12 * 64 * 64 + 12 * 4) == 98400.0
+    assert metrics.transmission_cost(12 * 64 * 64 + 12 * 4) == 98400.0
 
 
 # --------------------------------------------------------------------------- the table
@@ -203,7 +204,7 @@ def random_split(B, seed, X=6, Y=6, N=2):
 
 
 def _table(outputs, batch, order, chunk):
-    acc = M.MetricAccumulator()
+    acc = metrics.MetricAccumulator()
     for i in range(0, len(order), chunk):
         idx = order[i:i + chunk]
         acc.update({k: (v[idx] if torch.is_tensor(v) else v) for k, v in outputs.items()},
@@ -239,13 +240,13 @@ def test_univ2x_l2_is_the_error_at_the_step_not_the_mean_up_to_it():
     gt = line(2)
     tau = torch.arange(1, T + 1, dtype=torch.float32)
     pred = gt + torch.stack([tau, torch.zeros(T)], -1)      # error tau at step tau
-    ours, theirs = M.l2_error(pred, gt), M.univ2x_l2_error(pred, gt)
+    ours, theirs = metrics.l2_error(pred, gt), metrics.univ2x_l2_error(pred, gt)
     assert (ours["1s"], ours["2s"], ours["3s"]) == pytest.approx((1.5, 2.5, 3.5))
     assert (theirs["1s"], theirs["2s"], theirs["3s"], theirs["avg"]) == pytest.approx((2.0, 4.0, 6.0, 4.0))
     valid = torch.ones(2, T, dtype=torch.bool)
     valid[1, 3] = False                            # sample 1 has no waypoint at 2 s
-    assert M.univ2x_l2_error(pred, gt, valid)["2s"] == pytest.approx((4.0 + 0.0) / 2)   # counted, as zero
-    assert M.l2_error(pred, gt, valid)["per_step"][3] == pytest.approx(4.0)             # ours skips it
+    assert metrics.univ2x_l2_error(pred, gt, valid)["2s"] == pytest.approx((4.0 + 0.0) / 2)  # counted: zero
+    assert metrics.l2_error(pred, gt, valid)["per_step"][3] == pytest.approx(4.0)             # ours skips it
 
 
 def box_between(x0, x1, y0, y1, steps=T + 1):
@@ -256,12 +257,12 @@ def box_between(x0, x1, y0, y1, steps=T + 1):
 
 def test_univ2x_raster_adds_one_row_and_one_column_to_a_lattice_aligned_box():
     box, valid = box_between(10.0, 12.0, 0.0, 1.0, steps=1)   # 4 x 2 cells of 0.5 m
-    raster = M.univ2x_box_raster(box[0], valid[0])[0]          # (200, 200)
+    raster = metrics.univ2x_box_raster(box[0], valid[0])[0]          # (200, 200)
     i, j = torch.nonzero(raster, as_tuple=True)
     # cell i spans x in [-50 + 0.5 i, -50 + 0.5 (i + 1)]: the box covers i 120..123 and j 100..101,
     # fillPoly includes the snapped boundary i = 124 and j = 102 as well
     assert sorted(set(i.tolist())) == [120, 121, 122, 123, 124] and sorted(set(j.tolist())) == [100, 101, 102]
-    cx, cy = BEVGrid(M.UNIV2X_GRID).cell_centers(dtype=torch.float64)
+    cx, cy = BEVGrid(metrics.UNIV2X_GRID).cell_centers(dtype=torch.float64)
     b = box[0, 0, 0].double()
     centres_inside = points_in_boxes_2d(cx.flatten(), cy.flatten(), *b[:, None])
     assert int(centres_inside.sum()) == 4 * 2 and int(raster.sum()) == (4 + 1) * (2 + 1)
@@ -271,12 +272,12 @@ def test_univ2x_raster_collision_through_the_added_row():
     pred = torch.zeros(1, T, 2)                    # standing at the origin: footprint x in [-1.542, 2.542]
     gt = torch.zeros(1, T, 2) + torch.tensor([0.0, -20.0])
     box, valid = box_between(-3.5, -1.5, -0.5, 0.5)   # behind the footprint; +x edge on the lattice at -1.5
-    theirs = M.univ2x_collision_rate(pred, gt, box, valid)
+    theirs = metrics.univ2x_collision_rate(pred, gt, box, valid)
     assert (theirs["1s"], theirs["2s"], theirs["3s"], theirs["avg"]) == pytest.approx((100.0,) * 4)
     # the cells whose centres lie in the box stop at x = -1.75: no collision without the added row
-    centre_test = M.collision_rate(pred, gt, box[:, 1:], valid[:, 1:], protocol="univ2x")
+    centre_test = metrics.collision_rate(pred, gt, box[:, 1:], valid[:, 1:], protocol="univ2x")
     assert centre_test["avg"] == 0.0
-    far = M.univ2x_collision_rate(pred, gt, *box_between(-4.0, -2.0, -0.5, 0.5))
+    far = metrics.univ2x_collision_rate(pred, gt, *box_between(-4.0, -2.0, -0.5, 0.5))
     assert far["avg"] == 0.0                       # one row further back: the added row is x in [-2, -1.5]
 
 
@@ -290,8 +291,8 @@ def test_univ2x_counts_a_cyclist_as_an_obstacle():
     assert ours["agents"].shape == (T, 0, 5)                    # vehicles only: no obstacle
     assert theirs["agents"].shape == (T + 1, 1, 5) and bool(theirs["agents_valid"].all())
     pred, gt = torch.zeros(1, T, 2), torch.zeros(1, T, 2) + torch.tensor([0.0, -20.0])
-    assert M.collision_rate(pred, gt, ours["agents"][None], ours["agents_valid"][None])["avg"] == 0.0
-    got = M.univ2x_collision_rate(pred, gt, theirs["agents"][None], theirs["agents_valid"][None])
+    assert metrics.collision_rate(pred, gt, ours["agents"][None], ours["agents_valid"][None])["avg"] == 0.0
+    got = metrics.univ2x_collision_rate(pred, gt, theirs["agents"][None], theirs["agents_valid"][None])
     assert got["avg"] == pytest.approx(100.0)
     pedestrian = [StepLabels(cyclist, ["8"], ["Pedestrian"], np.zeros((1, 5))) for _ in range(T + 1)]
     assert builder._agents(pedestrian, UNIV2X_CLASSES)["agents"].shape == (T + 1, 0, 5)
@@ -302,7 +303,7 @@ def test_univ2x_interpolates_a_track_gap():
     valid = torch.tensor([[[True], [False], [False], [True], [False]]])
     boxes[0, 0, 0] = torch.tensor([0.0, 0.0, 4.0, 2.0, 3.0])
     boxes[0, 3, 0] = torch.tensor([3.0, 6.0, 5.0, 2.5, -3.0])   # yaw turns 2 pi - 6 the short way
-    filled, ok = M.interpolate_track_gaps(boxes, valid)
+    filled, ok = metrics.interpolate_track_gaps(boxes, valid)
     assert ok[0, :, 0].tolist() == [True, True, True, True, False]   # nothing after the last step
     turn = 2 * math.pi - 6.0
     for s in (1, 2):
@@ -316,15 +317,15 @@ def test_univ2x_collision_in_a_track_gap():
     gt = torch.zeros(1, T, 2) + torch.tensor([0.0, -20.0])
     box, valid = box_between(2.0, 4.0, -0.5, 0.5)               # in the footprint at every step ...
     valid[0, [0, 1, 3, 4, 5]] = False                           # ... annotated at steps 2 and 6 only
-    got = M.univ2x_collision_rate(pred, gt, box, valid)
+    got = metrics.univ2x_collision_rate(pred, gt, box, valid)
     assert (got["1s"], got["2s"], got["3s"]) == pytest.approx((100.0, 100.0, 100.0))   # step 4 filled
-    unfilled = M.univ2x_box_raster(box[:, [2, 4, 6]], valid[:, [2, 4, 6]])
-    raw = M.UniV2XCollisionAccumulator().update(pred, gt, unfilled).compute()
+    unfilled = metrics.univ2x_box_raster(box[:, [2, 4, 6]], valid[:, [2, 4, 6]])
+    raw = metrics.UniV2XCollisionAccumulator().update(pred, gt, unfilled).compute()
     assert (raw["1s"], raw["2s"], raw["3s"]) == pytest.approx((100.0, 0.0, 100.0))
 
 
 def test_univ2x_iou_pools_the_horizons_and_skips_unannotated_samples():
-    n = M.UNIV2X_CELLS
+    n = metrics.UNIV2X_CELLS
     raster = torch.zeros(2, 3, n, n, dtype=torch.bool)          # steps 2, 4, 6
     pred = torch.zeros(2, T, n, n)
     raster[0, 0, 100:102, 100:102] = True                       # 1 s: 4 cells, all predicted
@@ -336,7 +337,7 @@ def test_univ2x_iou_pools_the_horizons_and_skips_unannotated_samples():
     world_valid = torch.ones(2, T, dtype=torch.bool)
     world_valid[1, 2] = False
     # predictions on a grid equal to their lattice are read cell for cell
-    acc = M.UniV2XOccupancyAccumulator(grid=M.UNIV2X_GRID).update(pred, raster, world_valid)
+    acc = metrics.UniV2XOccupancyAccumulator(grid=metrics.UNIV2X_GRID).update(pred, raster, world_valid)
     out = acc.compute()
     assert (out["1s"], out["2s"], out["3s"]) == pytest.approx((100.0, 0.0, 100.0))
     assert out["avg"] == pytest.approx(100 * 6 / 10)            # not the mean of the horizons, 66.7
@@ -348,7 +349,7 @@ def test_univ2x_lattice_reads_the_prediction_grid_at_its_cell_centres():
     occ = torch.zeros(128, 128)
     occ[64, 64] = 1.0                                           # x in [25, 26.17], y in [0, 0.78]
     occ[120, 64] = 1.0                                          # x = 90.6 m: beyond their 50 m
-    got = M.to_univ2x_lattice(occ, paper)
+    got = metrics.to_univ2x_lattice(occ, paper)
     assert torch.nonzero(got).tolist() == [[150, 100], [150, 101], [151, 100], [151, 101]]
 
 
@@ -371,7 +372,7 @@ def _outputs_and_batches(seed: int = 0, batches: int = 3, b: int = 4):
 
 def test_sample_tallies_reproduce_the_split_metrics_and_their_subsets():
     pairs = _outputs_and_batches()
-    acc, tallies = M.MetricAccumulator(), M.SampleTallies()
+    acc, tallies = metrics.MetricAccumulator(), metrics.SampleTallies()
     for outputs, batch in pairs:
         acc.update(outputs, batch)
         tallies.update(outputs, batch)
@@ -382,20 +383,20 @@ def test_sample_tallies_reproduce_the_split_metrics_and_their_subsets():
     for k in whole:
         assert table[k] == pytest.approx(whole[k], rel=1e-12, abs=1e-12, nan_ok=True), k
     # the samples of the second batch alone are that batch's own split metrics
-    second = M.MetricAccumulator()
+    second = metrics.MetricAccumulator()
     second.update(*pairs[1])
     ref = second.compute()
     sub = tallies.table(np.arange(4, 8))
     for k in sub:
         assert sub[k] == pytest.approx(ref[k], rel=1e-12, abs=1e-12, nan_ok=True), k
     # a sample drawn twice weighs twice, like a batch holding it twice
-    twice = M.MetricAccumulator()
+    twice = metrics.MetricAccumulator()
     o, b = pairs[0]
     twice.update(*[{k: torch.cat([v[:1], v[:1]]) for k, v in d.items() if k != "meta"} for d in (o, b)])
     for k, v in tallies.table([0, 0]).items():
         assert v == pytest.approx(twice.compute()[k], rel=1e-12, abs=1e-12, nan_ok=True), k
     # on a subset of the cells, the IoU is SubsetIoUAccumulator's
-    sub_tallies, sub_acc = M.SampleTallies(cells="occ_roadside_only"), M.SubsetIoUAccumulator()
+    sub_tallies, sub_acc = metrics.SampleTallies(cells="occ_roadside_only"), metrics.SubsetIoUAccumulator()
     for outputs, batch in pairs:
         sub_tallies.update(outputs, batch)
         sub_acc.update(outputs["occ"], batch["occ"], batch["occ_roadside_only"], batch["world_valid"])
@@ -404,39 +405,39 @@ def test_sample_tallies_reproduce_the_split_metrics_and_their_subsets():
 
 
 def test_sample_tallies_survive_a_save_and_load(tmp_path):
-    tallies = M.SampleTallies(cells="flow_valid")
+    tallies = metrics.SampleTallies(cells="flow_valid")
     for outputs, batch in _outputs_and_batches(seed=5, batches=2):
         tallies.update(outputs, batch)
     tallies.save(tmp_path / "t.npz")
-    back = M.SampleTallies.load(tmp_path / "t.npz")
+    back = metrics.SampleTallies.load(tmp_path / "t.npz")
     assert back.ids == tallies.ids and back.cells == "flow_valid" and back.steps == tallies.steps
     assert back.table([1, 2, 2]) == tallies.table([1, 2, 2])
     (tmp_path / "bad.npz").write_bytes(b"not a zip")
     with pytest.raises(ValueError, match="bad.npz"):
-        M.SampleTallies.load(tmp_path / "bad.npz")
+        metrics.SampleTallies.load(tmp_path / "bad.npz")
 
 
 def test_paired_bootstrap_of_a_constant_offset_is_that_offset():
     pairs = _outputs_and_batches(seed=3)
-    exact, off = M.SampleTallies(), M.SampleTallies()
+    exact, off = metrics.SampleTallies(), metrics.SampleTallies()
     for outputs, batch in pairs:
         batch = {**batch, "traj_valid": torch.ones_like(batch["traj_valid"])}
         exact.update({**outputs, "traj": batch["traj"]}, batch)
         shifted = batch["traj"] + torch.tensor([1.0, 0.0])          # every waypoint 1 m off: L2 = 1
         off.update({**outputs, "traj": shifted}, batch)
-    res = M.paired_bootstrap(exact, off, "l2_avg", resamples=200, seed=0)
+    res = metrics.paired_bootstrap(exact, off, "l2_avg", resamples=200, seed=0)
     assert res["change"] == pytest.approx(1.0) and res["lo"] == pytest.approx(1.0)
     assert res["hi"] == pytest.approx(1.0) and res["samples"] == 12
     # a model against itself: no change, a zero-width interval
-    same = M.paired_bootstrap(off, off, "iou_avg", resamples=50)
+    same = metrics.paired_bootstrap(off, off, "iou_avg", resamples=50)
     assert same["change"] == 0.0 and same["lo"] == 0.0 and same["hi"] == 0.0
     # a subset by mask, and tallies of other samples are refused
-    half = M.paired_bootstrap(exact, off, "l2_1s", resamples=20, idx=np.arange(12) < 6)
+    half = metrics.paired_bootstrap(exact, off, "l2_1s", resamples=20, idx=np.arange(12) < 6)
     assert half["samples"] == 6 and half["change"] == pytest.approx(1.0)
     with pytest.raises(ValueError, match="same samples"):
-        M.paired_bootstrap(exact, M.SampleTallies(), "l2_avg")
+        metrics.paired_bootstrap(exact, metrics.SampleTallies(), "l2_avg")
     # two seed pairs: the change is their mean (1 m and 0 m off -> 0.5 m)
-    pair = M.paired_bootstrap([exact, exact], [off, exact], "l2_avg", resamples=20)
+    pair = metrics.paired_bootstrap([exact, exact], [off, exact], "l2_avg", resamples=20)
     assert pair["change"] == pytest.approx(0.5) and pair["lo"] == pytest.approx(0.5)
-    both = M.paired_bootstrap(exact, off, ("l2_avg", "iou_avg"), resamples=20)
+    both = metrics.paired_bootstrap(exact, off, ("l2_avg", "iou_avg"), resamples=20)
     assert both["l2_avg"]["change"] == pytest.approx(1.0) and both["iou_avg"]["change"] == 0.0
