@@ -260,3 +260,24 @@ def test_zoom_to_cells_frames_the_cells_and_the_ego():
     viz.zoom_to_cells(ax, np.zeros(GRID.shape), GRID)
     assert (ax.get_xlim(), ax.get_ylim()) == before
     plt.close("all")
+
+
+def test_command_names_are_the_contract_spelling():
+    from v2xwam_lite.contract import COMMANDS
+
+    assert viz.COMMAND_NAMES == {0: "follow", 1: "left", 2: "right", 3: "stop"}
+    assert tuple(viz.COMMAND_NAMES.values()) == COMMANDS
+
+
+def test_replay_frames_at_draws_a_collision_frame_from_the_keyframe_before_it():
+    def frame(t, event=None, inputs=True):
+        return {"t": t, "event": event, "drivable": np.ones((4, 4)) if inputs else None,
+                "occ": np.zeros((4, 4)) if inputs else None, "plan": np.zeros((10, 2)) if inputs else None}
+
+    crashed = [frame(1.5), frame(2.0), frame(2.3, "collision with a Car", inputs=False)]
+    drove_on = [frame(1.5), frame(2.0), frame(2.5), frame(3.0)]
+    first, second = viz.replay_frames_at([crashed, drove_on], 3)
+    assert first["t"] == 2.0 and first["drivable"] is not None
+    assert first["event"] == "collision with a Car at t = 2.3 s"
+    assert second["t"] == 3.0 and second["event"] is None
+    assert viz.replay_frames_at([crashed], 1)[0] is crashed[1]

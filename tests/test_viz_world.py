@@ -127,3 +127,22 @@ def test_training_curves_plot_the_logged_rows():
     np.testing.assert_allclose(ax.lines[0].get_xdata(), [1, 2, 4])
     np.testing.assert_allclose(ax.lines[0].get_ydata(), [10.0, 5.0, 2.5])
     assert ax.get_yscale() == "log" and len(ax.lines) == 2
+
+
+def test_loss_curve_figure_draws_the_loss_and_its_running_mean(tmp_path):
+    rows = [{"step": s, "loss": float(s)} for s in range(1, 7)]  # loss 1..6: a 3-step mean is 2..5
+    fig = viz.loss_curve_figure(rows, title="short run", window=3)
+    ax = fig.axes[0]
+    np.testing.assert_allclose(ax.lines[0].get_ydata(), [1, 2, 3, 4, 5, 6])
+    np.testing.assert_allclose(ax.lines[1].get_xdata(), [3, 4, 5, 6])
+    np.testing.assert_allclose(ax.lines[1].get_ydata(), [2, 3, 4, 5])
+    assert ax.lines[1].get_label() == "mean of 3 steps" and ax.get_title() == "short run"
+    # fewer rows than the window: one mean over all of them
+    ax1 = viz.loss_curve_figure(rows[:2], window=5).axes[0]
+    np.testing.assert_allclose(ax1.lines[1].get_ydata(), [1.5])
+    path = viz.save_loss_curve(rows, tmp_path / "loss.png")
+    assert path == tmp_path / "loss.png" and path.stat().st_size > 0
+    with pytest.raises(ValueError, match="rows is empty"):
+        viz.loss_curve_figure([])
+    with pytest.raises(ValueError, match="window must be at least 1"):
+        viz.loss_curve_figure(rows, window=0)
