@@ -455,3 +455,67 @@ def test_cache_entry_for_another_config_is_not_used(scene2, tmp_path):
     # an entry renamed onto another config's path (stale hash inside) is rebuilt, not used
     shutil.copy(a.cache_path(0), b.cache_path(0))
     assert b[0]["pair_geometry"][5].item() == pytest.approx(kb, abs=1e-6)
+
+
+# --------------------------------------------------------------------------- built from the model config
+def small_config(step_dt: float):
+    """A preset with a small grid, H = 2, T = 3 and the given step (the tiny preset's other values)."""
+    from v2xwam_lite.config import ModelConfig
+    return ModelConfig.tiny().replace(grid=GridConfig(nx=32, ny=16), history=2, horizon=3, img_size=16,
+                                      step_dt=step_dt)
+
+
+def test_step_dt_of_the_config_reaches_every_dataset_built_from_it(scene10, monkeypatch):
+    """At 0.4 s a step is 4 frames of the 10 Hz folder. H = 2 still needs the pose two steps back for the
+    ego state, so the first sample is frame 8; T = 3 needs the frame 1.2 s ahead, so the last is 63. The
+    frames of sample k are then k - 8, k - 4, k (state), k - 4, k (history), k + 4, k + 8, k + 12 (future)."""
+    from v2xwam_lite.closedloop import EpisodeInputs
+    from v2xwam_lite.evaluate import split_loader
+    from v2xwam_lite.notebooks import open_dataset
+    from v2xwam_lite.train import build_datasets
+
+    monkeypatch.setenv("V2XWAM_DATA", str(scene10))
+    for step_dt, stride in ((0.4, 4), (0.5, 5)):
+        cfg = small_config(step_dt)
+        built = {"from_config": SPDDataset.from_config(cfg, scene10, "train", verbose=False),
+                 "train": build_datasets(scene10, cfg, val_split=None)[0],
+                 "evaluate": split_loader(scene10, cfg, "train").dataset,
+                 "notebooks": open_dataset("train", cfg)}
+        first, last = 2 * stride, N_FRAMES - 1 - 3 * stride
+        for name, ds in built.items():
+            assert ds.step_dt == step_dt and ds.grid.shape == (32, 16) and ds.img_size == 16, name
+            assert [s.frame for s in ds.specs] == [f"{k:06d}" for k in range(first, last + 1)], name
+            spec = ds.specs[0]
+            assert spec.state == [f"{k * stride:06d}" for k in (0, 1, 2)], name
+            assert spec.history == spec.state[1:], name
+            assert spec.future == [f"{k * stride:06d}" for k in (3, 4, 5)], name
+        # the closed loop's input builder: the latest frame (75) and its history, one step apart
+        latest = EpisodeInputs(scene10, ego_pose(vtime(N_FRAMES - 1)), cfg).specs[0]
+        assert latest.frame == f"{N_FRAMES - 1:06d}" and latest.future == []
+        assert latest.state == [f"{N_FRAMES - 1 - k * stride:06d}" for k in (2, 1, 0)]
+
+
+def test_from_config_refuses_an_argument_the_config_fixes(scene2):
+    with pytest.raises(TypeError, match="step_dt.*model config"):
+        SPDDataset.from_config(small_config(0.5), scene2, "all", step_dt=0.4, verbose=False)
+
+
+def test_a_subclass_changes_the_received_message_through_the_public_hooks(ds10):
+    """No message arrives: the roadside inputs are those of a frame without a partner, the targets stay."""
+
+    class NoMessage(SPDDataset):
+        def infra_frame(self, spec):
+            return None
+
+    quiet = ds10.derived(NoMessage)
+    assert isinstance(quiet, NoMessage) and quiet.specs is ds10.specs
+    index = [s.frame for s in ds10.specs].index("000015")
+    clean, dropped = ds10[index], quiet[index]
+    assert not dropped["infra_valid"].item() and clean["infra_valid"].item()
+    for key in ("img_inf", "bev_inf", "pair_geometry"):
+        assert torch.count_nonzero(dropped[key]) == 0, key
+    for key in set(SHAPES_H4_T10) - {"img_inf", "bev_inf", "pair_geometry", "infra_valid"}:
+        assert torch.equal(clean[key], dropped[key]), key
+    present = quiet.present_step(index)                           # the targets' view keeps the true clouds
+    assert present.labels is not None and present.rsu_points is not None
+    assert np.array_equal(present.rsu_points, quiet.clouds_in_ego(ds10.specs[index])[1])

@@ -105,7 +105,7 @@ def augment_batch(batch: dict, cfg: AugmentConfig | None, generator: torch.Gener
     message).
 
     Args:
-        batch: collated batch (DESIGN.md section 4) with B first.
+        batch: collated batch (docs/DESIGN.md section 4) with B first.
         cfg: augmentation settings (None: the Sec. 4.1.2 defaults).
         generator: source of randomness; the same generator state gives the same output.
     Returns:

@@ -1,7 +1,7 @@
 """Rasterization onto the BEV grid: LiDAR channels, boxes, the drivable map, flow targets.
 
 Every metre <-> cell conversion goes through :class:`~v2xwam_lite.geometry.BEVGrid`.
-Rasters are numpy arrays indexed ``[i, j]`` (i along x, j along y, DESIGN.md section 3).
+Rasters are numpy arrays indexed ``[i, j]`` (i along x, j along y, docs/DESIGN.md section 3).
 
 Polygons are filled with OpenCV ``fillPoly`` on continuous cell coordinates. OpenCV's
 pixel ``(col, row)`` is our ``(j, i)`` and its pixel centres sit on integers, so a
@@ -39,7 +39,7 @@ def as_grid(grid: GridConfig | BEVGrid | None) -> BEVGrid:
 
 # --------------------------------------------------------------------------- LiDAR channels
 def points_to_bev(points: np.ndarray, grid: GridConfig | BEVGrid | None = None) -> np.ndarray:
-    """LiDAR points -> the three BEV channels of DESIGN.md section 3.
+    """LiDAR points -> the three BEV channels of docs/DESIGN.md section 3.
 
     Channel 0 occupancy (1 where any point falls in the cell), channel 1 normalized
     maximum height ``(z_max - z_min_range) / (z_max_range - z_min_range)`` (0 where
@@ -222,7 +222,7 @@ def rigid_flow(px, py, box_prev, box_now):
     """Backward displacement of points of a box moving rigidly from ``box_prev`` to ``box_now``.
 
     ``p_prev = c_prev + R_prev R_now^T (p - c_now)`` and the flow is ``V = p - p_prev``
-    (DESIGN.md section 3: V points from where the point was at tau-1 to where it is at tau).
+    (docs/DESIGN.md section 3: V points from where the point was at tau-1 to where it is at tau).
 
     Args:
         px, py: (...) metric positions at the current step.

@@ -1,46 +1,32 @@
-"""Sample builder: the model input X_t (eq:input) and every target, from an SPD-layout folder.
+"""The dataset: the model input X_t (eq:input) and every target of a sample, from an SPD-layout folder.
 
-One sample per current vehicle frame t that has H history frames and T future frames
-at ``step_dt`` (0.5 s). Frames are chosen BY TIMESTAMP: for an offset k * step_dt the
-frame of the same sequence whose point-cloud timestamp is nearest is taken if it lies
-within 0.06 s, so a full 10 Hz folder and a 2 Hz keyframe-only folder give the same
-sample for the same vehicle frame.
+The frame index (:mod:`~v2xwam_lite.data.index`) decides which frames make a sample, the targets
+come from :mod:`~v2xwam_lite.data.targets`, built samples may be kept by :mod:`~v2xwam_lite.data.cache`.
+Build the dataset a model reads with :meth:`SPDDataset.from_config` (every argument its config fixes).
 
-Frames (INTERFACES.md): the ego frame is the current vehicle-LiDAR frame (x forward, y
+Frames (docs/DESIGN.md section 5.3): the ego frame is the current vehicle-LiDAR frame (x forward, y
 left, z the LiDAR's z). A vehicle frame t' reaches it through the world poses,
 ``p_ego = T_world->veh(t) T_veh(t')->world p``; an infrastructure frame through
 ``SPDLayout.infra_to_vehicle`` with the current pair's system error offset.
 
-The sample (DESIGN.md section 4 plus INTERFACES.md) holds the inputs of eq:input, the
+The sample (docs/DESIGN.md section 5.4, its keys section 4) holds the inputs of eq:input, the
 inputs of eq:wam_factorization's f_scene and f_plan, with g_t built by eq:pair_geometry
-and kappa_t by eq:temporal_confidence; and the targets: trajectory, present and future
-occupancy, flow, future and present actors. Decisions the paper leaves open:
+and kappa_t by eq:temporal_confidence; and the targets. Decisions the paper leaves open:
 
-* Route command (Sec. 4.1.1 says only "from the sequence-level navigation destination,
-  never from future waypoints"): the destination is the LAST pose of the sequence,
-  expressed in the current ego frame. Its heading change above +35 deg is ``left`` (1),
-  below -35 deg ``right`` (2); otherwise a destination closer than 15 m is ``stop`` (3),
-  else ``follow`` (0). See :func:`route_command`.
 * Ego state: vx, vy, ax, ay and yaw rate are the first and second derivatives at t of
   the quadratic through the poses at t - 2 step_dt, t - step_dt and t (past and present
   only, and the same in 10 Hz and 2 Hz folders).
-* World targets use the cooperative labels of every dynamic class except TrafficCone.
-  The ego's own box (a cooperative label seen from the roadside) is recognised by its
-  centre lying inside the ego footprint (4.084 x 1.85 m centred on the ego LiDAR at that
-  step) and dropped; the footprint cells are zeroed in occupancy and removed from the
-  flow mask. Track ids match actors between steps; the first of duplicated ids is kept.
 * A missing infrastructure history frame leaves that BEV slot zero (counted in
   ``partial_infra_history``); a missing infrastructure partner sets infra_valid False.
+
+Extension points, public methods a subclass may override: :meth:`SPDDataset.index_samples` chooses
+the samples; ``infra_frame``, ``infra_points``, ``believed_infra_to_ego`` and ``time_gap`` decide
+the roadside message a sample receives (the targets always use the true clouds and poses).
 """
 from __future__ import annotations
 
-import hashlib
-import json
-import math
-import os
-import tempfile
+import copy
 from collections import OrderedDict
-from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -48,55 +34,62 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ..config import GridConfig
-from ..geometry import BEVGrid, Transform3D, points_in_boxes_2d, wrap_angle
+from ..config import GridConfig, ModelConfig
+from ..geometry import BEVGrid, Transform3D
+from . import cache
+from .cache import CACHE_VERSION
+from .index import (
+    FOLLOW,
+    INFRA_MATCH_TOL,
+    LEFT,
+    MATCH_TOL,
+    RIGHT,
+    STOP,
+    STOP_DIST,
+    TURN_DEG,
+    EmptySplitError,
+    FrameIndex,
+    SampleSpec,
+    nearest_frame,
+    route_command,
+)
 from .pair import pose_pair_geometry
-from .raster import box_id_raster, drivable_raster, flow_targets, points_to_bev, rasterize_boxes
-from .spd_read import DATA_INFO, SIDE_DIRS, Box3D, SPDLayout
-from .visibility import actor_cells, clouds_in_ego, ground_height, hidden_actor_near_path, seen_by
+from .raster import drivable_raster, points_to_bev
+from .spd_read import SPDLayout
+from .targets import (
+    _NO_TRACK,
+    DYNAMIC_CLASSES,
+    EGO_LENGTH,
+    EGO_WIDTH,
+    UNIV2X_CLASSES,
+    VEHICLE_CLASSES,
+    PresentStep,
+    StepLabels,
+    agent_targets,
+    boxes_to_ego,
+    ego_box,
+    labels_in_ego,
+    sample_targets,
+)
 
-VEHICLE_CLASSES = ("Car", "Truck", "Van", "Bus")
-DYNAMIC_CLASSES = VEHICLE_CLASSES + ("Pedestrian", "Cyclist", "Tricyclist", "Motorcyclist", "Barrowlist")
-# the obstacles of the UniV2X evaluation: their converter maps the four cyclist classes to "bicycle"
-UNIV2X_CLASSES = VEHICLE_CLASSES + ("Cyclist", "Tricyclist", "Motorcyclist", "Barrowlist")
-EGO_LENGTH, EGO_WIDTH = 4.084, 1.85     # ego footprint, metres (format doc section 4.2)
-MATCH_TOL = 0.06                        # seconds: a frame within this of the wanted time is taken
-# Roadside frames arrive with their own latency, which drifts from frame to frame (tens to hundreds
-# of ms), so their history is matched within half a step: the nearest roadside sweep to each wanted
-# time, as a receiver buffering messages would use. Each is placed in the ego frame by its own pose.
-INFRA_MATCH_TOL = 0.25
-FOLLOW, LEFT, RIGHT, STOP = 0, 1, 2, 3
-TURN_DEG = 35.0                         # heading change that makes a turn command
-STOP_DIST = 15.0                        # metres: a destination this close means stop
-CACHE_VERSION = 4                       # bump whenever the builder changes what a sample holds
-_NO_TRACK = ("", "-1")
+# with the names of the index, the targets and the cache that were always importable from here
+__all__ = ["SPDDataset", "collate", "CONFIG_FIELDS", "config_options", "clouds_in_ego",
+           "ego_state_from_poses", "image_tensor", "transform_points", "EmptySplitError", "SampleSpec",
+           "StepLabels", "PresentStep", "route_command", "nearest_frame", "boxes_to_ego", "ego_box",
+           "CACHE_VERSION", "MATCH_TOL", "INFRA_MATCH_TOL", "FOLLOW", "LEFT", "RIGHT", "STOP", "TURN_DEG",
+           "STOP_DIST", "VEHICLE_CLASSES", "DYNAMIC_CLASSES", "UNIV2X_CLASSES", "EGO_LENGTH", "EGO_WIDTH",
+           "_NO_TRACK"]
+
+# the dataset arguments a model config fixes (ModelConfig attributes of the same names)
+CONFIG_FIELDS = ("grid", "history", "horizon", "step_dt", "img_size", "tau_c")
 
 
-class EmptySplitError(ValueError):
-    """A data split that yields no sample (the command line reports it in one line)."""
+def config_options(cfg: ModelConfig) -> dict:
+    """The dataset arguments the model config ``cfg`` fixes: ``{name: cfg.name}`` for ``CONFIG_FIELDS``."""
+    return {name: getattr(cfg, name) for name in CONFIG_FIELDS}
 
 
 # --------------------------------------------------------------------------- small pieces
-def route_command(dest_xy, dest_yaw: float, turn_deg: float = TURN_DEG, stop_dist: float = STOP_DIST) -> int:
-    """High-level command from the sequence destination in the current ego frame.
-
-    Heading change > +turn_deg -> LEFT (1); < -turn_deg -> RIGHT (2); otherwise a
-    destination closer than ``stop_dist`` metres -> STOP (3); else FOLLOW (0).
-
-    Args:
-        dest_xy: (2,) destination position in the ego frame, metres.
-        dest_yaw: destination heading in the ego frame, radians.
-    """
-    dpsi = float(wrap_angle(dest_yaw))
-    if dpsi > math.radians(turn_deg):
-        return LEFT
-    if dpsi < -math.radians(turn_deg):
-        return RIGHT
-    if math.hypot(float(dest_xy[0]), float(dest_xy[1])) < stop_dist:
-        return STOP
-    return FOLLOW
-
-
 def ego_state_from_poses(times, xy, yaw) -> np.ndarray:
     """vx, vy, ax, ay, yaw rate at the last of three poses (quadratic through them).
 
@@ -111,15 +104,6 @@ def ego_state_from_poses(times, xy, yaw) -> np.ndarray:
     coef = np.polyfit(t, vals, 2)                                          # (3 powers, 3 series)
     vel, acc = coef[1], 2.0 * coef[0]                                      # d/dt and d2/dt2 at t = 0
     return np.array([vel[0], vel[1], acc[0], acc[1], vel[2]], dtype=np.float32)
-
-
-def nearest_frame(times: np.ndarray, frames: list[str], target: float, tol: float = MATCH_TOL):
-    """The frame whose timestamp (sorted ``times``, seconds) is nearest ``target``, or None beyond ``tol``."""
-    if len(frames) == 0:
-        return None
-    k = int(np.searchsorted(times, target))
-    best = min((c for c in (k - 1, k) if 0 <= c < len(frames)), key=lambda c: abs(times[c] - target))
-    return frames[best] if abs(times[best] - target) <= tol else None
 
 
 def image_tensor(rgb: np.ndarray, size: int) -> torch.Tensor:
@@ -138,50 +122,19 @@ def transform_points(T: Transform3D, points: np.ndarray) -> np.ndarray:
     return np.einsum("nj,ij->ni", xyz, T.R.astype(np.float32)) + T.t.astype(np.float32)
 
 
-def boxes_to_ego(boxes: list[Box3D], to_ego: Transform3D) -> np.ndarray:
-    """Label boxes of one LiDAR frame -> (N, 5) x, y, length, width, yaw in the ego frame."""
-    if not boxes:
-        return np.zeros((0, 5))
-    centres = to_ego.apply(np.array([[b.x, b.y, b.z] for b in boxes]))    # (N, 3)
-    dims = np.array([[b.l, b.w, b.yaw] for b in boxes])                    # (N, 3)
-    yaw = wrap_angle(dims[:, 2] + to_ego.yaw)
-    return np.column_stack([centres[:, :2], dims[:, :2], yaw])
+def clouds_in_ego(dataset: SPDDataset, spec: SampleSpec):
+    """Raw LiDAR clouds of a sample in its current ego frame: (ego (N, 4), RSU (M, 4) or None).
+
+    The same as ``dataset.clouds_in_ego(spec)`` (:meth:`SPDDataset.clouds_in_ego`).
+    """
+    return dataset.clouds_in_ego(spec)
 
 
-def ego_box(to_ego: Transform3D) -> np.ndarray:
-    """(1, 5) ego footprint box at a step whose LiDAR pose in the ego frame is ``to_ego``."""
-    return np.array([[to_ego.t[0], to_ego.t[1], EGO_LENGTH, EGO_WIDTH, to_ego.yaw]])
-
-
-# --------------------------------------------------------------------------- index
-@dataclass
-class SampleSpec:
-    """Everything a sample needs, resolved from metadata when the dataset is indexed."""
-
-    sequence: str
-    frame: str
-    history: list          # H vehicle frames, oldest first, last == frame
-    state: list            # vehicle frames at t - 2 dt, t - dt, t (ego state)
-    future: list           # T vehicle frames at t + dt ... t + T dt
-    destination: str       # last vehicle frame of the sequence
-    infra: str | None      # paired infrastructure frame (None: infra_valid False)
-    offset: tuple
-    infra_history: list    # H infrastructure frames or None, oldest first
-    map_name: str          # "" when no map file is available
-
-
-@dataclass
-class StepLabels:
-    """Cooperative labels of one step in the current ego frame (None members: file missing)."""
-
-    boxes: np.ndarray      # (N, 5) dynamic-class boxes, ego dropped
-    tracks: list           # N track ids
-    types: list            # N class names
-    ego: np.ndarray        # (1, 5) ego footprint box
-
-
+# --------------------------------------------------------------------------- the dataset
 class SPDDataset(Dataset):
     """Samples of the batch contract from a V2X-Seq-SPD folder (real or synthetic).
+
+    Build one for a model with :meth:`from_config`; the constructor takes each argument itself.
 
     Args:
         root: the SPD folder.
@@ -198,16 +151,13 @@ class SPDDataset(Dataset):
             image or label) instead of skipping or degrading the samples that need it.
 
     Attributes:
-        specs: one :class:`SampleSpec` per sample.
-        skipped: counts of current frames that give no sample: ``history`` (too short),
-            ``future`` (too short), ``missing_files`` (a needed point cloud, image or pose file absent).
-        missing_files: the path of every missing file the index met, in order:
-            vehicle files skip the sample, infrastructure files make it infra_valid False or leave a
-            history slot zero, cooperative label files make those steps world_valid False.
-        short_sequences: ids of the sequences in which no frame has H history and T future
-            steps (counted and named in :meth:`summary`, which ``verbose`` prints).
-        missing_infra: samples with infra_valid False. missing_map: samples without a map.
-        partial_infra_history: samples with infra whose infra history has a zero slot.
+        specs: one :class:`~v2xwam_lite.data.index.SampleSpec` per sample (:meth:`index_samples`).
+        frame_index: the :class:`~v2xwam_lite.data.index.FrameIndex` that chose them. Its counts
+            are attributes here too: skipped (``history``, ``future``, ``missing_files``),
+            missing_files (vehicle files skip the sample, infrastructure files make it infra_valid
+            False or leave a history slot zero, cooperative label files make those steps
+            world_valid False), short_sequences (named in :meth:`summary`, which ``verbose``
+            prints), missing_infra, missing_map and partial_infra_history.
     """
 
     def __init__(self, root, split: str = "train", grid: GridConfig | None = None, history: int = 4,
@@ -218,7 +168,7 @@ class SPDDataset(Dataset):
                              f"(got {history}, {horizon}, {step_dt}, {img_size}, {tau_c})")
         self.root = Path(root)
         self.split = split
-        self.layout = SPDLayout(self.root, split_file=split_file)
+        self.layout = layout = SPDLayout(self.root, split_file=split_file)
         self.strict = strict
         self.grid_cfg = grid or GridConfig()
         self.grid = BEVGrid(self.grid_cfg)
@@ -228,167 +178,84 @@ class SPDDataset(Dataset):
         # consecutive samples share H - 1 history frames: keep the last few clouds read
         self._clouds: OrderedDict = OrderedDict()
         self._clouds_max = 2 * history + 2
-        self._file_ok: dict = {}
-        self.missing_files: list[str] = []
-        self.skipped = {"history": 0, "future": 0, "missing_files": 0}
-        self.missing_infra = self.missing_map = self.partial_infra_history = 0
-        self.short_sequences: list[str] = []
-        self.specs = self._index()
+        self.frame_index = FrameIndex(layout, history, horizon, step_dt, strict)
+        self.specs = self.index_samples()
         if not self.specs:
             raise EmptySplitError(f"SPDDataset: no samples in {self.root} for split {split!r}: "
-                                  f"{self._span_text()} (skipped frames: {self.skipped})"
-                                  f"{self._missing_text()}")
+                                  f"{self.frame_index.span_text()} (skipped frames: {self.skipped})"
+                                  f"{self.frame_index.missing_text()}")
         if verbose:
             print(self.summary())
 
-    def _span_text(self) -> str:
-        """How many sequences are too short for H history and T future steps, in words."""
-        ids = ", ".join(self.short_sequences[:5]) + (", ..." if len(self.short_sequences) > 5 else "")
-        return (f"{len(self.short_sequences)} sequence(s) too short for {self.history} history and "
-                f"{self.horizon} future steps at {self.step_dt} s" + (f" ({ids})" if ids else ""))
+    @classmethod
+    def from_config(cls, cfg: ModelConfig, root, split: str = "train", **options) -> SPDDataset:
+        """The dataset a model of config ``cfg`` reads: grid, H, T, step_dt, img_size and tau_c from ``cfg``.
 
-    def _missing_text(self, first: int = 3) -> str:
-        """"; missing files (n): the first few", or "" when none is missing."""
-        if not self.missing_files:
-            return ""
-        more = ", ..." if len(self.missing_files) > first else ""
-        return f"; missing files ({len(self.missing_files)}): {', '.join(self.missing_files[:first])}{more}"
+        Args:
+            cfg: a :class:`~v2xwam_lite.config.ModelConfig` (any object with the ``CONFIG_FIELDS``).
+            root, split: as for the constructor. options: any other constructor argument
+                (cache_dir, verbose, split_file, strict, or a subclass's own).
+        Raises:
+            TypeError: an option that the config fixes (one of ``CONFIG_FIELDS``).
+        """
+        fixed = sorted(set(options) & set(CONFIG_FIELDS))
+        if fixed:
+            raise TypeError(f"{cls.__name__}.from_config: {', '.join(fixed)} come(s) from the model config; "
+                            f"pass a config with the values wanted (cfg.replace(...))")
+        return cls(root, split=split, **config_options(cfg), **options)
+
+    def derived(self, cls: type | None = None) -> SPDDataset:
+        """The same samples (layout and index shared, no re-indexing) with a point-cloud memory of its own.
+
+        Args:
+            cls: a subclass of SPDDataset the copy becomes (default this dataset's class); its
+                ``__init__`` is not run, so the caller sets the attributes the subclass adds.
+        """
+        cls = type(self) if cls is None else cls
+        if not (isinstance(cls, type) and issubclass(cls, SPDDataset)):
+            raise TypeError(f"SPDDataset.derived: {cls!r} is not a subclass of SPDDataset")
+        out = copy.copy(self)
+        out.__class__ = cls
+        out._clouds = OrderedDict()
+        return out
+
+    def index_samples(self) -> list[SampleSpec]:
+        """The samples, one spec each, from metadata only (called once, by ``__init__``: ``specs``).
+
+        Default: every vehicle frame of the split with H history and T future steps
+        (:meth:`~v2xwam_lite.data.index.FrameIndex.split_specs`). A subclass may choose others
+        through ``self.frame_index`` (for example :meth:`~v2xwam_lite.data.index.FrameIndex.sample_spec`).
+        """
+        return self.frame_index.split_specs(self.split)
+
+    # --- what indexing skipped or found missing: the frame index's counts (see the Attributes above)
+    skipped = property(lambda self: self.frame_index.skipped)
+    missing_files = property(lambda self: self.frame_index.missing_files)
+    short_sequences = property(lambda self: self.frame_index.short_sequences)
+    missing_infra = property(lambda self: self.frame_index.missing_infra)
+    missing_map = property(lambda self: self.frame_index.missing_map)
+    partial_infra_history = property(lambda self: self.frame_index.partial_infra_history)
 
     def summary(self) -> str:
         """One line: samples, skipped frames, missing infrastructure/maps and the first missing files."""
-        short = f"; {self._span_text()} (skipped)" if self.short_sequences else ""
+        fi = self.frame_index
+        short = f"; {fi.span_text()} (skipped)" if self.short_sequences else ""
         return (f"SPDDataset({self.root}, split={self.split!r}): {len(self.specs)} samples; skipped "
                 f"{self.skipped}; without infra partner {self.missing_infra}; without map "
                 f"{self.missing_map}; partial infra history {self.partial_infra_history}{short}"
-                f"{self._missing_text()}")
+                f"{fi.missing_text()}")
 
     def __len__(self) -> int:
         return len(self.specs)
 
-    # --- indexing (metadata only)
-    def _times(self, side: str, frames: list[str]) -> np.ndarray:
-        return np.array([self.layout.timestamp(side, f) for f in frames])
-
-    def _missing(self, entry: str, error: Exception) -> None:
-        """A needed file is missing: raise ``error`` in strict mode, else keep ``entry`` for the summary."""
-        if self.strict:
-            raise error
-        self.missing_files.append(entry)
-
-    def _has_files(self, side: str, frame: str, keys: tuple) -> bool:
-        """Do the files that a frame's data_info record names under ``keys`` exist? (memoized)
-
-        A frame absent from data_info has no files (a missing partner, not a missing file).
-        """
-        rec = (self.layout.vehicle if side == "vehicle" else self.layout.infra).get(frame)
-        if rec is None:
-            return False
-        for key in keys:
-            if (side, frame, key) in self._file_ok:
-                continue
-            path = self.root / SIDE_DIRS[side] / str(rec.get(key, ""))
-            self._file_ok[side, frame, key] = ok = key in rec and path.is_file()
-            info = self.root / DATA_INFO[side]
-            if key not in rec:
-                text = f"{info}: {side} frame {frame} lacks key '{key}'"
-                self._missing(text, ValueError(text))
-            elif not ok:
-                self._missing(str(path), FileNotFoundError(
-                    f"{path} does not exist (key '{key}' of {side} frame {frame} in {info})"))
-        return all(self._file_ok[side, frame, key] for key in keys)
-
-    def _has_labels(self, frames: list) -> None:
-        """Name the cooperative label files of ``frames`` that are missing (memoized)."""
-        for frame in dict.fromkeys(frames):
-            if ("cooperative", frame, "label") not in self._file_ok:
-                path = self.root / "cooperative" / "label" / f"{frame}.json"
-                self._file_ok["cooperative", frame, "label"] = ok = path.is_file()
-                if not ok:
-                    self._missing(str(path), FileNotFoundError(
-                        f"{path} does not exist (the cooperative labels of vehicle frame {frame})"))
-
-    def _index(self) -> list[SampleSpec]:
-        seqs = self.layout.sequences()
-        infra_seqs = {s: (f, self._times("infrastructure", f))
-                      for s, f in self.layout.infra_sequences().items()}
-        specs = []
-        for seq in self.layout.split_sequences(self.split):
-            frames = seqs[seq]
-            times = self._times("vehicle", frames)
-            too_short = self.skipped["history"] + self.skipped["future"]
-            for frame, t0 in zip(frames, times):
-                spec = self._spec(seq, frame, t0, frames, times, infra_seqs)
-                if spec is not None:
-                    specs.append(spec)
-            if self.skipped["history"] + self.skipped["future"] - too_short == len(frames):
-                self.short_sequences.append(seq)  # no frame has both H history and T future steps
-        return specs
-
-    def _spec(self, seq, frame, t0, frames, times, infra_seqs) -> SampleSpec | None:
-        dt = self.step_dt
-        past = [nearest_frame(times, frames, t0 - k * dt) for k in range(max(self.history, 3) - 1, -1, -1)]
-        future = [nearest_frame(times, frames, t0 + k * dt) for k in range(1, self.horizon + 1)]
-        if None in past:
-            self.skipped["history"] += 1
-            return None
-        if None in future:
-            self.skipped["future"] += 1
-            return None
-        history = past[-self.history:]
-        if not self._vehicle_files_ok(frame, history, past + future + [frames[-1]]):
-            self.skipped["missing_files"] += 1
-            return None
-        self._has_labels([frame, past[-2]] + future)
-        infra, offset, infra_history = self._infra_spec(frame, infra_seqs)
-        map_name = self._map_name(frame, infra)
-        self.missing_map += map_name == ""
-        return SampleSpec(seq, frame, history, past[-3:], future, frames[-1], infra, offset,
-                          infra_history, map_name)
-
-    def _vehicle_files_ok(self, frame: str, history: list, posed: list) -> bool:
-        """Current image, history point clouds and the pose files of every frame used exist."""
-        pose = ("calib_lidar_to_novatel_path", "calib_novatel_to_world_path")
-        return (self._has_files("vehicle", frame, ("image_path",))
-                and all(self._has_files("vehicle", f, ("pointcloud_path",)) for f in history)
-                and all(self._has_files("vehicle", f, pose) for f in dict.fromkeys(posed)))
-
-    def _infra_spec(self, frame, infra_seqs):
-        """(infra frame or None, offset, H infra history frames) of a vehicle frame."""
-        none = (None, (0.0, 0.0), [None] * self.history)
-        pair = self.layout.pairs.get(frame)
-        needed = ("pointcloud_path", "image_path", "calib_virtuallidar_to_world_path")
-        if pair is None or not self._has_files("infrastructure", pair.infrastructure_frame, needed) \
-                or pair.infrastructure_sequence not in infra_seqs:
-            self.missing_infra += 1
-            return none
-        frames, times = infra_seqs[pair.infrastructure_sequence]
-        t_inf = self.layout.timestamp("infrastructure", pair.infrastructure_frame)
-        hist = [nearest_frame(times, frames, t_inf - k * self.step_dt, INFRA_MATCH_TOL)
-                for k in range(self.history - 1, -1, -1)]
-        hist = [f if f is not None and self._has_files("infrastructure", f, (needed[0], needed[2])) else None
-                for f in hist]
-        hist[-1] = pair.infrastructure_frame
-        self.partial_infra_history += None in hist
-        return pair.infrastructure_frame, tuple(pair.offset), hist
-
-    def _map_name(self, frame, infra) -> str:
-        """The vehicle frame's intersection map (else its infra partner's), "" if no file."""
-        names = [self.layout.intersection("vehicle", frame)]
-        if infra is not None:
-            names.append(self.layout.intersection("infrastructure", infra))
-        for name in names:
-            if name and (self.root / "maps" / f"{name}.json").is_file():
-                return name
-        return ""
-
-    # --- geometry helpers
+    # --- geometry and clouds
     def to_ego(self, spec: SampleSpec, frame: str) -> Transform3D:
         """Vehicle-LiDAR frame ``frame`` -> the current ego frame of ``spec``."""
         world_to_ego = self.layout.vehicle_lidar_to_world(spec.frame).inverse()
         return world_to_ego @ self.layout.vehicle_lidar_to_world(frame)
 
     def points(self, side: str, frame: str) -> np.ndarray:
-        """(N, 4) point cloud of a frame, from a small least-recently-used memory."""
+        """(N, 4) point cloud of a frame as recorded, from a small least-recently-used memory."""
         key = (side, frame)
         if key in self._clouds:
             self._clouds.move_to_end(key)
@@ -398,8 +265,40 @@ class SPDDataset(Dataset):
             self._clouds.popitem(last=False)
         return pts
 
+    def clouds_in_ego(self, spec: SampleSpec):
+        """Raw LiDAR clouds of a sample in its current ego frame: (ego (N, 4), RSU (M, 4) or None).
+
+        The recorded clouds and the true poses (whatever the roadside hooks say): the RSU cloud
+        goes through the calibration chain and the pair's system_error_offset
+        (``SPDLayout.infra_to_vehicle``).
+        """
+        ego = self.points("vehicle", spec.frame)
+        if spec.infra is None:
+            return ego, None
+        to_ego = self.layout.infra_to_vehicle(spec.infra, spec.frame, spec.offset)
+        return ego, to_ego.apply(self.points("infrastructure", spec.infra))
+
     def _bev(self, points: np.ndarray, to_ego: Transform3D) -> torch.Tensor:
         return torch.from_numpy(points_to_bev(transform_points(to_ego, points), self.grid))  # (3, X, Y)
+
+    # --- the roadside message a sample receives (hooks: override to change it; targets stay true)
+    def infra_frame(self, spec: SampleSpec) -> str | None:
+        """The roadside frame whose message the sample receives: ``spec.infra``, or None when none arrives
+        (zero roadside inputs and infra_valid False, as for a frame without a partner)."""
+        return spec.infra
+
+    def infra_points(self, spec: SampleSpec, frame: str) -> np.ndarray:
+        """(N, 4) roadside points of ``frame`` as received, in its infra LiDAR frame (default: recorded)."""
+        return self.points("infrastructure", frame)
+
+    def believed_infra_to_ego(self, spec: SampleSpec, frame: str) -> Transform3D:
+        """Infra LiDAR of ``frame`` -> current ego frame as the ego believes it (default: the true chain)."""
+        return self.layout.infra_to_vehicle(frame, spec.frame, spec.offset)
+
+    def time_gap(self, spec: SampleSpec) -> float:
+        """dt of g_t as received: t_inf - t_veh of the sample's frames, seconds (default: as recorded)."""
+        lay = self.layout
+        return lay.timestamp("infrastructure", spec.infra) - lay.timestamp("vehicle", spec.frame)
 
     # --- inputs (eq:input)
     def build_inputs(self, spec: SampleSpec) -> dict:
@@ -426,20 +325,18 @@ class SPDDataset(Dataset):
         return out
 
     def _infra_inputs(self, spec: SampleSpec) -> dict:
-        """img_inf, bev_inf, pair_geometry (eq:pair_geometry) and infra_valid; zeros without infra."""
+        """img_inf, bev_inf, pair_geometry (eq:pair_geometry) and infra_valid; zeros without a message."""
         H, S, (X, Y) = self.history, self.img_size, self.grid.shape
-        if spec.infra is None:
+        infra = self.infra_frame(spec)
+        if infra is None:
             return {"img_inf": torch.zeros(3, S, S), "bev_inf": torch.zeros(H, 3, X, Y),
                     "pair_geometry": torch.zeros(6), "infra_valid": torch.tensor(False)}
-        lay = self.layout
         bev = torch.zeros(H, 3, X, Y)
         for k, f in enumerate(spec.infra_history):
             if f is not None:
-                bev[k] = self._bev(self.points("infrastructure", f),
-                                   lay.infra_to_vehicle(f, spec.frame, spec.offset))
-        dt = lay.timestamp("infrastructure", spec.infra) - lay.timestamp("vehicle", spec.frame)
-        g = pose_pair_geometry(lay.infra_to_vehicle(spec.infra, spec.frame, spec.offset), dt, self.tau_c)
-        return {"img_inf": image_tensor(lay.image("infrastructure", spec.infra), S), "bev_inf": bev,
+                bev[k] = self._bev(self.infra_points(spec, f), self.believed_infra_to_ego(spec, f))
+        g = pose_pair_geometry(self.believed_infra_to_ego(spec, infra), self.time_gap(spec), self.tau_c)
+        return {"img_inf": image_tensor(self.layout.image("infrastructure", infra), S), "bev_inf": bev,
                 "pair_geometry": torch.from_numpy(g), "infra_valid": torch.tensor(True)}
 
     def _drivable(self, spec: SampleSpec) -> np.ndarray:
@@ -448,156 +345,39 @@ class SPDDataset(Dataset):
         world_to_ego = self.layout.vehicle_lidar_to_world(spec.frame).inverse()
         return drivable_raster(self.layout.map(spec.map_name), world_to_ego, self.grid)
 
-    # --- targets
+    # --- targets (:mod:`~v2xwam_lite.data.targets`)
     def step_labels(self, spec: SampleSpec, frame: str) -> StepLabels | None:
         """Dynamic cooperative labels of ``frame`` in the current ego frame, ego dropped (None: no file)."""
         if not (self.root / "cooperative" / "label" / f"{frame}.json").is_file():
             return None
-        to_ego = self.to_ego(spec, frame)
-        raw = [b for b in self.layout.labels("cooperative", frame) if b.type in DYNAMIC_CLASSES]
-        boxes, ego = boxes_to_ego(raw, to_ego), ego_box(to_ego)
-        is_ego = points_in_boxes_2d(boxes[:, 0], boxes[:, 1], *ego.T)[:, 0] if len(raw) else np.zeros(0, bool)
-        keep = np.flatnonzero(~is_ego)
-        return StepLabels(boxes[keep], [str(raw[k].track_id) for k in keep], [raw[k].type for k in keep], ego)
+        return labels_in_ego(self.layout.labels("cooperative", frame), self.to_ego(spec, frame))
 
-    def _occupancy(self, lab: StepLabels | None) -> tuple[np.ndarray, np.ndarray]:
-        """(occupancy (X, Y) float32, ego footprint (X, Y) bool) of one step."""
-        if lab is None:
-            return np.zeros(self.grid.shape, np.float32), np.zeros(self.grid.shape, bool)
-        foot = box_id_raster(lab.ego, self.grid) >= 0
-        occ = rasterize_boxes(lab.boxes, self.grid)
-        occ[foot] = 0.0
-        return occ, foot
+    def _present(self, spec: SampleSpec, labels: StepLabels | None) -> PresentStep:
+        return PresentStep(labels) if labels is None else PresentStep(labels, *self.clouds_in_ego(spec))
 
-    def _flow(self, prev: StepLabels | None, now: StepLabels | None, foot: np.ndarray):
-        """Flow target (2, X, Y) and mask (X, Y) between two steps matched by track id."""
-        X, Y = self.grid.shape
-        if prev is None or now is None:
-            return np.zeros((2, X, Y), np.float32), np.zeros((X, Y), bool)
-        index = {}
-        for k, t in enumerate(prev.tracks):
-            if t not in _NO_TRACK:
-                index.setdefault(t, k)                                     # first of duplicates
-        matched = [index.get(t, -1) if t not in _NO_TRACK else -1 for t in now.tracks]
-        flow, valid = flow_targets(prev.boxes, now.boxes, matched, self.grid)
-        valid &= ~foot
-        flow[:, ~valid] = 0.0
-        return flow, valid
+    def present_step(self, index: int) -> PresentStep:
+        """The present step of sample ``index`` as its targets see it: labels now and both clouds.
+
+        What the visibility targets are computed from (:class:`~v2xwam_lite.data.targets.PresentStep`):
+        the cooperative labels of the current frame in the ego frame (None: no label file) and the
+        recorded ego and roadside clouds in the ego frame (:meth:`clouds_in_ego`).
+        """
+        spec = self.specs[index]
+        return self._present(spec, self.step_labels(spec, spec.frame))
 
     def build_targets(self, spec: SampleSpec) -> dict:
-        """traj, occupancy, flow and actor targets of one sample (ego frame, metres).
+        """traj, occupancy, flow, actor and visibility targets of one sample (ego frame, metres).
 
-        Returns:
-            traj (T, 2), traj_valid (T,) bool, occ_present (X, Y), occ (T, X, Y), world_valid
-            (T,) bool, flow (T, 2, X, Y), flow_valid (T, X, Y) bool, agents (T, N, 5),
-            agents_valid (T, N) bool, agents_present (M, 7), agents_present_valid (M,) bool,
-            agents_univ2x (T + 1, N', 5) and agents_univ2x_valid (T + 1, N') bool: the boxes of
-            UNIV2X_CLASSES at steps 0 (present) .. T, one slot per track, gaps not filled;
-            occ_ego_seen, occ_roadside_only (T, X, Y) bool and roadside_critical () bool
-            (:meth:`_visibility_targets`).
+        See :func:`~v2xwam_lite.data.targets.sample_targets` for the keys and shapes.
         """
-        steps = [spec.frame] + spec.future
-        labels = [self.step_labels(spec, f) for f in steps]
-        occs, feet = zip(*(self._occupancy(lab) for lab in labels))
-        flows = [self._flow(labels[k - 1], labels[k], feet[k]) for k in range(1, len(steps))]
+        labels = [self.step_labels(spec, f) for f in [spec.frame] + spec.future]
         traj = np.array([self.to_ego(spec, f).t[:2] for f in spec.future])  # (T, 2)
-        out = {"traj": torch.tensor(traj, dtype=torch.float32),
-               "traj_valid": torch.ones(self.horizon, dtype=torch.bool),
-               "occ_present": torch.from_numpy(occs[0]),
-               "occ": torch.from_numpy(np.stack(occs[1:])),
-               "world_valid": torch.tensor([lab is not None for lab in labels[1:]]),
-               "flow": torch.from_numpy(np.stack([f for f, _ in flows])),
-               "flow_valid": torch.from_numpy(np.stack([v for _, v in flows]))}
-        out.update(self._agents(labels[1:]))
-        out.update(self._agents_present(spec, labels[0]))
-        univ2x = self._agents(labels, UNIV2X_CLASSES)
-        out.update(agents_univ2x=univ2x["agents"], agents_univ2x_valid=univ2x["agents_valid"])
-        out.update(self._visibility_targets(spec, labels, traj))
-        return out
+        before = self.step_labels(spec, spec.state[-2]) if labels[0] is not None else None
+        dt = self.layout.timestamp("vehicle", spec.frame) - self.layout.timestamp("vehicle", spec.state[-2])
+        return sample_targets(labels, traj, before, dt, self._present(spec, labels[0]), self.grid)
 
-    def _visibility_targets(self, spec: SampleSpec, labels: list, traj: np.ndarray) -> dict:
-        """Future occupancy split by who sees each actor now, and the roadside-critical flag.
-
-        An actor is seen by a LiDAR when its current cloud has returns in the actor's box
-        (:func:`~v2xwam_lite.data.visibility.seen_by`). Tracked actors of the present step are
-        matched to the future steps by track id (first of duplicates).
-
-        Returns:
-            occ_ego_seen (T, X, Y) bool: the ``occ`` cells (same box rasters, ego footprint
-            excluded) of actors the ego sees now; occ_roadside_only (T, X, Y) bool: those of actors
-            only the roadside unit sees now; roadside_critical () bool: an actor the ego does not
-            see now comes within ``CRITICAL_RADIUS`` of the true ego path (present, then ``traj``).
-        """
-        T, (X, Y), now = self.horizon, self.grid.shape, labels[0]
-        out = {"occ_ego_seen": torch.zeros(T, X, Y, dtype=torch.bool),
-               "occ_roadside_only": torch.zeros(T, X, Y, dtype=torch.bool),
-               "roadside_critical": torch.tensor(False)}
-        if now is None:
-            return out
-        ego_pts, rsu_pts = clouds_in_ego(self, spec)
-        ground = ground_height(ego_pts)
-        ego_seen, rsu_seen = (seen_by(p, now.boxes, ground) for p in (ego_pts, rsu_pts))
-        first = {}
-        for k, t in enumerate(now.tracks):
-            if t not in _NO_TRACK:
-                first.setdefault(t, k)
-        seen = {t for t, k in first.items() if ego_seen[k]}
-        rsu_only = {t for t, k in first.items() if rsu_seen[k] and not ego_seen[k]}
-        for tau, lab in enumerate(labels[1:]):
-            if lab is not None:
-                ids = box_id_raster(lab.boxes, self.grid)
-                ids[box_id_raster(lab.ego, self.grid) >= 0] = -1               # ego footprint excluded
-                out["occ_ego_seen"][tau] = torch.from_numpy(actor_cells(ids, lab.tracks, seen))
-                out["occ_roadside_only"][tau] = torch.from_numpy(actor_cells(ids, lab.tracks, rsu_only))
-        tracks = list(first)
-        centres, valid = np.zeros((len(labels), len(tracks), 2)), np.zeros((len(labels), len(tracks)), bool)
-        for s, lab in enumerate(labels):
-            where = {} if lab is None else {t: k for k, t in reversed(list(enumerate(lab.tracks)))}
-            for n, t in enumerate(tracks):
-                if t in where:                                                 # first of duplicates
-                    centres[s, n], valid[s, n] = lab.boxes[where[t], :2], True
-        hidden = np.array([t not in seen for t in tracks], dtype=bool)
-        path = np.concatenate([np.zeros((1, 2)), traj])                        # (T + 1, 2)
-        out["roadside_critical"] = torch.tensor(hidden_actor_near_path(centres, valid, hidden, path))
-        return out
-
-    def _agents(self, labels: list, classes: tuple = VEHICLE_CLASSES) -> dict:
-        """Boxes of ``classes`` at each of S steps (S, N, 5), one slot per track, and their mask (S, N)."""
-        slots: dict[str, int] = {}
-        rows = []
-        for tau, lab in enumerate(labels):
-            for k in range(len(lab.tracks) if lab is not None else 0):
-                if lab.types[k] in classes:
-                    key = lab.tracks[k] if lab.tracks[k] not in _NO_TRACK else f"untracked/{tau}/{k}"
-                    rows.append((tau, slots.setdefault(key, len(slots)), lab.boxes[k]))
-        agents = torch.zeros(len(labels), len(slots), 5)
-        valid = torch.zeros(len(labels), len(slots), dtype=torch.bool)
-        for tau, n, box in rows:
-            if not valid[tau, n]:                                          # first of duplicates
-                agents[tau, n], valid[tau, n] = torch.from_numpy(box).float(), True
-        return {"agents": agents, "agents_valid": valid}
-
-    def _agents_present(self, spec: SampleSpec, now: StepLabels | None) -> dict:
-        """Present vehicle-class actors (M, 7) x, y, l, w, yaw, vx, vy; velocity from step t - dt."""
-        if now is None:
-            return {"agents_present": torch.zeros(0, 7),
-                    "agents_present_valid": torch.zeros(0, dtype=torch.bool)}
-        prev_frame = spec.state[-2]
-        prev = self.step_labels(spec, prev_frame)
-        dt = self.layout.timestamp("vehicle", spec.frame) - self.layout.timestamp("vehicle", prev_frame)
-        before = {}
-        for k, t in enumerate(prev.tracks if prev is not None else []):
-            if t not in _NO_TRACK:
-                before.setdefault(t, prev.boxes[k, :2])
-        rows = []
-        for k in range(len(now.tracks)):
-            if now.types[k] in VEHICLE_CLASSES:
-                p0 = before.get(now.tracks[k]) if now.tracks[k] not in _NO_TRACK else None
-                vel = (now.boxes[k, :2] - p0) / dt if p0 is not None and dt > 0 else np.zeros(2)
-                rows.append(np.concatenate([now.boxes[k], vel]))
-        arr = np.array(rows, dtype=np.float32).reshape(-1, 7)
-        return {"agents_present": torch.from_numpy(arr),
-                "agents_present_valid": torch.ones(len(arr), dtype=torch.bool)}
+    # the per-track actor slots (agents, agents_univ2x) of a list of StepLabels
+    _agents = staticmethod(agent_targets)
 
     # --- one sample
     def meta(self, spec: SampleSpec) -> dict:
@@ -621,55 +401,31 @@ class SPDDataset(Dataset):
             raise IndexError(f"SPDDataset index {index} out of range for {len(self.specs)} samples")
         if self.cache_dir is None:
             return self.build(index)
-        sample = self._load_cached(index)
+        spec, path, digest = self.specs[index], self.cache_path(index), self.config_hash()
+        sources = cache.sources_stamp(self.source_files(spec))   # stamped before the build reads them
+        sample = cache.load_cached(path, [spec.sequence, spec.frame], digest, sources)
         if sample is None:
             sample = self.build(index)
-            self._save_cached(index, sample)
+            cache.save_cached(path, [spec.sequence, spec.frame], digest, sample, sources)
         return sample
 
-    # --- cache
+    # --- cache (:mod:`~v2xwam_lite.data.cache`)
     def config_hash(self) -> str:
         """Hash of everything that shapes a sample: grid, H, T, step, image size, tau_c, root."""
-        cfg = {"grid": self.grid_cfg.to_dict(), "history": self.history, "horizon": self.horizon,
-               "step_dt": self.step_dt, "img_size": self.img_size, "tau_c": self.tau_c,
-               "match_tol": [MATCH_TOL, INFRA_MATCH_TOL], "root": str(self.root.resolve()),
-               "version": CACHE_VERSION}
-        return hashlib.sha256(json.dumps(cfg, sort_keys=True).encode()).hexdigest()[:16]
+        return cache.config_hash(self.grid_cfg, self.history, self.horizon, self.step_dt, self.img_size,
+                                 self.tau_c, self.root)
 
     def cache_path(self, index: int) -> Path:
-        """cache_dir / {sequence}_{vehicle frame}_{config hash}.pt."""
+        """cache_dir / {sequence}_{vehicle frame}_{config hash}.pt (ids encoded: always inside cache_dir)."""
         spec = self.specs[index]
-        return self.cache_dir / f"{spec.sequence}_{spec.frame}_{self.config_hash()}.pt"
+        return cache.cache_path(self.cache_dir, spec.sequence, spec.frame, self.config_hash())
 
-    def _load_cached(self, index: int) -> dict | None:
-        """The cached sample, or None when absent, unreadable, stale or for another frame."""
-        path = self.cache_path(index)
-        if not path.is_file():
-            return None
-        try:
-            entry = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception:   # any unreadable file (truncated zip, garbage bytes) is simply rebuilt
-            return None
-        spec = self.specs[index]
-        ok = (isinstance(entry, dict) and entry.get("version") == CACHE_VERSION
-              and entry.get("config_hash") == self.config_hash()
-              and entry.get("key") == [spec.sequence, spec.frame] and isinstance(entry.get("sample"), dict))
-        return entry["sample"] if ok else None
+    def source_files(self, spec: SampleSpec) -> list[Path]:
+        """The files sample ``spec`` is built from; its cache entry is rebuilt when one of them changes.
 
-    def _save_cached(self, index: int, sample: dict) -> None:
-        """Write atomically: a temporary file in cache_dir, then rename over the entry."""
-        spec, path = self.specs[index], self.cache_path(index)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        entry = {"version": CACHE_VERSION, "config_hash": self.config_hash(),
-                 "key": [spec.sequence, spec.frame], "sample": sample}
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                torch.save(entry, f)
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        Default :func:`~v2xwam_lite.data.cache.sample_sources`; a subclass that reads more files adds them.
+        """
+        return cache.sample_sources(self.layout, spec)
 
 
 # --------------------------------------------------------------------------- collate

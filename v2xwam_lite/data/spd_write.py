@@ -1,7 +1,7 @@
 """V2X-Seq-SPD on-disk layout, write side: :class:`SPDWriter` (used by the simulator and by tests).
 
 It writes every file in the layout that :class:`~v2xwam_lite.data.spd_read.SPDLayout` reads
-(V2X_SEQ_SPD_FORMAT.md): calibration ``{"rotation", "translation"}`` with nested
+(docs/V2X_SEQ_SPD_FORMAT.md): calibration ``{"rotation", "translation"}`` with nested
 ``[[tx], [ty], [tz]]`` translations (``lidar_to_novatel`` wrapped in ``"transform"``), side
 and cooperative labels with every documented key, timestamps as strings of integer
 microseconds, maps with ``"(x, y)"`` point strings, the split file and the three

@@ -3,11 +3,14 @@
 An actor is *seen* by a sensor when at least ``MIN_POINTS`` of the sensor's current returns lie
 inside its box footprint and more than ``GROUND_MARGIN`` metres above the ground; the ground
 height is the 5th percentile of the ego cloud's z (most returns hit the road). Both clouds are
-in the current ego frame (:func:`clouds_in_ego`). The sample builder uses this to split the
+in the current ego frame: the caller hands them over (the dataset places them there with
+:meth:`~v2xwam_lite.data.samples.SPDDataset.clouds_in_ego`). The targets use this to split the
 future-occupancy target into the cells of ego-visible and of roadside-only actors, and to flag
 samples where an actor the ego cannot see comes near its path (:func:`hidden_actor_near_path`).
 """
 from __future__ import annotations
+
+from importlib import import_module
 
 import numpy as np
 
@@ -16,23 +19,6 @@ from ..geometry import points_in_boxes_2d
 MIN_POINTS = 3            # returns in a box that make its actor seen; one or two are often ground clutter
 GROUND_MARGIN = 0.3       # metres above the ground a return must lie to count (road returns excluded)
 CRITICAL_RADIUS = 10.0    # metres: a hidden actor this close to the ego's future path makes it critical
-
-
-def clouds_in_ego(dataset, spec):
-    """Raw LiDAR clouds of a sample in its current ego frame: (ego (N, 4), RSU (M, 4) or None).
-
-    The RSU cloud goes through the calibration chain and the pair's system_error_offset
-    (``SPDLayout.infra_to_vehicle``), as in the sample builder.
-
-    Args:
-        dataset: an :class:`~v2xwam_lite.data.SPDDataset` (its ``points`` memory is used).
-        spec: one of its ``specs``.
-    """
-    ego = dataset.points("vehicle", spec.frame)
-    if spec.infra is None:
-        return ego, None
-    to_ego = dataset.layout.infra_to_vehicle(spec.infra, spec.frame, spec.offset)
-    return ego, to_ego.apply(dataset.points("infrastructure", spec.infra))
 
 
 def above_ground(points, ground: float, margin: float = GROUND_MARGIN):
@@ -119,3 +105,10 @@ def actor_cells(ids, tracks: list, members: set) -> np.ndarray:
     """
     inside = np.array([t in members for t in tracks] + [False])                # index -1 -> False
     return inside[np.asarray(ids)]
+
+
+def __getattr__(name):
+    """``clouds_in_ego(dataset, spec)`` reads a dataset, so it lives with it; still importable here."""
+    if name == "clouds_in_ego":
+        return import_module(".samples", __package__).clouds_in_ego
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -3,7 +3,7 @@
 :func:`synthesize` simulates unsignalized junctions seen by an ego vehicle and a roadside
 unit (RSU) and writes every scene through :class:`~v2xwam_lite.data.spd_write.SPDWriter`, so
 training, notebooks and tests read it with :class:`~v2xwam_lite.data.spd_read.SPDLayout`
-exactly like the real dataset (DESIGN.md section 5: one loading path).
+exactly like the real dataset (docs/DESIGN.md section 5: one loading path).
 
 The paper uses real data; the decisions the simulator takes instead are written down in the
 module that takes them:

@@ -36,7 +36,7 @@ import numpy as np
 from ...config import GridConfig, ModelConfig
 from ...geometry import Transform3D
 
-CROP_GRID = GridConfig()                                    # the paper grid (DESIGN.md section 3)
+CROP_GRID = GridConfig()                                    # the paper grid (docs/DESIGN.md section 3)
 _BUILDER = ModelConfig()                                    # H, T and step_dt of the sample builder
 HISTORY_S = (_BUILDER.history - 1) * _BUILDER.step_dt      # 1.5 s: the oldest BEV history frame
 PAST_S = (max(_BUILDER.history, 3) - 1) * _BUILDER.step_dt  # 1.5 s of poses a sample needs (ego state: 3)

@@ -1,4 +1,4 @@
-"""Side and cooperative labels (SPD section 5) with consistent track ids and tokens.
+"""Side and cooperative labels (docs/V2X_SEQ_SPD_FORMAT.md section 5) with consistent track ids and tokens.
 
 A side label holds every actor within that sensor's range with at least
 ``min_label_points`` returns in that frame's cloud; the ego is never in the vehicle-side

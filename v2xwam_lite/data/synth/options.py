@@ -7,9 +7,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields
 
+from ...contract import COMMANDS as COMMANDS  # the route commands a scene's ego drives, by contract index
 from ..pcd import ENCODINGS
 
-COMMANDS = ("follow", "left", "right", "stop")     # batch-contract command indices 0..3
 JUNCTION_KINDS = ("cross", "tee")
 EGO_SIZE = (4.084, 1.85, 1.55)                     # length, width, height of the ego, metres
 LIDAR_ON_NOVATEL = (0.3, 0.0)                      # ego LiDAR x, y in the NovAtel (box-centre) frame, metres

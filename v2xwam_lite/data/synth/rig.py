@@ -111,7 +111,7 @@ def calibration_errors(rng: np.random.Generator, n: int, fraction: float) -> lis
 
 def written_infra_calib(true_inf_to_world: Transform3D, veh_lidar_to_world: Transform3D, offset,
                         error=None) -> Transform3D:
-    """The virtuallidar_to_world to write so that chain + offset gives the truth (format doc 4.4).
+    """The virtuallidar_to_world that makes chain + offset the truth (docs/V2X_SEQ_SPD_FORMAT.md section 4.4).
 
     ``T_world->veh(T_written p) + [dx, dy, 0] = T_world->veh(T_true p)`` requires shifting
     the true transform by ``-R_veh->world [dx, dy, 0]``. An injected ``error`` (dx, dy, dyaw)
