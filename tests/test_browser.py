@@ -1,7 +1,9 @@
 """JupyterLab in a real browser: two interactive notebooks run and their sliders redraw the figure.
 
-The test starts ``jupyter lab`` with this interpreter on 127.0.0.1 (a free port, no token) with
-temporary root, config, data, runtime, settings and workspace folders. The notebooks under test
+The test starts ``jupyter lab`` with this interpreter on 127.0.0.1 (a free port, a random token
+that every request and the browser's first URL carry, so no other local user can run code through
+it; ``allow_root`` only where the test runs as root) with temporary root, config, data, runtime,
+settings and workspace folders. The notebooks under test
 are copied into that root, so the stored notebooks are never saved over. Headless Chromium (found
 on PATH as ``chromium``, or the executable named by ``V2XWAM_CHROMIUM``), driven by Playwright,
 opens each notebook, clears the stored outputs, runs all cells from the Run menu, checks that
@@ -18,6 +20,7 @@ import io
 import json
 import os
 import re
+import secrets
 import shutil
 import socket
 import subprocess
@@ -29,8 +32,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-pytestmark = pytest.mark.slow  # starts JupyterLab and Chromium and runs notebooks in them
 
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "tests" / "output" / "browser"
@@ -98,23 +99,33 @@ def _lab_env(home: Path) -> dict:
     return env
 
 
-def _start_lab(root: Path, home: Path, port: int) -> subprocess.Popen:
+def _start_lab(root: Path, home: Path, port: int) -> tuple[subprocess.Popen, str]:
+    """Start JupyterLab with a fresh random token; returns (process, token)."""
+    token = secrets.token_hex(32)
     cmd = [sys.executable, "-m", "jupyterlab", "--no-browser", "--ServerApp.ip=127.0.0.1",
-           f"--ServerApp.port={port}", "--ServerApp.port_retries=0", "--IdentityProvider.token=",
-           "--ServerApp.password=", "--ServerApp.allow_root=True", f"--ServerApp.root_dir={root}"]
+           f"--ServerApp.port={port}", "--ServerApp.port_retries=0", f"--IdentityProvider.token={token}",
+           "--ServerApp.password=", f"--ServerApp.root_dir={root}"]
+    if hasattr(os, "geteuid") and os.geteuid() == 0:  # JupyterLab refuses to run as root without it
+        cmd.append("--ServerApp.allow_root=True")
     log = open(home / "server.log", "ab")
     try:
         return subprocess.Popen(cmd, env=_lab_env(home), stdout=log, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, start_new_session=True)
+                                stdin=subprocess.DEVNULL, start_new_session=True), token
     finally:
         log.close()
+
+
+def _get(url: str, token: str, timeout: float):
+    """GET ``url`` with the server's token (the Authorization header JupyterLab accepts)."""
+    return urllib.request.urlopen(urllib.request.Request(url, headers={"Authorization": f"token {token}"}),
+                                  timeout=timeout)
 
 
 def _log_tail(home: Path, n: int = 3000) -> str:
     return (home / "server.log").read_text(errors="replace")[-n:]
 
 
-def _wait_for_server(proc: subprocess.Popen, url: str, home: Path) -> bool:
+def _wait_for_server(proc: subprocess.Popen, url: str, token: str, home: Path) -> bool:
     """Poll ``api/status`` until it answers (True) or the server exits (False).
 
     Raises TimeoutError after SERVER_START_S.
@@ -124,7 +135,7 @@ def _wait_for_server(proc: subprocess.Popen, url: str, home: Path) -> bool:
         if proc.poll() is not None:
             return False
         try:
-            with urllib.request.urlopen(url + "api/status", timeout=5) as r:
+            with _get(url + "api/status", token, timeout=5) as r:
                 if r.status == 200:
                     return True
         except (urllib.error.URLError, OSError):
@@ -147,7 +158,7 @@ def _stop(proc: subprocess.Popen) -> None:
 
 @pytest.fixture(scope="module")
 def lab(browser, tmp_path_factory):
-    """A running JupyterLab serving copies of the notebooks under test: dict url, home, proc."""
+    """A running JupyterLab serving copies of the notebooks under test: dict url, token, home, proc."""
     home = tmp_path_factory.mktemp("jupyter")
     root = home / "root"
     root.mkdir()
@@ -156,10 +167,10 @@ def lab(browser, tmp_path_factory):
     for attempt in range(3):  # the free port can be taken between choosing and binding it
         port = _free_port()
         url = f"http://127.0.0.1:{port}/"
-        proc = _start_lab(root, home, port)
+        proc, token = _start_lab(root, home, port)
         try:
-            if _wait_for_server(proc, url, home):
-                yield {"url": url, "home": home, "proc": proc}
+            if _wait_for_server(proc, url, token, home):
+                yield {"url": url, "token": token, "home": home, "proc": proc}
                 return
         finally:
             _stop(proc)
@@ -167,7 +178,7 @@ def lab(browser, tmp_path_factory):
 
 
 def _api(lab: dict, path: str):
-    with urllib.request.urlopen(lab["url"] + path, timeout=10) as r:
+    with _get(lab["url"] + path, lab["token"], timeout=10) as r:
         return json.load(r)
 
 
@@ -224,9 +235,9 @@ def _wait_for_kernel(page) -> None:
     raise TimeoutError(f"the notebook's kernel was not idle within {SERVER_START_S:.0f} s")
 
 
-def _open_and_run_all(page, url: str, notebook: str) -> None:
-    """Open the notebook, clear its stored outputs and run all cells from the Run menu."""
-    page.goto(f"{url}lab/tree/{notebook}?reset", wait_until="domcontentloaded")
+def _open_and_run_all(page, lab: dict, notebook: str) -> None:
+    """Open the notebook (the token in the URL logs the page in), clear its outputs, run all cells."""
+    page.goto(f"{lab['url']}lab/tree/{notebook}?reset&token={lab['token']}", wait_until="domcontentloaded")
     page.wait_for_selector(".jp-Notebook .jp-Cell", timeout=SERVER_START_S * 1000)
     _wait_for_kernel(page)
     _menu(page, "Edit", "Clear Outputs of All Cells")
@@ -309,7 +320,32 @@ def _move_slider(page, label: str, stem: str) -> dict:
             "changed": _changed_fraction(before, after)}
 
 
-# --------------------------------------------------------------------------- the test
+# --------------------------------------------------------------------------- the tests
+def test_lab_server_is_started_with_a_fresh_random_token(tmp_path, monkeypatch):
+    started = []
+
+    class Recorder:
+        def __init__(self, cmd, **kwargs):
+            started.append(cmd)
+
+    monkeypatch.setattr(subprocess, "Popen", Recorder)
+    (_, first), (_, second) = _start_lab(tmp_path, tmp_path, 8888), _start_lab(tmp_path, tmp_path, 8888)
+    option = "--IdentityProvider.token="
+    tokens = [next(a.removeprefix(option) for a in cmd if a.startswith(option)) for cmd in started]
+    assert tokens == [first, second] and first != second
+    assert all(re.fullmatch(r"[0-9a-f]{64}", t) for t in tokens)              # 256 random bits each
+    assert ("--ServerApp.allow_root=True" in started[0]) == (os.geteuid() == 0)
+
+
+@pytest.mark.slow
+def test_lab_server_refuses_requests_without_the_token(lab):
+    with pytest.raises(urllib.error.HTTPError) as err:
+        urllib.request.urlopen(lab["url"] + "api/sessions", timeout=10)
+    assert err.value.code == 403
+    assert isinstance(_api(lab, "api/sessions"), list)
+
+
+@pytest.mark.slow  # starts JupyterLab and Chromium and runs notebooks in them
 @pytest.mark.parametrize("notebook", list(CASES))
 def test_notebook_slider_redraws_the_figure_in_jupyterlab(lab, browser, notebook):
     specs = _api(lab, "api/kernelspecs")["kernelspecs"]
@@ -322,7 +358,7 @@ def test_notebook_slider_redraws_the_figure_in_jupyterlab(lab, browser, notebook
     page.on("console", lambda m: console.append(f"{m.type}: {m.text}"))
     page.on("pageerror", lambda e: console.append(f"pageerror: {e}"))
     try:
-        _open_and_run_all(page, lab["url"], notebook)
+        _open_and_run_all(page, lab, notebook)
         errors = _cell_errors(page)
         assert not errors, f"{notebook} shows errors:\n" + "\n".join(errors)
         assert not _unexecuted_cells(page), f"{notebook}: code cells {_unexecuted_cells(page)} did not run"
@@ -345,6 +381,7 @@ def test_notebook_slider_redraws_the_figure_in_jupyterlab(lab, browser, notebook
         "JupyterLab ran the notebook in another environment's kernel")
 
 
+@pytest.mark.slow
 def test_a_failing_cell_is_reported_and_stops_the_run(lab, browser):
     import nbformat
 
@@ -356,7 +393,7 @@ def test_a_failing_cell_is_reported_and_stops_the_run(lab, browser):
     context = browser.new_context(viewport={"width": 1400, "height": 1000})
     try:
         page = context.new_page()
-        _open_and_run_all(page, lab["url"], "failing.ipynb")
+        _open_and_run_all(page, lab, "failing.ipynb")
         errors, unexecuted = _cell_errors(page), _unexecuted_cells(page)
     finally:
         context.close()

@@ -224,3 +224,51 @@ def test_pypcd4_reads_every_shipped_cloud():
     for path in paths:
         theirs = PointCloud.from_path(path).numpy(FIELDS).astype(np.float32)
         assert np.array_equal(theirs, read_pcd(path)), path
+
+
+def _no_decoding(monkeypatch):
+    """Make any LZF decoding fail the test: the size checks must come before it."""
+    def refuse(*args, **kwargs):
+        raise AssertionError("the LZF stream was decoded before its declared size was checked")
+
+    monkeypatch.setattr(pcd, "_c_lzf_decompress", refuse)
+    monkeypatch.setattr(pcd, "lzf_decompress", refuse)
+
+
+@pytest.mark.parametrize("points, usize", [(2, 0xFFFFFFFF),                  # 4 GiB declared for 2 points
+                                           ((1 << 28) - 1, ((1 << 28) - 1) * 16)])  # and for 268 M points
+def test_binary_compressed_sizes_are_checked_before_decoding(tmp_path, monkeypatch, points, usize):
+    block = np.arange(8, dtype="<f4").tobytes()                  # 2 points x 4 fields, column-wise
+    stream = lzf_compress(block)
+    path = tmp_path / "huge.pcd"
+    path.write_bytes(_header(list(FIELDS), [4] * 4, ["F"] * 4, points, "binary_compressed")
+                     + struct.pack("<II", len(stream), usize) + stream)
+    _no_decoding(monkeypatch)
+    with pytest.raises(ValueError, match=_named(path) + f".*binary_compressed.*{usize}"):
+        read_pcd(path)
+
+
+def test_points_that_disagree_with_width_times_height_name_the_file(tmp_path):
+    path = tmp_path / "wh.pcd"
+    path.write_bytes(_header(["x", "y", "z"], [4, 4, 4], ["F", "F", "F"], 3, "ascii").replace(
+        b"POINTS 3", b"POINTS 2") + b"1 2 3\n4 5 6\n")
+    with pytest.raises(ValueError, match=_named(path) + r".*POINTS 2.*WIDTH 3 x HEIGHT 1"):
+        read_pcd(path)
+
+
+@pytest.mark.parametrize("fields", [["x", "y", "z", "x"], ["x", "y", "z", "intensity", "Intensity"]])
+def test_a_field_named_twice_names_the_file_and_field(tmp_path, fields):
+    path = tmp_path / "twice.pcd"
+    row = " ".join(["1"] * len(fields))
+    head = _header(fields, [4] * len(fields), ["F"] * len(fields), 1, "ascii")
+    path.write_bytes(head + f"{row}\n".encode())
+    with pytest.raises(ValueError, match=_named(path) + f".*{fields[-1].lower()!r}.*twice"):
+        read_pcd(path)
+
+
+def test_a_count_too_large_for_any_record_names_the_file(tmp_path):
+    path = tmp_path / "count.pcd"
+    path.write_bytes(_header(["x", "y", "z", "ring"], [4, 4, 4, 4], ["F", "F", "F", "F"], 1, "ascii",
+                             counts=[1, 1, 1, 1 << 32]) + b"1 2 3 4\n")
+    with pytest.raises(ValueError, match=_named(path) + ".*'ring'.*COUNT 4294967296"):
+        read_pcd(path)

@@ -1,7 +1,7 @@
 """V2X-Seq-SPD reader and writer.
 
 The hand-made folder below is written with json.dump straight from the format document
-(V2X_SEQ_SPD_FORMAT.md), not through SPDWriter, so reader and writer are checked
+(docs/V2X_SEQ_SPD_FORMAT.md), not through SPDWriter, so reader and writer are checked
 against the document independently.
 """
 import json
@@ -451,3 +451,166 @@ def test_split_file_given_by_path(spd, tmp_path):
     assert lay.split_sequences("val") == []
     with pytest.raises(FileNotFoundError, match=re.escape(str(tmp_path / "absent.json"))):
         SPDLayout(spd, split_file=tmp_path / "absent.json")
+
+
+# --------------------------------------------------------------------------- bad values, paths, encodings
+def _edit_record(path, index, **changes):
+    recs = json.loads(path.read_text())
+    recs[index].update(changes)
+    _dump(path, recs)
+    return recs
+
+
+@pytest.mark.parametrize("value", [float("inf"), -float("inf"), float("nan"), 2.5, -1, 0, True, "3 frames",
+                                   [3]])
+def test_num_frames_that_is_not_a_positive_whole_number_names_file_frame_and_key(spd, value):
+    path = spd / "vehicle-side/data_info.json"
+    _edit_record(path, 1, num_frames=value)  # json.dumps writes inf as the token Infinity
+    with pytest.raises(ValueError, match=re.escape(f"{path}: frame 000001 key 'num_frames'")):
+        SPDLayout(spd)
+
+
+def test_num_frames_given_as_a_whole_float_or_digit_string_is_read(spd):
+    path = spd / "vehicle-side/data_info.json"
+    _edit_record(path, 1, num_frames=3.0)
+    _edit_record(path, 2, num_frames=" 3")
+    lay = SPDLayout(spd)
+    assert [lay.vehicle[f]["num_frames"] for f in ("000000", "000001", "000002")] == [3, 3, 3]
+
+
+@pytest.mark.parametrize("value", [None, "0000", {"0000": 1}, 7, [0], ["0000", None]])
+def test_split_whose_sequence_list_has_the_wrong_type_names_the_split_and_key(spd, value):
+    path = spd / "cooperative-split-data-spd.json"
+    _dump(path, {"batch_split": {"train": value, "val": ["0003"]}})
+    lay = SPDLayout(spd)
+    with pytest.raises(ValueError, match=re.escape(f"{path}: key 'batch_split.train")):
+        lay.split_sequences("train")
+    assert lay.split_sequences("val") == []                  # the other split is still read
+
+
+@pytest.mark.parametrize("rotation", [[[1.0, 0.5, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],    # shear, det 1
+                                      [[2.0, 0.0, 0.0], [0.0, 0.5, 0.0], [0.0, 0.0, 1.0]]])   # scale, det 1
+def test_pose_calibration_with_determinant_one_that_is_not_a_rotation(spd, rotation):
+    path = spd / "vehicle-side/calib/novatel_to_world/000000.json"
+    _dump(path, {"rotation": rotation, "translation": [100.0, 200.0, 10.0]})
+    assert np.linalg.det(rotation) == pytest.approx(1.0)
+    with pytest.raises(ValueError,
+                       match=re.escape(f"{path}: key 'rotation' is not a rotation (not orthonormal")):
+        SPDLayout(spd).vehicle_lidar_to_world("000000")
+
+
+def test_pose_calibration_rounded_to_four_decimals_is_accepted(spd):
+    c, s = math.cos(0.3), math.sin(0.3)
+    rounded = [[round(c, 4), round(-s, 4), 0.0], [round(s, 4), round(c, 4), 0.0], [0.0, 0.0, 1.0]]
+    _dump(spd / "vehicle-side/calib/novatel_to_world/000000.json",
+          {"rotation": rounded, "translation": [0.0, 0.0, 0.0]})
+    T = SPDLayout(spd).vehicle_lidar_to_world("000000")
+    np.testing.assert_allclose(T.R, rounded, atol=0)
+
+
+@pytest.mark.parametrize("key, value", [
+    ("pointcloud_path", "../../outside.pcd"),
+    ("calib_novatel_to_world_path", "calib/../../../outside.json"),
+    ("image_path", "..\\..\\outside.jpg"),
+    ("label_lidar_std_path", "ABSOLUTE"),
+])
+def test_data_info_path_outside_the_dataset_folder_is_refused(spd, key, value):
+    outside = spd.parent / "outside.pcd"
+    outside.write_bytes((spd / "vehicle-side/velodyne/000000.pcd").read_bytes())   # there is a file to read
+    value = str(outside) if value == "ABSOLUTE" else value
+    path = spd / "vehicle-side/data_info.json"
+    _edit_record(path, 0, **{key: value})
+    with pytest.raises(ValueError, match=re.escape(f"{path}: frame 000000 key '{key}'") + ".*outside"):
+        SPDLayout(spd)
+
+
+@pytest.mark.parametrize("key, value", [("intersection_loc", "../../outside"), ("sequence_id", "../0000"),
+                                        ("sequence_id", "/tmp/0000")])
+def test_names_that_become_file_names_must_not_hold_path_separators(spd, key, value):
+    path = spd / "vehicle-side/data_info.json"
+    _edit_record(path, 0, **{key: value})
+    with pytest.raises(ValueError, match=re.escape(f"{path}: frame 000000 key '{key}'")):
+        SPDLayout(spd)
+
+
+def test_cooperative_frame_id_with_a_path_separator_is_refused(spd):
+    path = spd / "cooperative/data_info.json"
+    _edit_record(path, 1, vehicle_frame="../../000001")
+    with pytest.raises(ValueError, match=re.escape(f"{path}: entry 1 key 'vehicle_frame'")):
+        SPDLayout(spd)
+
+
+@pytest.mark.parametrize("dims", [{"l": 1e9, "w": 1.8, "h": 1.5}, {"l": 4.4, "w": 60.0, "h": 1.5},
+                                  {"l": 4.4, "w": 1.8, "h": 51.0}])
+def test_box_larger_than_any_road_object_is_refused(spd, dims):
+    path = spd / "cooperative/label/000000.json"
+    _dump(path, [_label("002762", 18.0, **{"3d_dimensions": dims})])
+    name = next(n for n in "lwh" if dims[n] > 50)
+    with pytest.raises(ValueError,
+                       match=re.escape(f"{path}: object 0: key '3d_dimensions.{name}'") + ".*50 m"):
+        SPDLayout(spd).labels("cooperative", "000000")
+
+
+@pytest.mark.parametrize("text", [str(T0 + 100_000)[:-1] + "\u00b2",                    # superscript two
+                                  "\u0661\u0666\u0662\u0666\u0661\u0665\u0665\u0661\u0662\u0662\u0661"
+                                  "\u0660\u0660\u0660\u0660\u0660"])                    # Arabic-Indic digits
+def test_timestamp_with_non_ascii_digits_names_file_frame_and_key(spd, text):
+    path = spd / "vehicle-side/data_info.json"
+    _edit_record(path, 1, pointcloud_timestamp=text)
+    with pytest.raises(ValueError, match=re.escape(f"{path}: frame 000001 key 'pointcloud_timestamp'")):
+        SPDLayout(spd)
+
+
+def test_frame_id_with_a_non_ascii_digit_names_the_file(spd):
+    path = spd / "vehicle-side/data_info.json"
+    _edit_record(path, 1, frame_id="00000\u00b2")
+    with pytest.raises(ValueError, match=re.escape(f"{path}: entry 1 key 'frame_id'") + ".*ASCII"):
+        SPDLayout(spd)
+
+
+def test_utf16_data_info_and_latin1_label_name_the_file(spd):
+    path = spd / "vehicle-side/data_info.json"
+    path.write_text(path.read_text(), encoding="utf-16")
+    with pytest.raises(ValueError, match=re.escape(str(path)) + ": .*UTF-16.*UTF-8"):
+        SPDLayout(spd)
+    make_spd(spd)
+    label = spd / "vehicle-side/label/lidar/000000.json"
+    label.write_bytes(label.read_bytes().replace(b'"Car"', '"Caf\u00e9"'.encode("latin-1")))
+    with pytest.raises(ValueError, match=re.escape(str(label)) + ": not UTF-8"):
+        SPDLayout(spd).labels("vehicle", "000000")
+
+
+def test_json_nested_too_deeply_names_the_file(spd):
+    path = spd / "vehicle-side/label/lidar/000000.json"
+    path.write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(ValueError, match=re.escape(str(path)) + ": .*nested"):
+        SPDLayout(spd).labels("vehicle", "000000")
+
+
+def test_json_object_with_a_repeated_key_names_file_and_key(spd):
+    path = spd / "vehicle-side/calib/novatel_to_world/000000.json"
+    path.write_text(f'{{"rotation": {json.dumps(EYE)}, "translation": [0, 0, 0], '
+                    f'"rotation": {json.dumps(ROT90)}}}')
+    with pytest.raises(ValueError, match=re.escape(f"{path}: key 'rotation' appears twice")):
+        SPDLayout(spd).vehicle_lidar_to_world("000000")
+
+
+@pytest.mark.parametrize("value", [None, 5, ["Car"], ""])
+def test_label_type_that_is_not_a_class_name_names_file_and_key(spd, value):
+    path = spd / "vehicle-side/label/lidar/000000.json"
+    _dump(path, [_label("004211", 18.0, type=value)])
+    with pytest.raises(ValueError, match=re.escape(f"{path}: object 0: key 'type'")):
+        SPDLayout(spd).labels("vehicle", "000000")
+
+
+def test_true_or_false_where_a_number_belongs_names_file_and_key(spd):
+    label = spd / "vehicle-side/label/lidar/000000.json"
+    _dump(label, [_label("004211", 18.0, **{"3d_dimensions": {"l": True, "w": 1.8, "h": 1.5}})])
+    with pytest.raises(ValueError, match=re.escape(f"{label}: object 0: key '3d_dimensions.l'") + ".*True"):
+        SPDLayout(spd).labels("vehicle", "000000")
+    coop = spd / "cooperative/data_info.json"
+    recs = json.loads(coop.read_text())
+    recs[0]["system_error_offset"]["delta_x"] = False
+    _dump(coop, recs)
+    with pytest.raises(ValueError, match=re.escape(f"{coop}: entry 0 key 'system_error_offset.delta_x'")):
+        SPDLayout(spd)

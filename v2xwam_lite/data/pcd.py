@@ -1,7 +1,7 @@
 """PCD v0.7 point clouds: read and write ``ascii``, ``binary`` and ``binary_compressed``.
 
 The V2X-Seq-SPD point clouds are PCD files with fields ``x y z intensity``
-(V2X_SEQ_SPD_FORMAT.md section 6). This module reads any field order, extra fields and the
+(docs/V2X_SEQ_SPD_FORMAT.md section 6). This module reads any field order, extra fields and the
 types the PCD format defines (``F`` of size 4 or 8, ``U``/``I`` of size 1, 2, 4 or 8), and
 drops rows holding NaN. It writes ``x y z intensity`` as ``F`` size 4 (float32), intensity on
 the 0-255 scale of the real dataset, as PCL, Open3D and pypcd4 read them.
@@ -13,6 +13,13 @@ bytes, about 30x sooner for a 20k-point cloud; a stream it refuses is decoded ag
 that the error says what is wrong. ``binary_compressed`` stores the fields
 column-wise (every x, then every y, ...), LZF-compresses that block and writes
 ``compressed_size uncompressed_size`` (two little-endian uint32) before it.
+
+Nothing is allocated from a size the file states before that size is checked against the
+file: ``uncompressed_size`` must equal POINTS x the record size (what PCL, pypcd4 and
+:func:`write_pcd` write), LZF expands at most :data:`LZF_MAX_RATIO` = 88 times (a 3-byte back
+reference yields 264 bytes), and no cloud decodes to more than :data:`MAX_DECODED_BYTES` (1 GiB,
+67 M points of 16 bytes; a LiDAR sweep of the dataset holds about 10^5 points). POINTS must
+equal WIDTH x HEIGHT, and a field that is read (x, y, z, intensity) may appear once.
 """
 from __future__ import annotations
 
@@ -37,6 +44,9 @@ _TYPES = {("F", 4): "<f4", ("F", 8): "<f8",
 _MAX_LIT = 32
 _MAX_OFF = 1 << 13
 _MAX_REF = (1 << 8) + (1 << 3)
+LZF_MAX_RATIO = (_MAX_REF + 1) // 3    # 88: the most bytes one compressed byte decodes to
+MAX_DECODED_BYTES = 1 << 30            # the largest binary_compressed block read (see the module docstring)
+_READ_FIELDS = ("x", "y", "z", "intensity")
 
 
 # --------------------------------------------------------------------------- LZF
@@ -309,13 +319,30 @@ def _parse_fields(header: dict, path) -> tuple[list[str], np.dtype, list[int], i
             raise ValueError(f"{path}: unsupported PCD field {name!r}: TYPE {t} SIZE {s}")
         if c < 1:
             raise ValueError(f"{path}: PCD field {name!r} has COUNT {c}")
+        try:
+            np.dtype((_TYPES[(t, s)], (c,)))
+        except (ValueError, TypeError, OverflowError):
+            raise ValueError(f"{path}: PCD field {name!r} has COUNT {c}, too many values for one "
+                             "record") from None
         formats.append((_TYPES[(t, s)], (c,)) if c > 1 else _TYPES[(t, s)])
-    dtype = np.dtype({"names": [f"f{k}" for k in range(len(names))], "formats": formats})
+    seen: set = set()
+    for name in names:
+        if name.lower() in _READ_FIELDS and name.lower() in seen:
+            raise ValueError(f"{path}: garbled PCD header (field {name.lower()!r} appears twice in FIELDS "
+                             f"{' '.join(names)})")
+        seen.add(name.lower())
+    try:
+        dtype = np.dtype({"names": [f"f{k}" for k in range(len(names))], "formats": formats})
+    except (ValueError, TypeError, OverflowError) as err:
+        raise ValueError(f"{path}: garbled PCD header (no record type for these fields: {err})") from None
     width = _ints(header, "WIDTH", path)[0] if header.get("WIDTH") else None
     height = _ints(header, "HEIGHT", path, default=[1])[0]
     points = _ints(header, "POINTS", path, default=[(width or 0) * height])[0]
     if points < 0:
         raise ValueError(f"{path}: garbled PCD header (POINTS {points})")
+    if width is not None and points != width * height:
+        raise ValueError(f"{path}: garbled PCD header (POINTS {points} is not WIDTH {width} x "
+                         f"HEIGHT {height})")
     encoding = header["DATA"][0].lower() if header["DATA"] else ""
     return names, dtype, counts, points, encoding
 
@@ -358,6 +385,15 @@ def _decode_compressed(body: bytes, dtype: np.dtype, npts: int, path) -> dict[in
     need = npts * dtype.itemsize
     if usize < need:
         raise ValueError(f"{path}: binary_compressed size {usize} is less than {need} for {npts} points")
+    if usize > need:
+        raise ValueError(f"{path}: binary_compressed size {usize} is more than the {need} bytes of {npts} "
+                         f"points of {dtype.itemsize} bytes")
+    if usize > MAX_DECODED_BYTES:
+        raise ValueError(f"{path}: binary_compressed size {usize} is more than the {MAX_DECODED_BYTES} bytes "
+                         "this reader decodes")
+    if usize > LZF_MAX_RATIO * csize:
+        raise ValueError(f"{path}: binary_compressed size {usize} cannot come from {csize} compressed bytes "
+                         f"(LZF expands at most {LZF_MAX_RATIO} times)")
     try:
         raw = _fast_lzf_decompress(body[8:8 + csize], usize)
     except ValueError as err:

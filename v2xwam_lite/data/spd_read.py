@@ -1,6 +1,6 @@
 """V2X-Seq-SPD on-disk layout, read side: :class:`SPDLayout` and the records it returns.
 
-The reader follows /work/shared/V2X_SEQ_SPD_FORMAT.md and is used unchanged for the real
+The reader follows docs/V2X_SEQ_SPD_FORMAT.md and is used unchanged for the real
 dataset and for the synthetic scenes the simulator writes through
 :class:`~v2xwam_lite.data.spd_write.SPDWriter`.
 
@@ -18,14 +18,33 @@ Conventions (format doc sections 4-5):
   ``rotation`` the yaw about +z, ``3d_dimensions`` keyed by name (l along the heading).
 * Timestamps are strings of integer microseconds; :meth:`SPDLayout.timestamp` returns seconds.
 
-Every error names the file and, where there is one, the key.
+What the reader refuses (every error names the file and, where there is one, the key):
+
+* JSON that is not UTF-8, nested deeper than Python's recursion limit, or has an object with a
+  repeated key; a JSON ``true``/``false`` where a number belongs.
+* A ``*_path`` in data_info.json that is absolute or holds a ``..`` part (or a backslash): every
+  file the dataset names lies under its side folder. Frame, sequence and map names (they become
+  file names: labels, maps, cache entries) must be printable ASCII without ``/`` or ``\\``.
+* Timestamps that are not ASCII digits (``"²"`` and other Unicode digits included); a
+  ``num_frames`` that is not a positive whole number; a split list that is not a list of
+  sequence id strings.
+* A pose rotation (``lidar_to_novatel``, ``novatel_to_world``, ``virtuallidar_to_world``) that
+  is not orthonormal. Accepted: ``max |R^T R - I| <= ORTHONORMAL_TOL`` (0.01, a scale or shear
+  error under 1 %, i.e. under 1 m at 100 m; rounded real calibration values sit far below) and
+  determinant +1. Camera extrinsics keep the determinant check only: the real dataset's
+  ``virtuallidar_to_camera`` comes from a secondary calibration fitted without the orthogonality
+  constraint (as the dataset's authors state), and it maps points into the image, where any
+  3 x 3 is a valid projection.
+* A box dimension above ``MAX_BOX_SIZE_M`` (50 m: an articulated truck is about 25 m), or
+  negative, or not finite; a label ``type`` that is not a non-empty string.
 """
 from __future__ import annotations
 
+import codecs
 import json
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
+from pathlib import Path, PureWindowsPath
 
 import cv2
 import numpy as np
@@ -46,6 +65,10 @@ _REQUIRED = {"vehicle": ("frame_id", "sequence_id", "pointcloud_timestamp"),
 _TO_CAMERA_KEY = {"vehicle": "calib_lidar_to_camera_path",
                   "infrastructure": "calib_virtuallidar_to_camera_path"}
 _BOX_KEYS = ("token", "type", "track_id", "3d_dimensions", "3d_location", "rotation")
+_POSE_KEYS = ("calib_lidar_to_novatel_path", "calib_novatel_to_world_path",
+              "calib_virtuallidar_to_world_path")
+ORTHONORMAL_TOL = 1e-2   # max |R^T R - I| of a pose rotation (see the module docstring)
+MAX_BOX_SIZE_M = 50.0    # longest box side accepted, metres (see the module docstring)
 
 
 # --------------------------------------------------------------------------- records
@@ -111,19 +134,54 @@ class CoopPair:
 
 
 # --------------------------------------------------------------------------- small parsers
+def _digits(text: str) -> bool:
+    """Only ASCII 0-9 (``str.isdigit`` also takes "²" and other Unicode digits)."""
+    return text.isascii() and text.isdigit()
+
+
 def frame_key(frame_id: str):
     """Sort key of a frame id: numeric for digit strings, else lexical after them."""
-    return (0, int(frame_id), frame_id) if frame_id.isdigit() else (1, 0, frame_id)
+    return (0, int(frame_id), frame_id) if _digits(frame_id) else (1, 0, frame_id)
+
+
+class _RepeatedKey(ValueError):
+    """A JSON object holds a key twice (json.load would keep the last value silently)."""
+
+
+def _unique_keys(pairs: list) -> dict:
+    """``object_pairs_hook`` of :func:`_read_json`: the object, or _RepeatedKey naming the repeated key."""
+    out = dict(pairs)
+    if len(out) != len(pairs):
+        seen: set = set()
+        for key, _ in pairs:
+            if key in seen:
+                raise _RepeatedKey(key)
+            seen.add(key)
+    return out
 
 
 def _read_json(path: Path):
+    """A UTF-8 JSON file; every error names the file."""
     if not path.is_file():
         raise FileNotFoundError(f"{path} does not exist")
+    raw = path.read_bytes()
+    if raw.startswith((codecs.BOM_UTF16_LE, codecs.BOM_UTF16_BE)):
+        raise ValueError(f"{path}: UTF-16 text (it starts with the byte-order mark {raw[:2].hex()}); "
+                         "JSON files of the dataset are UTF-8: save it as UTF-8")
     try:
-        with open(path, encoding="utf-8") as f:
-            return json.load(f)
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise ValueError(f"{path}: not UTF-8 text (byte {err.start} is {raw[err.start:err.start + 1]!r}); "
+                         "save it as UTF-8") from None
+    try:
+        return json.loads(text, object_pairs_hook=_unique_keys)
     except json.JSONDecodeError as err:
         raise ValueError(f"{path}: invalid JSON ({err})") from None
+    except _RepeatedKey as err:
+        raise ValueError(f"{path}: key {err.args[0]!r} appears twice in one JSON object") from None
+    except RecursionError:
+        raise ValueError(f"{path}: JSON nested too deeply to read (deeper than Python's recursion "
+                         "limit)") from None
 
 
 def _micros(value, where: str) -> int:
@@ -131,13 +189,63 @@ def _micros(value, where: str) -> int:
     if isinstance(value, bool) or not isinstance(value, (str, int)):
         raise ValueError(f"{where}: timestamp must be a string of microseconds, got {value!r}")
     text = str(value).strip()
-    if not text.isdigit():
-        raise ValueError(f"{where}: timestamp must be a string of microseconds, got {value!r}")
+    if not _digits(text):
+        raise ValueError(f"{where}: timestamp must be a string of microseconds (ASCII digits), got {value!r}")
     return int(text)
 
 
+def _count(value, where: str) -> int:
+    """A positive whole number given as an int, a whole float or a string of ASCII digits."""
+    n = None
+    if isinstance(value, str) and _digits(value.strip()):
+        n = int(value.strip())
+    elif isinstance(value, float) and math.isfinite(value) and value.is_integer():
+        n = int(value)
+    elif isinstance(value, int) and not isinstance(value, bool):
+        n = value
+    if n is None or n < 1:
+        raise ValueError(f"{where} must be a positive whole number of frames, got {value!r}")
+    return n
+
+
+def _name(value, where: str, empty_ok: bool = False) -> str:
+    """A frame, sequence or map name: a string (or int) of printable ASCII without / or \\.
+
+    These names become file names (cooperative labels, maps, cache entries), so one must not
+    leave its folder. ``empty_ok``: "" is accepted (it names no file).
+    """
+    if isinstance(value, bool) or not isinstance(value, (str, int)):
+        raise ValueError(f"{where} must be a string, got {value!r}")
+    text = str(value)
+    if text == "" and empty_ok:
+        return text
+    if not text or not all(" " <= c <= "~" for c in text):
+        raise ValueError(f"{where}: {text!r} is not a name of printable ASCII characters")
+    if "/" in text or "\\" in text or text in (".", ".."):
+        raise ValueError(f"{where}: {text!r} is a path, not a name (it would point outside its folder)")
+    return text
+
+
+def _relative_path(value, where: str, folder: str) -> None:
+    """A data_info ``*_path``: relative to the side folder, with / separators and no ``..`` part.
+
+    Symbolic links inside the dataset are followed as the file system resolves them.
+    """
+    if not isinstance(value, str):
+        raise ValueError(f"{where} must be a path string relative to {folder}, got {value!r}")
+    problem = ("is absolute" if value.startswith("/") or PureWindowsPath(value).drive else
+               "holds a '..' part" if ".." in value.split("/") else
+               "holds a backslash" if "\\" in value else
+               "holds a NUL character" if "\0" in value else None)
+    if problem:
+        raise ValueError(f"{where}: {value!r} {problem}, so it can point outside {folder} (a path must be "
+                         f"relative to {folder}, with / separators and no '..')")
+
+
 def finite_number(value, where: str) -> float:
-    """A finite float, or a ValueError naming ``where``."""
+    """A finite float, or a ValueError naming ``where`` (a JSON true/false is not a number)."""
+    if isinstance(value, bool):
+        raise ValueError(f"{where}: expected a number, got {value!r}")
     try:
         out = float(value)
     except (TypeError, ValueError):
@@ -161,11 +269,12 @@ def finite_array(value, shapes: tuple, where: str) -> np.ndarray:
     return arr
 
 
-def _transform(obj, path: Path) -> Transform3D:
+def _transform(obj, path: Path, pose: bool = True) -> Transform3D:
     """A Transform3D from a calibration object (``transform`` wrapper optional).
 
     Accepts ``rotation`` 3x3 with ``translation`` 3x1, (3,) or 1x3, or a 12-value
-    ``Tr_velo_to_cam`` (3x4, row-major).
+    ``Tr_velo_to_cam`` (3x4, row-major). The rotation's determinant must be about +1; a pose
+    (``pose=True``) must also be orthonormal within :data:`ORTHONORMAL_TOL`.
     """
     prefix = ""
     if isinstance(obj, dict) and isinstance(obj.get("transform"), dict):
@@ -183,6 +292,11 @@ def _transform(obj, path: Path) -> Transform3D:
     det = np.linalg.det(R)
     if abs(det - 1.0) > 0.1:
         raise ValueError(f"{path}: key '{prefix}rotation' is not a rotation (determinant {det:.3f})")
+    off = float(np.abs(R.T @ R - np.eye(3)).max())
+    if pose and off > ORTHONORMAL_TOL:
+        raise ValueError(f"{path}: key '{prefix}rotation' is not a rotation (not orthonormal: "
+                         f"max |R^T R - I| = {off:.3g}, at most {ORTHONORMAL_TOL:g} accepted; "
+                         f"determinant {det:.3f})")
     return Transform3D.from_rt(R, t)
 
 
@@ -211,11 +325,21 @@ def _box(obj, where: str) -> Box3D:
     l, w, h = (finite_number(dims[n], f"{where}: key '3d_dimensions.{n}'") for n in "lwh")
     if min(l, w, h) < 0:
         raise ValueError(f"{where}: key '3d_dimensions' has a negative size {dims!r}")
+    for n, size in zip("lwh", (l, w, h)):
+        if size > MAX_BOX_SIZE_M:
+            raise ValueError(f"{where}: key '3d_dimensions.{n}' is {size:g} m, more than the "
+                             f"{MAX_BOX_SIZE_M:g} m that any road object stays under")
     x, y, z = (finite_number(loc[n], f"{where}: key '3d_location.{n}'") for n in "xyz")
     yaw = finite_number(obj["rotation"], f"{where}: key 'rotation'")
+    kind = obj["type"]
+    if not isinstance(kind, str) or not kind:
+        raise ValueError(f"{where}: key 'type' must be a class name string (Car, Pedestrian, ...), "
+                         f"got {kind!r}")
+    track = obj.get("track_id", "-1")
+    if isinstance(track, bool) or not isinstance(track, (str, int)):
+        raise ValueError(f"{where}: key 'track_id' must be a string, got {track!r}")
     extra = {k: v for k, v in obj.items() if k not in _BOX_KEYS}
-    return Box3D(str(obj["type"]), str(obj.get("track_id", "-1")), x, y, z, l, w, h, yaw,
-                 str(obj.get("token", "")), extra)
+    return Box3D(kind, str(track), x, y, z, l, w, h, yaw, str(obj.get("token", "")), extra)
 
 
 def _points2d(seq, where: str) -> np.ndarray:
@@ -372,18 +496,21 @@ class SPDLayout:
             fid = rec["frame_id"]
             if not isinstance(fid, str) or not fid:
                 raise ValueError(f"{path}: entry {k} key 'frame_id' must be a non-empty string, got {fid!r}")
+            _name(fid, f"{path}: entry {k} key 'frame_id'")
             if fid in out:
                 raise ValueError(f"{path}: frame_id {fid} appears twice")
-            rec = dict(rec, sequence_id=str(rec["sequence_id"]))
+            where = f"{path}: frame {fid} key"
+            rec = dict(rec, sequence_id=_name(rec["sequence_id"], f"{where} 'sequence_id'", empty_ok=True))
             for key in ("pointcloud_timestamp", "image_timestamp"):
                 if key in rec:
-                    _micros(rec[key], f"{path}: frame {fid} key '{key}'")
+                    _micros(rec[key], f"{where} '{key}'")
             if "num_frames" in rec:
-                try:
-                    rec["num_frames"] = int(rec["num_frames"])
-                except (TypeError, ValueError):
-                    raise ValueError(f"{path}: frame {fid} key 'num_frames' is not an integer: "
-                                     f"{rec['num_frames']!r}") from None
+                rec["num_frames"] = _count(rec["num_frames"], f"{where} 'num_frames'")
+            if rec.get("intersection_loc"):
+                _name(rec["intersection_loc"], f"{where} 'intersection_loc'")
+            for key, value in rec.items():
+                if key.endswith("_path"):
+                    _relative_path(value, f"{where} '{key}'", SIDE_DIRS[side])
             out[fid] = rec
         check_time_order(out, str(path))
         return out
@@ -396,8 +523,10 @@ class SPDLayout:
             if not isinstance(off, dict) or "delta_x" not in off or "delta_y" not in off:
                 raise ValueError(f"{path}: entry {k} key 'system_error_offset' must hold delta_x, delta_y")
             where = f"{path}: entry {k} key 'system_error_offset"
-            pair = CoopPair(str(rec["vehicle_frame"]), str(rec["infrastructure_frame"]),
-                            str(rec["vehicle_sequence"]), str(rec["infrastructure_sequence"]),
+            names = [_name(rec[key], f"{path}: entry {k} key '{key}'", empty_ok=True)
+                     for key in ("vehicle_frame", "infrastructure_frame", "vehicle_sequence",
+                                 "infrastructure_sequence")]
+            pair = CoopPair(*names,
                             (finite_number(off["delta_x"], where + ".delta_x'"),
                              finite_number(off["delta_y"], where + ".delta_y'")))
             if pair.vehicle_frame in out:
@@ -458,7 +587,7 @@ class SPDLayout:
         ck = (side, frame_id, key)
         if ck not in self._cache:
             path = self._file(side, frame_id, key)
-            self._cache[ck] = _transform(_read_json(path), path)
+            self._cache[ck] = _transform(_read_json(path), path, pose=key in _POSE_KEYS)
         return self._cache[ck]
 
     def vehicle_lidar_to_world(self, frame_id: str) -> Transform3D:
@@ -507,6 +636,7 @@ class SPDLayout:
         Duplicate track ids (format doc 5.3) are returned as stored.
         """
         if kind == "cooperative":
+            frame_id = _name(frame_id, f"{self.root / 'cooperative' / 'label'}: frame id")
             path = self.root / "cooperative" / "label" / f"{frame_id}.json"
         elif kind in SIDE_DIRS:
             path = self._file(kind, frame_id, "label_lidar_std_path")
@@ -523,7 +653,7 @@ class SPDLayout:
         if not name:
             raise ValueError(f"{self.root / 'maps'}: empty map name (the frame has no intersection_loc)")
         if name not in self._maps:
-            path = self.root / "maps" / f"{name}.json"
+            path = self.root / "maps" / f"{_name(name, str(self.root / 'maps') + ': map name')}.json"
             self._maps[name] = parse_map(_read_json(path), path)
         return self._maps[name]
 
@@ -549,4 +679,12 @@ class SPDLayout:
             raise ValueError(f"{path}: missing object key 'batch_split'")
         if split not in batch:
             raise KeyError(f"{path}: key 'batch_split' has no split {split!r} (has {sorted(batch)})")
-        return sorted(str(s) for s in batch[split] if str(s) in present)
+        seqs = batch[split]
+        if not isinstance(seqs, list):
+            raise ValueError(f"{path}: key 'batch_split.{split}' must be a list of sequence ids, "
+                             f"got {seqs!r:.80}")
+        for k, s in enumerate(seqs):
+            if not isinstance(s, str):
+                raise ValueError(f"{path}: key 'batch_split.{split}[{k}]' must be a sequence id string, "
+                                 f"got {s!r}")
+        return sorted(s for s in seqs if s in present)
