@@ -154,6 +154,7 @@ def _trainer(out):
                    _Samples(2, 9), out, collate_fn=collate, progress=False, checkpoint_every=2)
 
 
+@pytest.mark.slow  # trains three runs
 def test_kill_between_validation_and_its_checkpoint_keeps_each_log_row_once(tmp_path):
     torch.set_num_threads(1)
     straight = _trainer(tmp_path / "a")

@@ -1,6 +1,7 @@
 """Trainer: AdamW groups, warm-up + cosine, EMA, atomic checkpoints, bit-exact resume, DDP."""
 from __future__ import annotations
 
+import json
 import math
 import os
 import platform
@@ -19,7 +20,17 @@ from v2xwam_lite.data import collate
 from v2xwam_lite.evaluate import joint_criterion, model_from_checkpoint
 from v2xwam_lite.model.wam import V2XWAM
 from v2xwam_lite.runtime import ResumableSampler, flush_denormal, flushing_denormal, retain_freed_memory
-from v2xwam_lite.train import EMA, Trainer, WarmupCosine, build_optimizer, build_scheduler
+from v2xwam_lite.train import (
+    EMA,
+    NotResumableError,
+    ResumeMismatchError,
+    RunExistsError,
+    Trainer,
+    WarmupCosine,
+    build_optimizer,
+    build_scheduler,
+    train,
+)
 
 CFG = ModelConfig.tiny()
 
@@ -152,6 +163,7 @@ def test_training_flushes_subnormals_only_while_it_runs(tmp_path, monkeypatch):
     assert not flushing_denormal() and torch.tensor([1e-40]).mul(1.0).item() > 0.0
 
 
+@pytest.mark.slow  # trains
 def test_interrupted_and_resumed_run_ends_bit_identical(tmp_path):
     """3 steps per epoch; the run is killed at step 5 and resumed from step 4 (mid-epoch 2)."""
     torch.set_num_threads(1)
@@ -239,6 +251,7 @@ def test_two_process_ddp_matches_one_process_over_the_same_global_batch(tmp_path
     assert os.listdir(tmp_path / "ddp") and (tmp_path / "ddp" / "last.pt").is_file()
 
 
+@pytest.mark.slow  # trains
 def test_exported_half_precision_weights_load_like_the_full_checkpoint(tmp_path):
     _fit(tmp_path / "run", batch_size=4)
     full, _ = model_from_checkpoint(tmp_path / "run" / "last.pt")
@@ -269,3 +282,136 @@ def test_bf16_autocast_loss_stays_within_tolerance_of_float32():
         half, parts = total_loss(model(batch), batch)
     assert all(p.dtype == torch.float32 for p in model.parameters())           # master weights stay float32
     assert torch.isfinite(half) and half.item() == pytest.approx(full.item(), rel=1e-2)
+
+
+# --------------------------------------------------------------------------- run folders
+SHORT = TrainConfig.lite().replace(batch_size=2, max_steps=1, log_every=1)  # one step on spd_folder
+
+
+def _files(out) -> dict:
+    return {p.name: p.read_bytes() for p in sorted(out.iterdir()) if p.is_file()}
+
+
+def _old_run(out) -> dict:
+    """A finished 6-step run of the tiny model in ``out`` (best.pt, last.pt, both logs); its files."""
+    _trainer(out).fit()
+    return _files(out)
+
+
+@pytest.mark.slow  # trains
+def test_train_refuses_a_folder_that_holds_another_run(spd_folder, tmp_path):
+    out = tmp_path / "run"
+    before = _old_run(out)
+    with pytest.raises(RunExistsError) as err:
+        train(spd_folder, out, CFG, SHORT, val_split=None, progress=False)
+    text = str(err.value)
+    assert f"{out} already holds a training run" in text
+    assert "last.pt: step 6 of 6, model config tiny, written 2" in text and "best.pt: step " in text
+    assert f"resume={out / 'last.pt'}" in text and "overwrite=True" in text
+    assert _files(out) == before                             # nothing replaced, nothing appended
+
+
+@pytest.mark.slow  # trains
+def test_overwrite_replaces_the_old_runs_checkpoints_and_logs(spd_folder, tmp_path):
+    out = tmp_path / "run"
+    _old_run(out)
+    summary = train(spd_folder, out, CFG, SHORT, val_split=None, progress=False, overwrite=True)
+    assert summary["step"] == 1
+    assert [r["step"] for r in summary["trainer"].train_log.rows()] == [1]
+    assert len((out / "train_log.csv").read_text().splitlines()) == 2      # header and one row
+    assert not (out / "val_log.jsonl").exists() and not (out / "val_log.csv").exists()
+    assert load_checkpoint(out / "last.pt")["step"] == 1 and load_checkpoint(out / "best.pt")["step"] == 1
+
+
+def test_logs_of_a_run_without_checkpoint_are_replaced_not_appended_to(spd_folder, tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "train_log.jsonl").write_text("".join(json.dumps({"step": s, "loss": 9.0}) + "\n" for s in (1, 2)))
+    (out / "train_log.csv").write_text("step,loss\n1,9.0\n2,9.0\n")
+    summary = train(spd_folder, out, CFG, SHORT, val_split=None, progress=False)
+    rows = summary["trainer"].train_log.rows()
+    assert [r["step"] for r in rows] == [1] and rows[0]["loss"] != 9.0
+    assert len((out / "train_log.csv").read_text().splitlines()) == 2
+
+
+@pytest.mark.slow  # trains
+def test_resume_from_another_folder_into_a_run_folder_is_refused(spd_folder, tmp_path):
+    train(spd_folder, tmp_path / "a", CFG, SHORT, val_split=None, progress=False)
+    before = _old_run(tmp_path / "b")
+    with pytest.raises(RunExistsError, match="last.pt: step 6 of 6"):
+        train(spd_folder, tmp_path / "b", resume=tmp_path / "a" / "last.pt", val_split=None, progress=False)
+    assert _files(tmp_path / "b") == before
+
+
+# --------------------------------------------------------------------------- resume rules
+@pytest.fixture
+def interrupted(tmp_path):
+    """A 6-step run stopped after step 3, its last.pt written at step 2 (``_trainer`` settings)."""
+    _trainer(tmp_path / "run", checkpoint_every=2).fit(stop_after=3)
+    return tmp_path / "run" / "last.pt"
+
+
+TC = TrainConfig(batch_size=2, epochs=2, log_every=1, seed=1)       # the recipe of _trainer
+
+
+@pytest.mark.slow  # each case trains (interrupted)
+@pytest.mark.parametrize("model, tc, aug, shown", [
+    (CFG, TC.replace(lr=1e-3), AugmentConfig(), ["train.lr: stored 0.0002, requested 0.001"]),
+    (CFG, TC.replace(seed=4, warmup_frac=0.5), AugmentConfig(),
+     ["train.warmup_frac: stored 0.06, requested 0.5", "train.seed: stored 1, requested 4"]),
+    (CFG.replace(tau_c=0.25), TC, AugmentConfig(), ["model.tau_c: stored 0.5, requested 0.25"]),
+    (CFG, TC, None, ["augment: stored on, requested off"]),
+    (CFG, TC.replace(batch_size=3), AugmentConfig(), ["train.batch_size: stored 2, requested 3",
+                                                      "total_steps: stored 6, requested 4"]),
+    (CFG, TC.replace(epochs=3), AugmentConfig(), ["train.epochs: stored 2, requested 3",
+                                                  "total_steps: stored 6, requested 9"]),
+])
+def test_resume_with_settings_that_change_the_run_names_each_and_stops(interrupted, model, tc, aug, shown):
+    before = interrupted.read_bytes()
+    t = Trainer(model, tc, BatchDataset(6), BatchDataset(2, seed=9), interrupted.parent, aug_cfg=aug,
+                collate_fn=collate, progress=False)
+    with pytest.raises(ResumeMismatchError) as err:
+        t.fit(resume=interrupted)
+    assert all(s in str(err.value) for s in shown), str(err.value)
+    assert [k for k, _, _ in err.value.differences] == [s.split(":")[0] for s in shown]
+    assert t.step == 0 and interrupted.read_bytes() == before
+
+
+@pytest.mark.slow  # trains
+def test_resume_may_change_what_decides_when_to_stop_and_what_is_logged(interrupted, tmp_path):
+    """patience, log_every, and epochs under a max_steps cap that keeps 6 steps: same weights as straight."""
+    torch.set_num_threads(1)
+    straight = _trainer(tmp_path / "straight")
+    straight.fit()
+    tc = TC.replace(epochs=5, max_steps=6, patience=20, log_every=2)
+    resumed = Trainer(CFG, tc, BatchDataset(6), BatchDataset(2, seed=9), interrupted.parent,
+                      collate_fn=collate, progress=False)
+    resumed.fit(resume=interrupted)
+    assert resumed.step == 6 and _same_state(straight.module.state_dict(), resumed.module.state_dict())
+    assert [r["step"] for r in resumed.train_log.rows()] == [1, 2, 4, 6]
+
+
+def test_train_checks_the_resume_settings_before_reading_any_data(interrupted, tmp_path):
+    with pytest.raises(ResumeMismatchError, match="train.lr: stored 0.0002, requested 0.001"):
+        train(tmp_path / "none", interrupted.parent, train_cfg=TC.replace(lr=1e-3), resume=interrupted)
+    with pytest.raises(ResumeMismatchError, match=r"model.d_model: stored 32, requested 16.*tensors differ"):
+        train(tmp_path / "none", interrupted.parent, CFG.replace(d_model=16), resume=interrupted)
+
+
+def test_resume_from_a_weights_only_file_says_so(interrupted, tmp_path):
+    slim = export_weights(interrupted, tmp_path / "slim.pt")
+    with pytest.raises(NotResumableError, match=f"checkpoint {slim} cannot be resumed: it lacks optimizer"):
+        _trainer(tmp_path / "run").fit(resume=slim)
+
+
+def test_the_refusal_names_an_unreadable_checkpoint_and_a_config_off_the_presets(tmp_path):
+    from v2xwam_lite.runs import check_run_folder, preset_name
+
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "last.pt").write_bytes(b"half a checkpoint")
+    with pytest.raises(RunExistsError, match=r"last.pt: unreadable \(checkpoint .*last.pt cannot be read"):
+        check_run_folder(out)
+    assert check_run_folder(out, overwrite=True) == [out / "last.pt"]
+    assert check_run_folder(out, resume=out / "last.pt") == []                # continuing its own run
+    assert preset_name(CFG) == "tiny" and preset_name(CFG.replace(d_model=16)) == "tiny with d_model=16"

@@ -42,6 +42,7 @@ from .checkpoint import (
     configs_from_checkpoint,
     load_checkpoint,
     load_model_state,
+    state_mismatches,
 )
 from .config import AugmentConfig, LossWeights, ModelConfig, TrainConfig
 from .data import EmptySplitError, SPDDataset, collate
@@ -50,6 +51,16 @@ from .evaluate import joint_criterion, validation_metrics
 from .geometry import BEVGrid
 from .losses import total_loss
 from .model.wam import V2XWAM
+from .runs import (  # the errors are importable from here too, where train() raises them
+    NotResumableError,  # noqa: F401
+    ResumeMismatchError,
+    RunExistsError,  # noqa: F401
+    check_resumable,
+    check_resume,
+    check_run_folder,
+    resume_differences,
+    schedule_differences,
+)
 from .runtime import (
     ResumableSampler,
     barrier,
@@ -499,13 +510,21 @@ class Trainer:
         return path
 
     def resume_from(self, path) -> None:
-        """Restore every piece of state saved by :meth:`save` (see the module docstring)."""
+        """Restore every piece of state saved by :meth:`save` (see the module docstring).
+
+        Raises:
+            NotResumableError: a weights-only checkpoint. ResumeMismatchError: this trainer's configs
+                or schedule length differ from the checkpoint's where a resume may not change them
+                (the rule: :mod:`v2xwam_lite.runs`); nothing is restored.
+        """
         ckpt = load_checkpoint(path, map_location=self.device)
+        differences = resume_differences(ckpt, model=self.model_cfg, train=self.cfg, augment=self.aug_cfg,
+                                         loss=self.loss_weights)
+        differences += schedule_differences(ckpt, self.cfg, self.total_steps)
+        if differences:
+            raise ResumeMismatchError(path, differences, state_mismatches(self.module, ckpt["model"]))
+        check_resumable(ckpt, path)
         load_model_state(self.module, ckpt["model"], source=f"checkpoint {path}")
-        if ckpt.get("total_steps") != self.total_steps:
-            raise ValueError(f"checkpoint {path} was made for {ckpt.get('total_steps')} total steps, "
-                             f"this run has {self.total_steps} (epochs, max_steps, batch size or data "
-                             "differ); resume with the same settings")
         self.ema.load_state_dict(ckpt["ema"])
         self.optimizer.load_state_dict(ckpt["optimizer"])
         self.scheduler.load_state_dict(ckpt["scheduler"])
@@ -533,6 +552,7 @@ class Trainer:
 
 
 # --------------------------------------------------------------------------- entry point
+_DEFAULT_AUGMENT = AugmentConfig()      # train()'s default: the stored augmentation when resuming
 def build_datasets(data_root, model_cfg: ModelConfig, train_split="train", val_split="val", cache_dir=None,
                    split_file=None, strict: bool = False):
     """SPDDataset for training and validation over any SPD-layout folder.
@@ -541,35 +561,57 @@ def build_datasets(data_root, model_cfg: ModelConfig, train_split="train", val_s
     ``cooperative-split-data-spd.json`` inside ``data_root`` (the real V2X-Seq-SPD ships without it).
     ``strict``: a missing calibration, cloud, image or label file raises instead of skipping its sample.
     """
-    kw = dict(grid=model_cfg.grid, history=model_cfg.history, horizon=model_cfg.horizon,
-              img_size=model_cfg.img_size, tau_c=model_cfg.tau_c, cache_dir=cache_dir, split_file=split_file,
-              strict=strict)
-    train_set = SPDDataset(data_root, split=train_split, **kw)
+    kw = dict(cache_dir=cache_dir, split_file=split_file, strict=strict)
+    train_set = SPDDataset.from_config(model_cfg, data_root, train_split, **kw)
     if len(train_set) == 0:
         raise EmptySplitError(f"split {train_split!r} of {data_root} has no samples (each needs "
                               f"{model_cfg.history} history and {model_cfg.horizon} future keyframes)")
-    val_set = SPDDataset(data_root, split=val_split, **kw) if val_split else None
+    val_set = SPDDataset.from_config(model_cfg, data_root, val_split, **kw) if val_split else None
     return train_set, val_set
 
 
 def train(data_root, out_dir, model_cfg: ModelConfig | None = None, train_cfg: TrainConfig | None = None,
-          aug_cfg: AugmentConfig | None = AugmentConfig(), loss_weights: LossWeights | None = None, *,
+          aug_cfg: AugmentConfig | None = _DEFAULT_AUGMENT, loss_weights: LossWeights | None = None, *,
           device=None, bf16: bool = False, resume=None, checkpoint_every: int = 0,
           progress: bool | None = None, train_split: str = "train", val_split: str = "val",
-          cache_dir=None, split_file=None, strict: bool = False) -> dict:
+          cache_dir=None, split_file=None, strict: bool = False, overwrite: bool = False) -> dict:
     """Train V2X-WAM on an SPD-layout folder; see :class:`Trainer`. Returns its summary dict.
 
     Without ``train_cfg``, the paper model trains with the paper recipe ``TrainConfig()`` and any
     other model with ``TrainConfig.lite()`` (the same recipe with the EMA warm-up of short runs).
-    With ``resume``, the configs stored in the checkpoint are used (the arguments must not
-    contradict them: a different model config raises
-    :class:`~v2xwam_lite.checkpoint.CheckpointMismatchError`). ``split_file``, ``strict``: see
-    :func:`build_datasets`.
+    ``split_file``, ``strict``: see :func:`build_datasets`.
+
+    Run folder (the rule: :mod:`v2xwam_lite.runs`): ``out_dir`` may not hold the ``best.pt`` or
+    ``last.pt`` of a run that this one does not continue; :class:`~v2xwam_lite.runs.RunExistsError`
+    names each (step, model config, time written) and the ways on. With ``overwrite``, that run's
+    checkpoints and logs are removed when training starts (after the data is indexed). Logs without
+    any checkpoint are removed in any case, so a new run's logs never continue another run's rows.
+
+    Resume: ``resume`` is a full checkpoint (``last.pt``) to continue from; a run continues its own
+    folder when the checkpoint lies in ``out_dir``. The configs not given are the checkpoint's
+    (``aug_cfg`` left at its default too); those given must agree with the stored ones in every
+    setting that changes what a step computes: every model config field, every loss weight, the
+    augmentation config, and every TrainConfig field except ``epochs``, ``max_steps``, ``patience``,
+    ``num_workers`` and ``log_every``; ``epochs`` and ``max_steps`` may change only while the
+    schedule length (total steps) stays the same. Otherwise
+    :class:`~v2xwam_lite.runs.ResumeMismatchError` (a
+    :class:`~v2xwam_lite.checkpoint.CheckpointMismatchError`) lists each key with its stored and
+    requested value, before any data is read (the schedule length, which needs the data, is
+    checked when the trainer resumes); a weights-only checkpoint raises
+    :class:`~v2xwam_lite.runs.NotResumableError`.
     """
+    replaced = check_run_folder(out_dir, resume, overwrite)
     if resume is not None:
-        ck_model, ck_train, ck_aug, ck_loss = configs_from_checkpoint(load_checkpoint(resume))
-        model_cfg = model_cfg or ck_model
-        train_cfg, aug_cfg, loss_weights = train_cfg or ck_train, ck_aug, loss_weights or ck_loss
+        ckpt = load_checkpoint(resume)
+        given = {k: v for k, v in (("model", model_cfg), ("train", train_cfg), ("loss", loss_weights))
+                 if v is not None}
+        if aug_cfg is not _DEFAULT_AUGMENT:
+            given["augment"] = aug_cfg
+        check_resume(ckpt, resume, **given)
+        ck_model, ck_train, ck_aug, ck_loss = configs_from_checkpoint(ckpt)
+        model_cfg, train_cfg = model_cfg or ck_model, train_cfg or ck_train
+        loss_weights = loss_weights or ck_loss
+        aug_cfg = ck_aug if aug_cfg is _DEFAULT_AUGMENT else aug_cfg
     model_cfg = model_cfg or ModelConfig.lite()
     train_cfg = train_cfg or (TrainConfig() if model_cfg == ModelConfig.paper() else TrainConfig.lite())
     train_set, val_set = build_datasets(data_root, model_cfg, train_split, val_split, cache_dir, split_file,
@@ -577,6 +619,9 @@ def train(data_root, out_dir, model_cfg: ModelConfig | None = None, train_cfg: T
     trainer = Trainer(model_cfg, train_cfg, train_set, val_set, out_dir, aug_cfg=aug_cfg,
                       loss_weights=loss_weights or LossWeights(), device=device, bf16=bf16,
                       checkpoint_every=checkpoint_every, progress=progress)
+    if trainer.dist.is_main:
+        for path in replaced:   # another run's files (see above): this run's own start empty
+            path.unlink(missing_ok=True)
     try:
         summary = trainer.fit(resume=resume)
     finally:
