@@ -11,8 +11,11 @@ from v2xwam_lite import ModelConfig
 from v2xwam_lite.ablate import (
     ABLATIONS,
     FULL,
+    METRICS,
     MOVING_MIN_STEP,
     PAPER_TABLE4,
+    PER_HORIZON,
+    RecipeMismatchError,
     direction_counts,
     directions,
     evaluate_checkpoints,
@@ -20,7 +23,10 @@ from v2xwam_lite.ablate import (
     intervals,
     mean_spread,
     moving_cells,
+    recipe_differences,
     run_ablations,
+    run_problem,
+    run_recipe,
     run_variant,
     score_suite,
     slug,
@@ -30,7 +36,7 @@ from v2xwam_lite.ablate import (
     variant_config,
     verdict,
 )
-from v2xwam_lite.cli import main
+from v2xwam_lite.cli import build_parser, main
 from v2xwam_lite.geometry import BEVGrid
 from v2xwam_lite.losses import total_loss
 from v2xwam_lite.metrics import SampleTallies
@@ -74,6 +80,7 @@ def test_mean_and_spread_over_seeds():
     assert "1.00 ± 1.00" in md and "not measured here" in md and "Ego Only (paper)" in md
 
 
+@pytest.mark.slow  # trains and resumes the suite's runs
 def test_suite_writes_table_and_checkpoints_and_resumes(spd_folder, tmp_path):
     variants = ["Ego Only", "w/o Flow Transport", "w/o Reliability", FULL]
     res = run_ablations(spd_folder, tmp_path, seeds=(0,), variants=variants, base=TINY, steps=2,
@@ -211,6 +218,7 @@ def test_interaction_samples_by_hand():
     assert interaction_samples(b).tolist() == [True, False, False]
 
 
+@pytest.mark.slow  # trains, with loader worker processes
 def test_loader_workers_do_not_change_what_a_run_trains(spd_folder, tmp_path):
     """Workers only read samples: the order and the augmentation are drawn in the trainer."""
     weights = []
@@ -220,3 +228,108 @@ def test_loader_workers_do_not_change_what_a_run_trains(spd_folder, tmp_path):
                                   weights_only=False)["model"])
     assert weights[0].keys() == weights[1].keys()
     assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
+
+
+# --------------------------------------------------------------------------- reusing a finished run
+def _finished(folder, recipe: dict | None, steps: int) -> None:
+    """A finished run's metrics.json as run_variant writes it (without ``recipe``: an older run's)."""
+    folder.mkdir(parents=True)
+    metrics = {m: 1.0 for m in METRICS + PER_HORIZON}
+    record = {"variant": "Ego Only", "seed": 0, "steps": steps, "metrics": metrics,
+              "checkpoint": "ego_only_s0.pt"} | ({"recipe": recipe} if recipe else {})
+    (folder / "metrics.json").write_text(json.dumps(record))
+
+
+def test_a_finished_run_is_reused_only_for_its_own_recipe(tmp_path):
+    data = tmp_path / "sim"
+    recorded = run_recipe("Ego Only", 0, data, base=TINY, steps=2)
+    assert recorded == {"variant": "Ego Only", "seed": 0, "steps": 2, "batch_size": 8, "lr": 2e-3,
+                        "data": "sim", "val_split": "val", "model_config": recorded["model_config"],
+                        "training": recorded["training"], "version": recorded["version"]}
+    _finished(tmp_path / "out" / "ego_only_s0", recorded, steps=2)
+    same = run_variant("Ego Only", 0, data, tmp_path / "out", base=TINY, steps=2)  # read back, not trained
+    assert same["recipe"] == recorded and same["steps"] == 2
+    with pytest.raises(RecipeMismatchError, match=r"metrics\.json was made with steps 2 \(requested 5\);"
+                                                  r".*--out.*--retrain"):
+        run_variant("Ego Only", 0, data, tmp_path / "out", base=TINY, steps=5)
+    # each field of the recipe is compared; only those that differ are named
+    def differences(data_root=data, **kw):
+        return recipe_differences(recorded, run_recipe("Ego Only", 0, data_root, **{"base": TINY, "steps": 2,
+                                                                                    **kw}))
+
+    assert differences(lr=1e-3) == ["lr 0.002 (requested 0.001)"]
+    assert differences(tmp_path / "other") == ["data 'sim' (requested 'other')"]
+    assert differences(val_split="train") == ["val_split 'val' (requested 'train')"]
+    wider = run_recipe("Ego Only", 0, data, base=TINY.replace(d_model=TINY.d_model * 2), steps=2)
+    assert [d.split(" ")[0] for d in recipe_differences(recorded, wider)] == ["model_config"]
+    other_seed = run_recipe("Ego Only", 1, data, base=TINY, steps=2)
+    assert [d.split(" ")[0] for d in recipe_differences(recorded, other_seed)] == ["seed"]
+    older = {k: v for k, v in recorded.items() if k != "version"}
+    assert recipe_differences(older, recorded) == [
+        f"version not recorded (requested {recorded['version']!r})"]
+
+
+def test_a_run_that_records_no_recipe_is_refused_naming_it(tmp_path):
+    data, out = tmp_path / "sim", tmp_path / "out"
+    _finished(out / "ego_only_s0", None, steps=1464)
+    wanted = run_recipe("Ego Only", 0, data, base=TINY, steps=1464)
+    assert "records no recipe" in run_problem(out / "ego_only_s0", wanted)
+    with pytest.raises(RecipeMismatchError, match=r"ego_only_s0/metrics\.json records no recipe"):
+        run_ablations(data, out, seeds=(0,), variants=["Ego Only"], base=TINY, steps=1464,
+                      log=lambda *_: None)
+    # an interrupted run is checked against the recipe.json written before it trained
+    run = out / "wo_reliability_s0"
+    run.mkdir()
+    (run / "last.pt").write_bytes(b"")
+    assert run_problem(run, wanted).startswith(f"{run / 'last.pt'} records no recipe")
+    (run / "recipe.json").write_text(json.dumps(run_recipe("w/o Reliability", 0, data, base=TINY, steps=9)))
+    assert run_problem(run, run_recipe("w/o Reliability", 0, data, base=TINY, steps=9)) is None
+    assert run_problem(run, run_recipe("w/o Reliability", 0, data, base=TINY, steps=8)) == (
+        f"{run / 'recipe.json'} was made with steps 9 (requested 8)")
+    assert run_problem(out / "wo_flow_transport_s0", wanted) is None   # no run: nothing to reuse
+    (run / "recipe.json").write_text("[1, 2")
+    assert run_problem(run, wanted).startswith(f"{run / 'recipe.json'}: not readable as JSON")
+    (run / "recipe.json").write_text("[1, 2]")
+    assert run_problem(run, wanted) == f"{run / 'recipe.json'}: expected a JSON object, found list"
+
+
+def test_cli_ablate_stops_on_runs_of_another_budget_before_training(spd_folder, tmp_path, capsys):
+    """``ablate --steps 5`` over a folder of 1,464-step runs: no "5 steps" table of 1,464-step numbers."""
+    out = tmp_path / "out"
+    _finished(out / "ego_only_s0", run_recipe("Ego Only", 0, spd_folder), steps=1464)
+    args = ["ablate", "--data", str(spd_folder), "--out", str(out), "--variant", "Ego Only", "--seeds", "0"]
+    assert main(args + ["--steps", "5"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("error: ")
+    assert f"{out / 'ego_only_s0' / 'metrics.json'} was made with steps 1464 (requested 5)" in err
+    assert "--out" in err and "--retrain" in err
+    assert not (out / "ablation.md").exists()
+    assert main(args + ["--steps", "1464", "--lr", "1e-3", "--split", "train"]) == 2
+    assert "lr 0.002 (requested 0.001), val_split 'val' (requested 'train')" in capsys.readouterr().err
+    # the recipe it was made with reads it back and writes the table (nothing trains)
+    assert main(args + ["--no-progress"]) == 0
+    assert "| Ego Only | 1.00 ± 0.00 |" in capsys.readouterr().out
+    assert json.loads((out / "ablation.json").read_text())["runs"][0]["steps"] == 1464
+    assert build_parser().parse_args(args + ["--retrain"]).retrain
+
+
+@pytest.mark.slow
+def test_retrain_replaces_a_run_of_another_recipe_with_its_checkpoint_and_tallies(spd_folder, tmp_path):
+    out = tmp_path / "out"
+    _finished(out / "v2x_wam_full_s0", None, steps=1464)
+    (out / "v2x_wam_full_s0" / "train_log.jsonl").write_text('{"step": 1464, "loss": 9.0}\n')
+    (out / "tallies").mkdir()
+    stale = [out / "tallies" / "v2x_wam_full_s0_all.npz", out / "tallies" / "flags.npz"]
+    kept = out / "tallies" / "ego_only_s0_all.npz"          # another run's tallies stay
+    for f in [*stale, kept]:
+        f.write_bytes(b"")
+    res = run_variant(FULL, 0, spd_folder, out, base=TINY, steps=1, retrain=True)
+    wanted = run_recipe(FULL, 0, spd_folder, base=TINY, steps=1)
+    assert res["steps"] == 1 and res["recipe"] == wanted
+    assert json.loads((out / "v2x_wam_full_s0" / "metrics.json").read_text())["recipe"] == wanted
+    assert json.loads((out / "v2x_wam_full_s0" / "recipe.json").read_text()) == wanted
+    log = (out / "v2x_wam_full_s0" / "train_log.jsonl").read_text()
+    rows = [json.loads(line) for line in log.splitlines()]
+    assert [r["step"] for r in rows] == [1]                  # the old run's log is gone with it
+    assert not any(f.exists() for f in stale) and kept.exists()
+    assert run_problem(out / "v2x_wam_full_s0", wanted) is None

@@ -284,6 +284,7 @@ def _tiny_checkpoint(path):
     return path
 
 
+@pytest.mark.slow  # runs the fault suite
 def test_fault_evaluation_runs_end_to_end_without_nan(scene, tmp_path, capsys):
     ckpt = _tiny_checkpoint(tmp_path / "tiny.pt")
     out = tmp_path / "faults"

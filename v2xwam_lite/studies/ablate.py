@@ -15,25 +15,37 @@ reproduction of Table 4. The runs are resumable: a
 finished run (its ``metrics.json`` exists) is not repeated, and an interrupted one resumes from its
 ``last.pt``, so an interrupted suite continues where it stopped.
 
+A run is reused only when it was made with the recipe requested (:func:`run_recipe`: variant,
+seed, steps, batch, learning rate, data folder, scoring split, a digest of the model config and
+of the training recipe, and the library version), recorded in its ``metrics.json`` and, while it
+trains, in ``recipe.json``. A run of another recipe, and a run written before recipes were
+recorded (its files hold none to check), stops the suite before anything trains, with a
+:class:`RecipeMismatchError` naming the fields that differ; ``retrain=True`` (``ablate
+--retrain``) replaces such runs instead, and another output folder keeps them.
+
     python -m v2xwam_lite ablate --data /path/to/spd --out runs/ablate
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+import shutil
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, Subset
 
-from .checkpoint import export_weights
-from .config import AugmentConfig, LossWeights, ModelConfig, TrainConfig
-from .data import collate
-from .evaluate import OCC_THRESHOLD, evaluate_model, json_safe, model_from_checkpoint, split_loader
+from .. import __version__
+from ..checkpoint import export_weights
+from ..config import OCC_THRESHOLD, AugmentConfig, LossWeights, ModelConfig, TrainConfig
+from ..data import collate
+from ..evaluate import evaluate_model, model_from_checkpoint, split_loader
+from ..metrics import SampleTallies, paired_bootstrap
+from ..report import markdown_table, write_json, write_report_files
+from ..train import train
 from .faults import Fault, FaultyDataset
-from .metrics import SampleTallies, paired_bootstrap
-from .train import train
 
 FULL = "V2X-WAM (full)"
 # Table 4 row -> the switches that remove what the paper's ablation removes (config.py)
@@ -94,27 +106,132 @@ def train_config(steps: int = DEFAULT_STEPS, seed: int = 0, lr: float = DEFAULT_
                                       num_workers=num_workers)
 
 
+RECIPE_FILE = "recipe.json"  # in a run folder, written before it trains
+RECIPE_FIELDS = ("variant", "seed", "steps", "batch_size", "lr", "data", "val_split", "model_config",
+                 "training", "version")
+GO_ON = ("to go on, write to another output folder (--out) or train anew with the requested recipe "
+         "(--retrain, retrain=True; it replaces the run)")
+
+
+class RecipeMismatchError(ValueError):
+    """A run folder holds a run of another recipe than the one requested, one that records none, or one
+    whose record cannot be read."""
+
+
+def _digest(obj) -> str:
+    """12 hex digits of the SHA-256 of ``obj`` as sorted JSON."""
+    return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def run_recipe(variant: str, seed: int, data_root, *, base: ModelConfig | None = None,
+               steps: int = DEFAULT_STEPS, lr: float = DEFAULT_LR, val_split: str = "val") -> dict:
+    """What one run is made of: a finished or interrupted run is reused only when its recipe is this.
+
+    Returns:
+        {"variant", "seed", "steps", "batch_size", "lr", "data": the data folder's name, "val_split",
+        "model_config": digest of the variant's ModelConfig, "training": digest of the rest of the
+        training recipe (the other TrainConfig fields but its loader processes, AugmentConfig,
+        LossWeights), "version": the library version}.
+    """
+    recipe = train_config(steps, seed, lr)
+    listed = ("lr", "max_steps", "seed", "batch_size", "num_workers")  # fields of their own, or no effect
+    training = {"train": {k: v for k, v in recipe.to_dict().items() if k not in listed},
+                "augment": AugmentConfig().to_dict(), "loss": LossWeights().to_dict()}
+    return {"variant": variant, "seed": seed, "steps": steps, "batch_size": recipe.batch_size, "lr": lr,
+            "data": Path(data_root).resolve().name, "val_split": val_split,
+            "model_config": _digest(variant_config(variant, base).to_dict()), "training": _digest(training),
+            "version": __version__}
+
+
+_MISSING = object()  # a field a recorded recipe lacks
+
+
+def recipe_differences(recorded: dict, requested: dict) -> list[str]:
+    """``"steps 1464 (requested 5)"`` for every field of :data:`RECIPE_FIELDS` that differs."""
+    def show(v):
+        return "not recorded" if v is _MISSING else repr(v) if isinstance(v, str) else f"{v}"
+
+    return [f"{k} {show(recorded.get(k, _MISSING))} (requested {show(requested[k])})"
+            for k in RECIPE_FIELDS if recorded.get(k, _MISSING) != requested[k]]
+
+
+def run_problem(run, recipe: dict) -> str | None:
+    """Why the run folder ``run`` may not be reused for ``recipe``; None when it may (or holds no run).
+
+    A finished run is read from its ``metrics.json``, an interrupted one (``last.pt``) from its
+    ``recipe.json``; a folder without either holds nothing to reuse.
+    """
+    run = Path(run)
+    done, last, noted = run / "metrics.json", run / "last.pt", run / RECIPE_FILE
+    try:
+        if done.is_file():
+            where, recorded = done, _read_json(done).get("recipe")
+        elif last.is_file():
+            where, recorded = (noted, _read_json(noted)) if noted.is_file() else (last, None)
+        else:
+            return None
+    except RecipeMismatchError as e:
+        return str(e)
+    if not isinstance(recorded, dict):
+        return (f"{where} records no recipe (written before recipes were recorded), so its variant, seed, "
+                "steps, batch, lr, data, split and model version cannot be checked")
+    diff = recipe_differences(recorded, recipe)
+    return f"{where} was made with {', '.join(diff)}" if diff else None
+
+
+def _read_json(path: Path) -> dict:
+    """A run's JSON record; one that is not a JSON object raises RecipeMismatchError naming it."""
+    try:
+        out = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise RecipeMismatchError(f"{path}: not readable as JSON ({e})") from None
+    if not isinstance(out, dict):
+        raise RecipeMismatchError(f"{path}: expected a JSON object, found {type(out).__name__}")
+    return out
+
+
+def _clear_run(out_dir, variant: str, seed: int) -> None:
+    """Remove a run's folder, exported checkpoint and tallies (and the sample flags, rebuilt with them)."""
+    out, name = Path(out_dir), f"{slug(variant)}_s{seed}"
+    shutil.rmtree(out / name, ignore_errors=True)
+    for stale in [out / "checkpoints" / f"{name}.pt", out / "tallies" / "flags.npz",
+                  *(out / "tallies").glob(f"{name}_*.npz")]:
+        stale.unlink(missing_ok=True)
+
+
 def run_variant(variant: str, seed: int, data_root, out_dir, *, base: ModelConfig | None = None,
                 steps: int = DEFAULT_STEPS, lr: float = DEFAULT_LR, val_split: str = "val", cache_dir=None,
-                device=None, progress: bool | None = False, split_file=None, num_workers: int = 0) -> dict:
+                device=None, progress: bool | None = False, split_file=None, num_workers: int = 0,
+                retrain: bool = False) -> dict:
     """Train one variant for one seed and score its final EMA weights on ``val_split``.
 
     ``split_file``: the cooperative split JSON, when not inside ``data_root``.
 
-    Writes ``out_dir/<slug>_s<seed>/`` (the Trainer's run folder, ``metrics.json``) and a
-    float16 inference checkpoint ``out_dir/checkpoints/<slug>_s<seed>.pt``. A run whose
-    ``metrics.json`` exists is read back instead of retrained.
+    Writes ``out_dir/<slug>_s<seed>/`` (the Trainer's run folder, ``recipe.json``, ``metrics.json``)
+    and a float16 inference checkpoint ``out_dir/checkpoints/<slug>_s<seed>.pt``. A run whose
+    ``metrics.json`` exists is read back instead of retrained, and an interrupted one resumes, when
+    its recorded recipe is :func:`run_recipe`'s; otherwise :class:`RecipeMismatchError` names the
+    fields that differ, or with ``retrain`` the run, its checkpoint and its tallies are removed and
+    it trains anew.
 
     Returns:
-        {"variant", "seed", "metrics": flat metric dict (evaluate.evaluate_model's "model"),
-         "checkpoint": the file name in out_dir/checkpoints}.
+        {"variant", "seed", "steps", "metrics": flat metric dict (evaluate.evaluate_model's "model"),
+         "checkpoint": the file name in out_dir/checkpoints, "recipe": run_recipe's}.
     """
     run = Path(out_dir) / f"{slug(variant)}_s{seed}"
     done = run / "metrics.json"
-    if done.is_file():
-        return json.loads(done.read_text())
+    wanted = run_recipe(variant, seed, data_root, base=base, steps=steps, lr=lr, val_split=val_split)
+    problem = run_problem(run, wanted)
+    if problem and not retrain:
+        raise RecipeMismatchError(f"{problem}; {GO_ON}")
+    if problem:
+        _clear_run(out_dir, variant, seed)
+    elif done.is_file():
+        return _read_json(done)
     cfg = variant_config(variant, base)
     resume = run / "last.pt" if (run / "last.pt").is_file() else None
+    run.mkdir(parents=True, exist_ok=True)
+    write_json(run / RECIPE_FILE, wanted)
     recipe = train_config(steps, seed, lr, num_workers)
     summary = train(data_root, run, cfg, recipe, AugmentConfig(), device=device,
                     resume=resume, checkpoint_every=50, progress=progress, val_split=None,
@@ -125,10 +242,8 @@ def run_variant(variant: str, seed: int, data_root, out_dir, *, base: ModelConfi
     loader = split_loader(data_root, cfg, val_split, cache_dir=cache_dir, split_file=split_file)
     metrics = evaluate_model(model, loader, cfg, baselines=False)["metrics"]["model"]
     result = {"variant": variant, "seed": seed, "steps": summary["step"], "metrics": metrics,
-              "checkpoint": ckpt.name}  # in out_dir/checkpoints
-    tmp = done.with_name("metrics.json.tmp")
-    tmp.write_text(json.dumps(result, indent=1))
-    tmp.replace(done)
+              "checkpoint": ckpt.name, "recipe": wanted}  # the checkpoint in out_dir/checkpoints
+    write_json(done, result, indent=1, strict=False)
     return result
 
 
@@ -157,28 +272,29 @@ def summarize(runs: list[dict]) -> dict:
 
 def table_markdown(table: dict, title: str) -> str:
     """Table 4 shape (mean ± spread over seeds) beside the paper's quoted numbers."""
-    head = ("| Method | Avg. L2 (m) | Avg. Collision (%) | Avg. Occupied IoU (%) "
-            "| Avg. Flow EPE (m) | seeds |"
-            "\n|---|---:|---:|---:|---:|---|")
-    lines = [f"**{title}**", "", head, "| *Measured here, on the synthetic benchmark* | | | | | |"]
+    head = ("Method", "Avg. L2 (m)", "Avg. Collision (%)", "Avg. Occupied IoU (%)", "Avg. Flow EPE (m)",
+            "seeds")
+    rows = ["*Measured here, on the synthetic benchmark*"]
     for variant, row in table.items():
         cells = [f"{row[m][0]:.2f} ± {row[m][1]:.2f}" for m in METRICS]
-        lines.append(f"| {variant} | " + " | ".join(cells) + f" | {', '.join(map(str, row['seeds']))} |")
-    lines.append("| *Reported by the paper's authors on real V2X-Seq-SPD (Table 4); not measured here* "
-                 "| | | | | |")
+        rows.append([variant, *cells, ", ".join(map(str, row["seeds"]))])
+    rows.append("*Reported by the paper's authors on real V2X-Seq-SPD (Table 4); not measured here*")
     for variant, vals in PAPER_TABLE4.items():
-        lines.append(f"| {variant} (paper) | " + " | ".join(f"{v:.2f}" for v in vals) + " | |")
-    return "\n".join(lines) + "\n"
+        rows.append([f"{variant} (paper)", *(f"{v:.2f}" for v in vals), None])
+    return f"**{title}**\n\n" + markdown_table(head, rows, "lrrrrl") + "\n"
 
 
 def run_ablations(data_root, out_dir, *, seeds=DEFAULT_SEEDS, variants=None, base: ModelConfig | None = None,
                   steps: int = DEFAULT_STEPS, lr: float = DEFAULT_LR, val_split: str = "val", cache_dir=None,
                   device=None, progress: bool | None = False, log=print, split_file=None,
-                  resamples: int = BOOTSTRAP_RESAMPLES, num_workers: int = 0) -> dict:
+                  resamples: int = BOOTSTRAP_RESAMPLES, num_workers: int = 0, retrain: bool = False) -> dict:
     """Retrain and score every variant for every seed; write ``ablation.json`` and ``ablation.md``.
 
     ``split_file``: the cooperative split JSON, when not inside ``data_root``. ``resamples``: of
     the paired bootstrap. ``num_workers``: DataLoader processes of each run (:func:`train_config`).
+    Before anything trains, every run already in ``out_dir`` is checked against the requested
+    recipe (:func:`run_problem`): one that may not be reused raises :class:`RecipeMismatchError`
+    naming them all, unless ``retrain`` (then they train anew; see :func:`run_variant`).
 
     With the full model among the variants, every run is also scored per sample
     (:func:`score_suite`), and the result gains "intervals" (:func:`intervals`), "directions"
@@ -190,13 +306,21 @@ def run_ablations(data_root, out_dir, *, seeds=DEFAULT_SEEDS, variants=None, bas
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     variants = list(variants or ABLATIONS)
+    problems = [p for seed in seeds for variant in variants
+                if (p := run_problem(out / f"{slug(variant)}_s{seed}",
+                                     run_recipe(variant, seed, data_root, base=base, steps=steps, lr=lr,
+                                                val_split=val_split)))]
+    if problems and not retrain:
+        more = f" (and {len(problems) - 1} more runs of {out})" if len(problems) > 1 else ""
+        raise RecipeMismatchError(f"{problems[0]}{more}; {GO_ON}")
     runs = []
     for seed in seeds:
         for variant in variants:
             log(f"ablation {variant!r}, seed {seed}: {steps} steps")
             runs.append(run_variant(variant, seed, data_root, out, base=base, steps=steps, lr=lr,
                                     val_split=val_split, cache_dir=cache_dir, device=device,
-                                    progress=progress, split_file=split_file, num_workers=num_workers))
+                                    progress=progress, split_file=split_file, num_workers=num_workers,
+                                    retrain=retrain))
     table = summarize(runs)
     budget = {"steps": steps, "batch_size": TrainConfig().batch_size, "lr": lr, "seeds": list(seeds),
               "data": Path(data_root).name, "val_split": val_split}
@@ -213,9 +337,8 @@ def run_ablations(data_root, out_dir, *, seeds=DEFAULT_SEEDS, variants=None, bas
                       targeted=targeted_directions(ivals))
         result["counts"] = direction_counts(result["directions"], result["targeted"])
         text += "\n" + changes_markdown(result["directions"], result["targeted"], resamples)
-    (out / "ablation.json").write_text(json.dumps(json_safe(result), indent=1))
-    (out / "ablation.md").write_text(text)
-    result["files"] = [str(out / "ablation.json"), str(out / "ablation.md")]
+    files = write_report_files(out, "ablation", result, text, indent=1)
+    result["files"] = [str(files["json"]), str(files["markdown"])]
     return result
 
 
@@ -537,17 +660,15 @@ def intervals(scored: dict, seeds, resamples: int = BOOTSTRAP_RESAMPLES, seed: i
 
 def changes_markdown(verdicts: dict, targeted: dict, resamples: int = BOOTSTRAP_RESAMPLES) -> str:
     """Each variant's change from the full model, with its interval, seed margin and verdict."""
-    head = ("| Variant | subset | metric | change | 95 % interval | seed margin | paper | ours | decided by |"
-            "\n|---|---|---|---:|---|---:|---|---|---|")
-    lines = ["**Change from the full model: seed-mean change, 95 % paired bootstrap interval over the "
-             f"samples ({resamples} resamples, seed {BOOTSTRAP_SEED}), seed margin (half-ranges "
-             "summed); a direction holds when both exclude zero and it agrees with the paper**", "", head]
+    head = ("Variant", "subset", "metric", "change", "95 % interval", "seed margin", "paper", "ours",
+            "decided by")
+    rows = []
 
     def row(variant, subset, metric, v):
         iv = v["interval"]
         interval = "--" if iv is None else f"[{iv[0]:.2f}, {iv[1]:.2f}]"
-        lines.append(f"| {variant} | {subset} | {metric} | {v['change']:+.2f} | {interval} "
-                     f"| {v['margin']:.2f} | {v['paper']} | {v['ours']} | {v['decided_by']} |")
+        rows.append([variant, subset, metric, f"{v['change']:+.2f}", interval, f"{v['margin']:.2f}",
+                     v["paper"], v["ours"], v["decided_by"]])
 
     for variant, per_metric in verdicts.items():
         for metric, v in per_metric.items():
@@ -556,6 +677,10 @@ def changes_markdown(verdicts: dict, targeted: dict, resamples: int = BOOTSTRAP_
             for metric, v in per.items():
                 row(variant, subset, metric, v)
     n = direction_counts(verdicts, targeted)
+    lines = ["**Change from the full model: seed-mean change, 95 % paired bootstrap interval over the "
+             f"samples ({resamples} resamples, seed {BOOTSTRAP_SEED}), seed margin (half-ranges "
+             "summed); a direction holds when both exclude zero and it agrees with the paper**", "",
+             markdown_table(head, rows, "lllrlrlll")]
     lines += ["", f"Of the paper's {n['total']} directions (variant, metric), {n['whole']} hold on the whole "
               f"split and {n['targeted']} on the variant's targeted subsets ({n['targeted_tested']} are "
               f"tested there); {n['either']} hold on one or the other. Subsets: "

@@ -33,23 +33,23 @@ import operator
 import numpy as np
 import torch
 
-from . import baselines as B
-from .config import ModelConfig
-from .contract import COMMANDS
-from .data.raster import box_id_raster
-from .data.samples import EGO_LENGTH, EGO_WIDTH
-from .data.visibility import CRITICAL_RADIUS, clouds_in_ego, ground_height, path_distance, returns_in_boxes
-from .geometry import BEVGrid
-from .metrics import (
+from .. import baselines
+from ..config import OCC_THRESHOLD, ModelConfig
+from ..contract import COMMANDS
+from ..data.raster import box_id_raster
+from ..data.samples import EGO_LENGTH, EGO_WIDTH
+from ..data.visibility import CRITICAL_RADIUS, ground_height, path_distance, returns_in_boxes
+from ..geometry import BEVGrid
+from ..metrics import (
     CollisionAccumulator,
     L2Accumulator,
     OccupiedIoUAccumulator,
     SubsetIoUAccumulator,
     horizon_label,
 )
-from .model.planner import edit_plan
-from .model.wam import world_under_plan
-from .runtime import move_batch
+from ..model.planner import edit_plan
+from ..model.wam import world_under_plan
+from ..runtime import move_batch
 
 SPEED_SCALES = (0.5, 1.5)      # plan speed factors of the action-sensitivity check
 SENSITIVITY_RADIUS = 10.0      # metres around the preliminary plan where the occupancy change is measured
@@ -162,7 +162,7 @@ class DiagnosticsAccumulator:
     ``occ_roadside_only`` and ``roadside_critical`` (NaN and 0 samples without them).
     """
 
-    def __init__(self, cfg: ModelConfig, threshold: float = 0.30):
+    def __init__(self, cfg: ModelConfig, threshold: float = OCC_THRESHOLD):
         self.cfg, self.threshold = cfg, threshold
         steps, dt = cfg.report_steps, cfg.step_dt
         self.steps, self.dt = tuple(steps), dt
@@ -179,8 +179,9 @@ class DiagnosticsAccumulator:
     def update(self, model, batch: dict, outputs: dict) -> None:
         """Add one batch: its model outputs (and baseline outputs, when scored) and the batch dict."""
         out = outputs["model"]
-        cv = outputs["cv"]["traj"] if "cv" in outputs else B.constant_velocity_plan(batch, self.cfg)["traj"]
-        extrap = outputs.get("extrapolate") or B.extrapolate_present_occupancy(batch, self.cfg)
+        cv = (outputs["cv"]["traj"] if "cv" in outputs
+              else baselines.constant_velocity_plan(batch, self.cfg)["traj"])
+        extrap = outputs.get("extrapolate") or baselines.extrapolate_present_occupancy(batch, self.cfg)
         b = batch["traj"].shape[0]
         everyone = torch.ones(b, dtype=torch.bool, device=batch["traj"].device)
         for i, c in enumerate(COMMANDS):
@@ -324,7 +325,8 @@ def _bin_labels(edges, unit: str = "") -> list:
 
 
 @torch.no_grad()
-def perception_by_actor(model, loader, threshold: float = 0.30, device=None, max_batches=None) -> dict:
+def perception_by_actor(model, loader, threshold: float = OCC_THRESHOLD, device=None,
+                        max_batches=None) -> dict:
     """Present-frame perception of each labelled actor against its LiDAR returns and its distance.
 
     For every actor of the present step (the boxes of the ``occ_present`` target, ego footprint
@@ -336,14 +338,16 @@ def perception_by_actor(model, loader, threshold: float = 0.30, device=None, max
 
     Args:
         model: a V2XWAM in eval mode. loader: an unshuffled DataLoader over an
-            :class:`~v2xwam_lite.data.SPDDataset` (sample ``i`` is ``loader.dataset.specs[i]``).
+            :class:`~v2xwam_lite.data.SPDDataset` (batch row ``i`` overall is sample ``i``, whose labels
+            and clouds now come from ``loader.dataset.present_step(i)``).
     Returns:
         {"threshold", "actors", "by_returns": {"total" | "ego" | "roadside": {bin: {"actors",
         "recall"}}}, "by_distance": {bin: {"actors", "recall", "iou", "cells"}}}: recall and IoU in
         percent (NaN where a bin is empty).
     """
     dataset = loader.dataset
-    if not isinstance(loader.sampler, torch.utils.data.SequentialSampler) or not hasattr(dataset, "specs"):
+    if not isinstance(loader.sampler, torch.utils.data.SequentialSampler) \
+            or not hasattr(dataset, "present_step"):
         raise ValueError("perception_by_actor needs an unshuffled loader over an SPDDataset")
     grid = BEVGrid(model.cfg.grid)
     cx, cy = grid.cell_centers_np()
@@ -358,18 +362,18 @@ def perception_by_actor(model, loader, threshold: float = 0.30, device=None, max
         pred = (model(move_batch(batch, dev))["occ_present"] >= threshold).cpu().numpy()   # (B, X, Y)
         gt = batch["occ_present"].numpy() > 0.5
         for k in range(len(pred)):
-            spec = dataset.specs[index]
+            present = dataset.present_step(index)            # labels and clouds of sample ``index`` now
             index += 1
             for stat, mask in ((0, pred[k] & gt[k]), (1, pred[k] & ~gt[k]), (2, ~pred[k] & gt[k])):
                 rings[:, stat] += np.bincount(ring_of_cell[mask], minlength=len(DISTANCE_BINS))
-            now = dataset.step_labels(spec, spec.frame)
+            now = present.labels
             if now is None or not len(now.boxes):
                 continue
             ids = box_id_raster(now.boxes, grid)
             ids[box_id_raster(now.ego, grid) >= 0] = -1
-            ego_pts, rsu_pts = clouds_in_ego(dataset, spec)
-            ground = ground_height(ego_pts)
-            n_ego, n_rsu = (returns_in_boxes(p, now.boxes, ground) for p in (ego_pts, rsu_pts))
+            clouds = (present.ego_points, present.rsu_points)
+            ground = ground_height(clouds[0])
+            n_ego, n_rsu = (returns_in_boxes(p, now.boxes, ground) for p in clouds)
             for a in range(len(now.boxes)):
                 cells = ids == a
                 if cells.any():

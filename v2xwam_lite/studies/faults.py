@@ -41,13 +41,10 @@ writes the sample cache.
 """
 from __future__ import annotations
 
-import copy
 import dataclasses
-import json
 import math
 import time
 import zlib
-from collections import OrderedDict
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -56,14 +53,15 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from .data.pair import pose_pair_geometry as pair_geometry
-from .data.samples import _NO_TRACK, INFRA_MATCH_TOL, SPDDataset, collate, image_tensor, nearest_frame
-from .data.spd_read import SIDE_DIRS
-from .evaluate import OCC_THRESHOLD, json_safe, model_from_checkpoint, split_loader, table_markdown
-from .geometry import Transform3D, points_in_boxes_2d
-from .metrics import MetricAccumulator
-from .runtime import move_batch, resolve_device
-from .viz import fault_curves_figure
+from ..config import OCC_THRESHOLD
+from ..data.samples import _NO_TRACK, INFRA_MATCH_TOL, SPDDataset, collate, nearest_frame
+from ..data.spd_read import SIDE_DIRS
+from ..evaluate import model_from_checkpoint, split_loader
+from ..geometry import Transform3D, points_in_boxes_2d
+from ..metrics import MetricAccumulator
+from ..report import table_markdown, write_report_files
+from ..runtime import move_batch, resolve_device
+from ..viz import fault_curves_figure
 
 FAULT_UNITS = {"none": "", "drop": "", "delay": "s", "delay_hidden": "s", "calib_m": "m", "calib_deg": "deg",
                "corrupt": "of cells", "points_half": "of points"}
@@ -261,10 +259,8 @@ class FaultyDataset(SPDDataset):
     @classmethod
     def from_dataset(cls, dataset: SPDDataset, fault: Fault) -> "FaultyDataset":
         """The same samples as ``dataset`` (shared layout and index, no re-indexing), faulted."""
-        out = copy.copy(dataset)
-        out.__class__ = cls
+        out = dataset.derived(cls)
         out.cache_dir = None
-        out._clouds = OrderedDict()
         out._set_fault(fault)
         return out
 
@@ -278,7 +274,11 @@ class FaultyDataset(SPDDataset):
             times = np.array([self.layout.timestamp("infrastructure", g) for g in frames])
             self._infra_seq.update({f: (frames, times) for f in frames})
 
-    # --- the three faulted pieces of the roadside input
+    # --- the faulted pieces of the roadside input (the dataset's roadside hooks)
+    def infra_frame(self, spec) -> str | None:
+        """The received roadside frame: none under ``drop``, else the sample's partner."""
+        return None if self.fault.kind == "drop" else spec.infra
+
     def believed_infra_to_ego(self, spec, frame: str) -> Transform3D:
         """Infra LiDAR of ``frame`` -> current ego frame as the ego believes it (true unless calib_*)."""
         true = self.layout.infra_to_vehicle(frame, spec.frame, spec.offset)
@@ -300,19 +300,6 @@ class FaultyDataset(SPDDataset):
         dt = (self.layout.timestamp("infrastructure", spec.infra)
               - self.layout.timestamp("vehicle", spec.frame))
         return dt - self.fault.magnitude if self.fault.kind == "delay" else dt
-
-    def _infra_inputs(self, spec) -> dict:
-        """img_inf, bev_inf, pair_geometry (eq:pair_geometry) and infra_valid under the fault."""
-        if spec.infra is None or self.fault.kind == "drop":
-            return super()._infra_inputs(dataclasses.replace(spec, infra=None))
-        H, (X, Y) = self.history, self.grid.shape
-        bev = torch.zeros(H, 3, X, Y)
-        for k, f in enumerate(spec.infra_history):
-            if f is not None:
-                bev[k] = self._bev(self.infra_points(spec, f), self.believed_infra_to_ego(spec, f))
-        g = pair_geometry(self.believed_infra_to_ego(spec, spec.infra), self.time_gap(spec), self.tau_c)
-        return {"img_inf": image_tensor(self.layout.image("infrastructure", spec.infra), self.img_size),
-                "bev_inf": bev, "pair_geometry": torch.from_numpy(g), "infra_valid": torch.tensor(True)}
 
     # --- actor motion seen from the roadside
     def _boxes(self, frame: str) -> tuple[np.ndarray, list]:
@@ -542,15 +529,12 @@ def fault_markdown(result: dict) -> str:
 
 def write_fault_report(result: dict, out_dir, stem: str = "faults") -> dict:
     """Write ``{stem}_tables.json``, ``{stem}_tables.md`` and ``fault_curves.png``; returns their paths."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    js, md, png = out / f"{stem}_tables.json", out / f"{stem}_tables.md", out / "fault_curves.png"
     payload = {k: result[k] for k in ("rows", "summary", "samples", "table") if k in result}
     payload.update({k: result[k] for k in ("checkpoint", "data") if k in result})
-    js.write_text(json.dumps(json_safe(payload), indent=2))
-    md.write_text(fault_markdown(result))
+    files = write_report_files(out_dir, f"{stem}_tables", payload, fault_markdown(result))
+    png = Path(out_dir) / "fault_curves.png"
     plot_fault_curves(result, png)
-    return {"json": js, "markdown": md, "plot": png}
+    return {**files, "plot": png}
 
 
 # --------------------------------------------------------------------------- curves
