@@ -87,6 +87,7 @@ def test_bad_override_and_unwritable_output(tmp_path, capsys):
     assert "'ego_beams': cannot read 'many' as int" in _one_error_line(capsys)
 
 
+@pytest.mark.slow  # synthesizes a scene
 def test_synth_option_reaches_the_simulator(tmp_path, capsys):
     out = tmp_path / "spd"
     assert main(["synth", "--out", str(out), "--scenes", "1", "--duration", "7", "--no-progress",
@@ -96,6 +97,7 @@ def test_synth_option_reaches_the_simulator(tmp_path, capsys):
     assert recorded["ego_beams"] == 6 and recorded["ego_dense_band_deg"] == [-6.0, 1.0]
 
 
+@pytest.mark.slow  # starts python -m v2xwam_lite
 def test_module_entry_point_exits_2_without_traceback():
     run = subprocess.run([sys.executable, "-m", "v2xwam_lite", "train", "--preset", "nope", "--data",
                           "/nonexistent"],
@@ -105,6 +107,7 @@ def test_module_entry_point_exits_2_without_traceback():
     assert "Traceback" not in run.stderr
 
 
+@pytest.mark.slow  # trains
 def test_train_then_evaluate_on_a_synthetic_spd_folder(spd_folder, tmp_path, capsys):
     run = tmp_path / "run"
     assert main(["train", "--data", str(spd_folder), "--preset", "tiny", "--out", str(run), "--epochs", "2",
@@ -122,6 +125,7 @@ def test_train_then_evaluate_on_a_synthetic_spd_folder(spd_folder, tmp_path, cap
     assert "tensors differ" in _one_error_line(capsys)
 
 
+@pytest.mark.slow  # trains two models
 def test_demo_evaluates_a_default_and_its_ego_only_twin(spd_folder, tmp_path, capsys, monkeypatch):
     runs = {}
     for name, extra in (("v2x", []), ("ego", ["--set", "use_infra=false"])):
@@ -142,7 +146,8 @@ def test_demo_evaluates_a_default_and_its_ego_only_twin(spd_folder, tmp_path, ca
     assert "short run: 2 steps of batch 2 from scratch" in printed
     names = {p.name for p in out.iterdir()}
     assert {"eval_tables.md", "eval_ego_only_tables.md", "targets_tables.json", "targets_tables.md",
-            "qualitative.png", "short_run_loss.png", "short_run"} <= names
+            "qualitative.png", "coupling.png", "short_run_loss.png", "short_run"} <= names
+    assert f"figures: {out / 'qualitative.png'}, {out / 'coupling.png'}; " in printed
     targets = json.loads((out / "targets_tables.json").read_text())["targets"]
     assert len(targets) == 12 and all(isinstance(t["met"], bool) for t in targets)
     rows = json.loads((out / "targets_tables.json").read_text())["contrast"]["groups"][0]["rows"]
@@ -215,3 +220,46 @@ def test_the_shipped_twin_is_the_default_twin(tmp_path, monkeypatch):
     (tmp_path / "checkpoints").mkdir()
     (tmp_path / "checkpoints" / EGO_TWIN).write_bytes(b"")
     assert _twin_checkpoint(None) == tmp_path / "checkpoints" / EGO_TWIN
+
+
+def _train_args(data, run, *extra) -> list[str]:
+    return ["train", "--data", str(data), "--preset", "tiny", "--out", str(run), "--batch-size", "2",
+            "--log-every", "1", "--val-split", "", "--no-progress", *extra]
+
+
+def _run_files(run) -> dict:
+    return {p.name: p.read_bytes() for p in sorted(run.iterdir()) if p.is_file()}
+
+
+@pytest.mark.slow  # trains
+def test_train_into_a_run_folder_is_refused_and_overwrite_replaces_it(spd_folder, tmp_path, capsys):
+    run = tmp_path / "run"
+    assert main(_train_args(spd_folder, run, "--max-steps", "2")) == 0
+    before = _run_files(run)
+    capsys.readouterr()
+    assert main(_train_args(spd_folder, run, "--max-steps", "1")) == 2
+    line = _one_error_line(capsys)
+    assert f"--out {run} already holds a training run" in line and "last.pt: step 2 of 2" in line
+    assert "model config tiny" in line and all(w in line for w in ("--resume", "--out", "--overwrite"))
+    assert _run_files(run) == before
+    assert main(_train_args(spd_folder, run, "--max-steps", "1", "--overwrite")) == 0
+    rows = [json.loads(x) for x in (run / "train_log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1] and load_checkpoint(run / "last.pt")["step"] == 1
+
+
+@pytest.mark.slow  # trains
+def test_resume_with_other_settings_names_them_and_allows_the_harmless_ones(spd_folder, tmp_path, capsys):
+    run = tmp_path / "run"
+    assert main(_train_args(spd_folder, run, "--max-steps", "2")) == 0
+    before = _run_files(run)
+    capsys.readouterr()
+    assert main(_train_args(spd_folder, run, "--resume", "--lr", "0.001", "--seed", "5")) == 2
+    line = _one_error_line(capsys)
+    assert ("train.lr: stored 0.0002, requested 0.001" in line and "train.seed: stored 0, requested 5" in line
+            and "drop --lr, --seed" in line)
+    assert main(_train_args(spd_folder, run, "--resume", "--batch-size", "1")) == 2
+    assert "train.batch_size: stored 2, requested 1" in _one_error_line(capsys)
+    assert main(_train_args(spd_folder, run, "--resume", "--no-augment")) == 2
+    assert "augment: stored on, requested off" in _one_error_line(capsys)
+    assert _run_files(run) == before
+    assert main(_train_args(spd_folder, run, "--resume", "--log-every", "5", "--patience", "3")) == 0

@@ -16,7 +16,6 @@ evaluation code; :class:`~v2xwam_lite.metrics.UniV2XMetricAccumulator` lists how
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 from pathlib import Path
 
@@ -24,23 +23,28 @@ import torch
 from torch import nn
 from torch.utils.data import DataLoader
 
-from . import baselines as B
-from .checkpoint import configs_from_checkpoint, load_checkpoint, load_model_state
-from .config import ModelConfig
-from .data import EmptySplitError, SPDDataset, collate
-from .diagnostics import (
-    DiagnosticsAccumulator,
-    diagnostics_tables,
-    perception_by_actor,
-    target_checks,
-    targets_table,
+from .baselines import (
+    constant_velocity_plan,
+    dense_fusion_bytes_per_s,
+    extrapolate_present_occupancy,
+    hold_present_occupancy,
 )
+from .checkpoint import configs_from_checkpoint, load_checkpoint, load_model_state
+from .config import OCC_THRESHOLD, ModelConfig
+from .contract import COMMANDS
+from .data import EmptySplitError, SPDDataset, collate
 from .metrics import MetricAccumulator, UniV2XMetricAccumulator
 from .model.wam import V2XWAM
+from .report import json_safe as json_safe  # importable from here as before
+from .report import table_markdown, write_report_files
 from .runtime import move_batch, resolve_device
+from .studies.diagnostics import DiagnosticsAccumulator, diagnostics_tables, perception_by_actor
+from .studies.diagnostics import target_checks as target_checks  # importable from here as before
+from .studies.diagnostics import targets_table as targets_table
+from .target_stats import TargetSamples, interval_targets_table, target_intervals
 
 HORIZONS = ("1s", "2s", "3s", "Avg")
-OCC_THRESHOLD = 0.30  # occupancy decision threshold, Sec. 4.1.2
+FIGURE_COMMANDS = tuple(COMMANDS.index(c) for c in ("left", "follow", "right"))  # figure panels, in order
 PAPER_GROUP = "Reported by the paper's authors on real V2X-Seq-SPD; not measured here"
 PAPER_PLANNING = {"method": "V2X-WAM (paper, Table 2)", "l2": [0.53, 0.92, 1.45, 0.97],
                   "collision": [0.00, 0.00, 0.04, 0.01], "bytes_per_s": 98400.0}
@@ -69,7 +73,7 @@ def evaluate_model(model: nn.Module | None, loader: DataLoader, cfg: ModelConfig
                    baselines: bool = True, dense_model: nn.Module | None = None,
                    max_batches: int | None = None, label: str = "V2X-WAM-lite (ours, EMA)",
                    data_label: str = "synthetic benchmark", univ2x: bool = False,
-                   diagnostics: bool = False) -> dict:
+                   diagnostics: bool = False, per_sample: bool = False) -> dict:
     """Score ``model`` (and the baselines) over ``loader`` and build the report tables.
 
     Args:
@@ -82,24 +86,29 @@ def evaluate_model(model: nn.Module | None, loader: DataLoader, cfg: ModelConfig
         label: row name of ``model``; data_label: what the data is, written in the titles.
         univ2x: also score every method under the UniV2X evaluation code (a second measured
             row group in both tables; the batches must carry ``agents_univ2x``).
-        diagnostics: also gather :class:`~v2xwam_lite.diagnostics.DiagnosticsAccumulator`'s
+        diagnostics: also gather :class:`~v2xwam_lite.studies.diagnostics.DiagnosticsAccumulator`'s
             diagnostics of ``model`` (needs a model); the tables are unchanged.
+        per_sample: also keep each sample's share of the targets' sums (needs a model), for the
+            targets' bootstrap intervals (:func:`~v2xwam_lite.target_stats.target_intervals`).
     Returns:
         {"metrics": {name: metric dict}, "planning": table, "world": table, "samples": int}
         where a metric dict is :meth:`MetricAccumulator.compute`'s flat table (l2_1s .. l2_avg
         in m, collision_* in %, iou_* in %, epe_* in m, bytes_per_s) and a table is a dict
         (see :func:`planning_table`). Method names: model, dense, cv, hold, extrapolate. With
         ``univ2x``, metrics["univ2x"] holds {name: :meth:`UniV2XMetricAccumulator.compute`}. With
-        ``diagnostics``, result["diagnostics"] holds :meth:`DiagnosticsAccumulator.compute`'s dict.
+        ``diagnostics``, result["diagnostics"] holds :meth:`DiagnosticsAccumulator.compute`'s dict. With
+        ``per_sample``, result["per_sample"] holds the :class:`~v2xwam_lite.target_stats.TargetSamples`.
     """
     if diagnostics and model is None:
         raise ValueError("evaluate_model: diagnostics=True needs a model (got model=None)")
+    if per_sample and model is None:
+        raise ValueError("evaluate_model: per_sample=True needs a model (got model=None)")
     device = _device_of(model, device)
     scored = _score_loader(model, dense_model, loader, cfg, device, baselines, max_batches, univ2x,
-                           diagnostics)
+                           diagnostics, per_sample)
     metrics = {name: acc.compute() for name, acc in scored["acc"].items()}
     if "dense" not in metrics:
-        metrics["dense_bytes_only"] = {"bytes_per_s": B.dense_fusion_bytes_per_s(cfg)}
+        metrics["dense_bytes_only"] = {"bytes_per_s": dense_fusion_bytes_per_s(cfg)}
     if univ2x:
         metrics["univ2x"] = {name: acc.compute() for name, acc in scored["univ2x"].items()}
     names = {"model": label}
@@ -109,6 +118,8 @@ def evaluate_model(model: nn.Module | None, loader: DataLoader, cfg: ModelConfig
               "world": world_table(metrics, names, titles["world"])}
     if diagnostics:
         result["diagnostics"] = scored["diagnostics"].compute()
+    if per_sample:
+        result["per_sample"] = scored["per_sample"]
     return result
 
 
@@ -150,13 +161,14 @@ def _device_of(model, device):
 
 
 def _score_loader(model, dense_model, loader, cfg, device, baselines, max_batches, univ2x=False,
-                  diagnostics=False) -> dict:
+                  diagnostics=False, per_sample=False) -> dict:
     """Run every scored method over the loader, feeding one accumulator per method (and protocol)."""
     names = ([] if model is None else ["model"]) + (["dense"] if dense_model is not None else [])
     names += ["cv", "hold", "extrapolate"] if baselines else []
     acc = {n: _new_accumulator(cfg) for n in names}
     acc_univ2x = {n: _new_univ2x_accumulator(cfg) for n in names} if univ2x else {}
     diag = DiagnosticsAccumulator(cfg, threshold=OCC_THRESHOLD) if diagnostics else None
+    per = TargetSamples(cfg, threshold=OCC_THRESHOLD) if per_sample else None
     for m in (model, dense_model):
         if m is not None:
             m.eval()
@@ -172,8 +184,10 @@ def _score_loader(model, dense_model, loader, cfg, device, baselines, max_batche
                 acc_univ2x[name].update(out, batch)
         if diag is not None:
             diag.update(model, batch, outputs)
+        if per is not None:
+            per.update(batch, outputs)
         samples += batch["traj"].shape[0]
-    return {"acc": acc, "univ2x": acc_univ2x, "samples": samples, "diagnostics": diag}
+    return {"acc": acc, "univ2x": acc_univ2x, "samples": samples, "diagnostics": diag, "per_sample": per}
 
 
 def _method_outputs(model, dense_model, batch, cfg, baselines):
@@ -183,13 +197,13 @@ def _method_outputs(model, dense_model, batch, cfg, baselines):
     if dense_model is not None:
         yield "dense", dense_model(batch)
     if baselines:
-        cv = B.constant_velocity_plan(batch, cfg)
-        hold = B.hold_present_occupancy(batch, cfg)
+        cv = constant_velocity_plan(batch, cfg)
+        hold = hold_present_occupancy(batch, cfg)
         # Each baseline row reads only its own columns; the other keys are filled so that one
         # MetricAccumulator scores every method.
         yield "cv", {**cv, **hold, "message_bytes": 0}
         yield "hold", {**cv, **hold, "message_bytes": 0}
-        yield "extrapolate", {**cv, **B.extrapolate_present_occupancy(batch, cfg), "message_bytes": 0}
+        yield "extrapolate", {**cv, **extrapolate_present_occupancy(batch, cfg), "message_bytes": 0}
 
 
 def _titles(data_label: str, samples: int, univ2x: bool = False) -> dict:
@@ -283,33 +297,8 @@ def _measured_group(title: str) -> str:
     return "Measured here, on the synthetic benchmark" if "synthetic" in title else "Measured here"
 
 
-def _fmt(v, column: str) -> str:
-    if v is None:
-        return "--"
-    if isinstance(v, str):
-        return v
-    if isinstance(v, int):
-        return f"{v:,d}"
-    if "B/s" in column:
-        return f"{v:,.0f}"
-    return f"{v:.2f}"
-
-
-def table_markdown(table: dict) -> str:
-    """A Markdown rendering: title, header, one bold separator row per group."""
-    cols = table["columns"]
-    lines = [f"**{table['title']}**", "", "| " + " | ".join(cols) + " |",
-             "|" + "|".join(["---"] + ["---:"] * (len(cols) - 1)) + "|"]
-    for g in table["groups"]:
-        lines.append(f"| *{g['name']}* |" + " |" * (len(cols) - 1))
-        for r in g["rows"]:
-            cells = [_fmt(v, c) for v, c in zip(r["values"], cols[1:])]
-            lines.append("| " + " | ".join([r["method"]] + cells) + " |")
-    return "\n".join(lines) + "\n"
-
-
 def diagnostics_markdown(diag: dict) -> str:
-    """The "Diagnostics" section: a heading and :func:`~v2xwam_lite.diagnostics.diagnostics_tables`."""
+    """The "Diagnostics" section: a heading and :func:`~.studies.diagnostics.diagnostics_tables`."""
     return "## Diagnostics\n\n" + "\n".join(table_markdown(t) for t in diagnostics_tables(diag))
 
 
@@ -318,28 +307,12 @@ def write_report(result: dict, out_dir, stem: str = "eval") -> dict:
 
     A result with "diagnostics" adds them to the JSON and a "Diagnostics" section to the Markdown.
     """
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    js, md = out / f"{stem}_tables.json", out / f"{stem}_tables.md"
     keys = ("planning", "world", "metrics", "samples", "diagnostics")
     payload = {k: result[k] for k in keys if k in result}
-    js.write_text(json.dumps(json_safe(payload), indent=2))
     text = table_markdown(result["planning"]) + "\n" + table_markdown(result["world"])
     if "diagnostics" in result:
         text += "\n" + diagnostics_markdown(result["diagnostics"])
-    md.write_text(text)
-    return {"json": js, "markdown": md}
-
-
-def json_safe(x):
-    """NaN/inf (a metric without any valid sample) become null, so the file is strict JSON."""
-    if isinstance(x, dict):
-        return {k: json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [json_safe(v) for v in x]
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
+    return write_report_files(out_dir, f"{stem}_tables", payload, text)
 
 
 def print_report(result: dict) -> None:
@@ -386,9 +359,9 @@ def evaluate_checkpoint(ckpt, data_root, split: str = "val", *, cfg: ModelConfig
         out_dir: where to write ``eval_tables.json`` / ``.md`` (None: nothing written).
         data_label: what the data is, for the titles (default "synthetic benchmark (<folder>, <split>)").
         split_file, strict: how the folder is read (see :func:`split_loader`).
-        diagnostics: also report :mod:`v2xwam_lite.diagnostics` (printed, and written in the files).
+        diagnostics: also report :mod:`v2xwam_lite.studies.diagnostics` (printed, and written in the files).
         by_actor: with ``diagnostics``, add the present-frame perception per actor by LiDAR returns
-            and by distance (:func:`~v2xwam_lite.diagnostics.perception_by_actor`: a second pass
+            and by distance (:func:`~v2xwam_lite.studies.diagnostics.perception_by_actor`: a second pass
             that reads the raw clouds).
     Returns:
         the :func:`evaluate_model` result, plus "files" when written.
@@ -420,7 +393,7 @@ def evaluate_twins(ckpt, ego_ckpt, data_root, split: str = "val", *, device=None
     Both are scored on the same samples, with diagnostics, as :func:`evaluate_checkpoint` does.
     ``ego_ckpt=None`` scores the default alone (its targets then leave out the message's).
     Returns {"v2x": result, "ego_only": result or None, "contrast": table, "targets": [check],
-    "targets_table": table} (see :func:`~v2xwam_lite.diagnostics.target_checks`), plus "files" when
+    "targets_table": table} (see :func:`~v2xwam_lite.studies.diagnostics.target_checks`), plus "files" when
     ``out_dir`` is given: ``eval_tables.*`` (the default), ``eval_ego_only_tables.*`` and
     ``targets_tables.*`` (the contrast and the targets).
     """
@@ -443,13 +416,14 @@ def evaluate_twins(ckpt, ego_ckpt, data_root, split: str = "val", *, device=None
     for key, m, c, name in models:
         runs[key] = evaluate_model(m, loader, c, device=dev, max_batches=max_batches, data_label=label,
                                    label=f"{name}, {preset_name(c)} preset (ours, EMA)", univ2x=True,
-                                   diagnostics=True)
-    checks = target_checks(runs["v2x"], runs["ego_only"])
+                                   diagnostics=True, per_sample=True)
+    ego_run = runs["ego_only"]
+    intervals = target_intervals(runs["v2x"], runs["v2x"].pop("per_sample"), ego_run,
+                                 None if ego_run is None else ego_run.pop("per_sample"))
+    checks = intervals["checks"]
     n = runs["v2x"]["samples"]
     out = {**runs, "contrast": contrast_table(runs["v2x"], runs["ego_only"], f"{label}, {n} samples"),
-           "targets": checks,
-           "targets_table": targets_table(checks, f"Targets of the trained default on the {label} ({n} "
-                                                  "samples); synthetic-benchmark numbers, not the paper's")}
+           "targets": checks, "targets_table": interval_targets_table(intervals, label)}
     if verbose:
         print_report(runs["v2x"])
         print(table_markdown(out["contrast"]))
@@ -458,11 +432,11 @@ def evaluate_twins(ckpt, ego_ckpt, data_root, split: str = "val", *, device=None
         files = {"v2x": write_report(runs["v2x"], out_dir)}
         if runs["ego_only"] is not None:
             files["ego_only"] = write_report(runs["ego_only"], out_dir, "eval_ego_only")
-        d = Path(out_dir)
-        js, md = d / "targets_tables.json", d / "targets_tables.md"
-        js.write_text(json.dumps(json_safe({"contrast": out["contrast"], "targets": checks}), indent=2))
-        md.write_text(table_markdown(out["contrast"]) + "\n" + table_markdown(out["targets_table"]))
-        out["files"] = {**files, "targets": {"json": js, "markdown": md}}
+        files["targets"] = write_report_files(out_dir, "targets_tables",
+                                              {"contrast": out["contrast"], "targets": checks},
+                                              table_markdown(out["contrast"]) + "\n"
+                                              + table_markdown(out["targets_table"]))
+        out["files"] = files
     return out
 
 
@@ -519,9 +493,8 @@ def split_loader(data_root, cfg: ModelConfig, split: str, batch_size: int = 8, n
     ``cooperative-split-data-spd.json`` inside ``data_root`` (the real V2X-Seq-SPD ships without it).
     ``strict``: a missing calibration, cloud, image or label file raises instead of skipping its sample.
     """
-    ds = SPDDataset(data_root, split=split, grid=cfg.grid, history=cfg.history, horizon=cfg.horizon,
-                    img_size=cfg.img_size, tau_c=cfg.tau_c, cache_dir=cache_dir, split_file=split_file,
-                    strict=strict)
+    ds = SPDDataset.from_config(cfg, data_root, split, cache_dir=cache_dir, split_file=split_file,
+                                strict=strict)
     if len(ds) == 0:
         raise EmptySplitError(f"split {split!r} of {data_root} has no samples (each needs {cfg.history} "
                               f"history and {cfg.horizon} future keyframes)")
@@ -529,8 +502,8 @@ def split_loader(data_root, cfg: ModelConfig, split: str, batch_size: int = 8, n
 
 
 # --------------------------------------------------------------------------- qualitative samples
-def pick_by_command(dataset, commands=(1, 0, 2), limit: int = 400) -> dict:
-    """Index of the first sample of each route command (left, straight, right) found in ``dataset``."""
+def pick_by_command(dataset, commands=FIGURE_COMMANDS, limit: int = 400) -> dict:
+    """Index of the first sample of each route command (left, follow, right) found in ``dataset``."""
     found = {}
     for i in range(min(len(dataset), limit)):
         c = int(dataset[i]["command"])
@@ -543,14 +516,14 @@ def pick_by_command(dataset, commands=(1, 0, 2), limit: int = 400) -> dict:
 
 @torch.no_grad()
 def qualitative_panels(model: nn.Module, dataset, fallback=None) -> list[tuple[dict, dict, str]]:
-    """Left-turn, straight and right-turn samples (those present) and the model's outputs on them.
+    """One sample per route command left, follow and right (those present) and the model's outputs on it.
 
     Args:
         model: a V2XWAM in its evaluation weights.
         dataset: the evaluated split. fallback: another dataset (the training split) searched
             for the commands ``dataset`` lacks.
     Returns:
-        [(sample, outputs, note)] in the order left, straight, right: one sample of the batch
+        [(sample, outputs, note)] in the order left, follow, right: one sample of the batch
         contract and the model outputs of that sample (no batch dim); ``note`` is
         " (training sample)" for a sample taken from ``fallback``, else "". Empty when no
         sample has one of the three commands. :func:`v2xwam_lite.viz.save_qualitative_figure`
@@ -559,12 +532,11 @@ def qualitative_panels(model: nn.Module, dataset, fallback=None) -> list[tuple[d
     picks = [(dataset, i, "") for i in pick_by_command(dataset).values()]
     if fallback is not None and len(picks) < 3:
         have = {int(dataset[i]["command"]) for _, i, _ in picks}
-        more = pick_by_command(fallback, tuple(c for c in (1, 0, 2) if c not in have))
+        more = pick_by_command(fallback, tuple(c for c in FIGURE_COMMANDS if c not in have))
         picks += [(fallback, i, " (training sample)") for i in more.values()]
     if not picks:
         return []
-    order = (1, 0, 2)  # left, straight, right
-    picks.sort(key=lambda p: order.index(int(p[0][p[1]]["command"])))
+    picks.sort(key=lambda p: FIGURE_COMMANDS.index(int(p[0][p[1]]["command"])))
     samples = [ds[i] for ds, i, _ in picks]
     outputs = model.eval()(move_batch(collate(samples), _device_of(model, None)))
     per_sample = [{key: v[k] for key, v in outputs.items() if isinstance(v, torch.Tensor) and v.dim() > 1}
