@@ -1,4 +1,4 @@
-"""The batch contract (DESIGN.md section 4) is one definition: producers and consumers agree with it."""
+"""The batch contract (docs/DESIGN.md section 4) is one definition: producers and consumers agree with it."""
 import dataclasses
 import re
 

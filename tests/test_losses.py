@@ -5,8 +5,7 @@ import re
 import pytest
 import torch
 
-from v2xwam_lite import BEVGrid, GridConfig, LossWeights
-from v2xwam_lite import losses as L
+from v2xwam_lite import BEVGrid, GridConfig, LossWeights, losses
 from v2xwam_lite.geometry import EGO_LENGTH, EGO_WIDTH
 from v2xwam_lite.model.kernels import kth_largest_index
 
@@ -56,7 +55,7 @@ def test_every_part_finite_non_negative_and_groups_sum():
     outputs, batch = random_case()
     for v in outputs.values():
         v.requires_grad_(v.is_floating_point())
-    loss, parts = L.total_loss(outputs, batch, W, GRID)
+    loss, parts = losses.total_loss(outputs, batch, W, GRID)
     names = ["plan", "plan_best", "plan_top", "plan_mode", "plan_act", "reg_tail", "reg_prog", "reg_smooth",
              "reg_div", "safe", "safe_col", "safe_road", "occ", "occ_final", "occ_direct", "occ_present",
              "flow", "flow_reg", "flow_motion", "flow_bg", "world", "total"]
@@ -83,20 +82,20 @@ def test_missing_key_and_bad_shape_raise():
     outputs, batch = random_case()
     del outputs["motion_logits"]
     with pytest.raises(ValueError, match="motion_logits"):
-        L.total_loss(outputs, batch)
+        losses.total_loss(outputs, batch)
     outputs, batch = random_case()
     outputs["traj"] = outputs["traj"][:, :5]
     with pytest.raises(ValueError, match="traj"):
-        L.total_loss(outputs, batch)
+        losses.total_loss(outputs, batch)
 
 
 def test_invalid_steps_and_horizons_do_not_matter():
     outputs, batch = random_case()
-    _, p1 = L.total_loss(outputs, batch, W, GRID)
+    _, p1 = losses.total_loss(outputs, batch, W, GRID)
     batch["traj"][1, 7:] += 100.0           # invalid trajectory steps of sample 1
     batch["occ"][0, 9] = 1.0 - batch["occ"][0, 9]   # invalid world horizon of sample 0
     batch["flow"][0, 9] += 5.0
-    _, p2 = L.total_loss(outputs, batch, W, GRID)
+    _, p2 = losses.total_loss(outputs, batch, W, GRID)
     for k in ("plan", "safe", "occ", "flow", "total"):
         assert p1[k].item() == pytest.approx(p2[k].item(), rel=1e-6), k
 
@@ -107,8 +106,8 @@ def test_matching_cost_picks_the_mode_equal_to_ground_truth():
     valid = torch.ones(2, T, dtype=torch.bool)
     offsets = torch.tensor([3.0, -1.0, 0.0, 0.5])
     modes = gt[:, None] + torch.stack([offsets, offsets], -1)[None, :, None, :]   # (2, 4, T, 2)
-    cost = L.matching_cost(modes, gt, valid, W)
-    assert L.best_mode(cost).tolist() == [2, 2]
+    cost = losses.matching_cost(modes, gt, valid, W)
+    assert losses.best_mode(cost).tolist() == [2, 2]
     assert cost[0, 2].item() == pytest.approx(0.0, abs=1e-6)
 
 
@@ -117,33 +116,33 @@ def test_matching_cost_and_regression_by_hand():
     valid = torch.ones(1, T, dtype=torch.bool)
     pred = gt + torch.tensor([0.5, 0.0])
     # smooth-L1 (beta 1) of 0.5 is 0.5 * 0.5^2 = 0.125; the L2 error is 0.5 at every anchor
-    cost = L.matching_cost(pred[:, None], gt, valid, W)
+    cost = losses.matching_cost(pred[:, None], gt, valid, W)
     assert cost.item() == pytest.approx(0.125 + W.lambda_e * 0.5)
-    assert L.trajectory_regression(pred, gt, valid, W).item() == pytest.approx(0.125 + 0.5)
+    assert losses.trajectory_regression(pred, gt, valid, W).item() == pytest.approx(0.125 + 0.5)
     pred = gt + torch.tensor([0.0, 2.0])     # smooth-L1 of 2 is 2 - 0.5 = 1.5
-    assert L.trajectory_regression(pred, gt, valid, W).item() == pytest.approx(1.5 + 2.0)
+    assert losses.trajectory_regression(pred, gt, valid, W).item() == pytest.approx(1.5 + 2.0)
 
 
 def test_mean_top():
     v = torch.arange(1.0, 9.0)
-    assert L.mean_top(v, torch.ones(8, dtype=torch.bool), 0.25).item() == pytest.approx(7.5)
+    assert losses.mean_top(v, torch.ones(8, dtype=torch.bool), 0.25).item() == pytest.approx(7.5)
     mask = v < 5                      # values 1..4, the top quarter is one value
-    assert L.mean_top(v, mask, 0.25).item() == pytest.approx(4.0)
+    assert losses.mean_top(v, mask, 0.25).item() == pytest.approx(4.0)
 
 
 def test_regularizer_terms_by_hand():
     gt = straight(1)
     valid = torch.ones(1, T, dtype=torch.bool)
-    assert L.smoothness_term(gt, valid).item() == pytest.approx(0.0, abs=1e-7)
-    assert L.progress_term(gt, gt, valid, W).item() == pytest.approx(0.0, abs=1e-7)
+    assert losses.smoothness_term(gt, valid).item() == pytest.approx(0.0, abs=1e-7)
+    assert losses.progress_term(gt, gt, valid, W).item() == pytest.approx(0.0, abs=1e-7)
     # twice the speed: every step 1 m too long (SL1 0.5), the distance after tau steps tau m too long
     fast = straight(1, 2.0)
     cum = sum((tau - 0.5) for tau in range(1, T + 1)) / T
-    assert L.progress_term(fast, gt, valid, W).item() == pytest.approx(0.5 + 0.5 * cum)
+    assert losses.progress_term(fast, gt, valid, W).item() == pytest.approx(0.5 + 0.5 * cum)
     same = gt[:, None].expand(1, 2, T, 2)
-    assert L.diversity_term(same, 5, W.div_margin).item() == pytest.approx(W.div_margin)
+    assert losses.diversity_term(same, 5, W.div_margin).item() == pytest.approx(W.div_margin)
     apart = torch.stack([gt, gt + torch.tensor([0.0, 5.0])], 1)
-    assert L.diversity_term(apart, 5, W.div_margin).item() == 0.0
+    assert losses.diversity_term(apart, 5, W.div_margin).item() == 0.0
 
 
 # --------------------------------------------------------------------------- safety
@@ -158,14 +157,14 @@ def _agent_at(traj, dx=0.5, dy=0.0, length=EGO_LENGTH, width=EGO_WIDTH):
 def test_collision_risk_deep_far_and_differentiable():
     traj = straight(1)
     agents, av = _agent_at(traj)
-    deep = L.collision_risk(traj, agents, av, W.col_sharpness)
+    deep = losses.collision_risk(traj, agents, av, W.col_sharpness)
     assert deep.min().item() > 0.99       # sigmoid(4 * 1.85)
     agents, av = _agent_at(traj, dy=30.0)
-    assert L.collision_risk(traj, agents, av, W.col_sharpness).max().item() < 1e-6
+    assert losses.collision_risk(traj, agents, av, W.col_sharpness).max().item() < 1e-6
     # lateral offset 1.7 m: overlap 1.85 - 1.7 = 0.15 m
     traj = traj.clone().requires_grad_(True)
     agents, av = _agent_at(traj.detach(), dy=1.7)
-    risk = L.collision_risk(traj, agents, av, W.col_sharpness)
+    risk = losses.collision_risk(traj, agents, av, W.col_sharpness)
     assert risk[0, 3].item() == pytest.approx(1 / (1 + math.exp(-W.col_sharpness * 0.15)), rel=1e-4)
     risk[0, 3].backward()
     assert traj.grad[0, 3, 1].item() > 0   # moving towards the agent (+y) raises the risk
@@ -178,7 +177,7 @@ def test_collision_part_by_hand():
     outputs = {"traj": pred}
     batch = {"traj": gt, "traj_valid": torch.ones(1, T, dtype=torch.bool), "agents": agents,
              "agents_valid": av, "drivable": torch.ones(1, 1, 16, 16)}
-    parts = L.safety_loss(outputs, batch, W, GRID)
+    parts = losses.safety_loss(outputs, batch, W, GRID)
     r = 1 / (1 + math.exp(-W.col_sharpness * EGO_WIDTH))
     # c = (r - 0) + lambda_abs r; one sample: mean and MeanTop are both c
     assert parts["safe_col"].item() == pytest.approx(W.col * r * (1 + W.col_abs), rel=1e-4)
@@ -188,11 +187,11 @@ def test_collision_part_by_hand():
 def test_road_cost_on_and_off_map():
     traj = straight(2)
     ones = torch.ones(2, 1, 16, 16)
-    assert L.road_cost(traj, ones, W.footprint_lateral, GRID).abs().max().item() < 1e-6
+    assert losses.road_cost(traj, ones, W.footprint_lateral, GRID).abs().max().item() < 1e-6
     off = traj + torch.tensor([200.0, 0.0])
-    assert torch.allclose(L.road_cost(off, ones, W.footprint_lateral, GRID), torch.ones(2, T, 3))
+    assert torch.allclose(losses.road_cost(off, ones, W.footprint_lateral, GRID), torch.ones(2, T, 3))
     # the three points sit at -0.925, 0, +0.925 m perpendicular to the heading
-    pts = L.footprint_points(torch.tensor([[[0.0, 1.0], [0.0, 2.0]]]), W.footprint_lateral)
+    pts = losses.footprint_points(torch.tensor([[[0.0, 1.0], [0.0, 2.0]]]), W.footprint_lateral)
     assert torch.allclose(pts[0, 1, :, 0], torch.tensor([0.925, 0.0, -0.925]), atol=1e-6)
 
 
@@ -213,7 +212,7 @@ def test_kth_largest_index_on_a_permutation_with_ties_and_a_misleading_subsample
 def test_hbce_hard_mean_gradient_is_one_over_k_on_the_hardest_cells():
     values = torch.randperm(40_000, generator=torch.Generator().manual_seed(0)).float().requires_grad_()
     k = 10_000                                               # a quarter of the cells
-    hard = L._hard_mean(values, 0.25)
+    hard = losses._hard_mean(values, 0.25)
     assert hard.item() == pytest.approx((40_000 - 1 + 30_000) / 2)     # mean of 30,000 .. 39,999
     hard.backward()
     top = values.detach() >= 30_000
@@ -223,31 +222,32 @@ def test_hbce_hard_mean_gradient_is_one_over_k_on_the_hardest_cells():
 def test_hbce_and_tversky_near_zero_for_a_perfect_prediction():
     target = (torch.rand(2, 4, 8, 8, generator=torch.Generator().manual_seed(1)) > 0.7).float()
     mask = torch.ones_like(target, dtype=torch.bool)
-    assert L.hbce(target, target, mask).item() < 1e-4
-    assert L.tversky(target, target, mask).item() < 1e-4
-    assert L.occupancy_criterion(target, target, mask, W).item() < 1e-4
+    assert losses.hbce(target, target, mask).item() < 1e-4
+    assert losses.tversky(target, target, mask).item() < 1e-4
+    assert losses.occupancy_criterion(target, target, mask, W).item() < 1e-4
 
 
 def test_hbce_and_tversky_by_hand():
     target = torch.tensor([1.0] * 4 + [0.0] * 12)
     mask = torch.ones(16, dtype=torch.bool)
     # at p = 0.5 the four positives cost 2 log 2 (weight 2) and are the hardest ceil(0.25 * 16) = 4
-    assert (L.hbce(torch.full((16,), 0.5), target, mask, 0.25, 2.0).item()
+    assert (losses.hbce(torch.full((16,), 0.5), target, mask, 0.25, 2.0).item()
             == pytest.approx(2 * math.log(2), rel=1e-5))
     pred = target.clone()
     pred[4] = 0.9                     # one confident false positive among 12 negatives
     # the hardest 4 cells: -log(0.1) and three ~0
-    assert L.hbce(pred, target, mask, 0.25, 2.0).item() == pytest.approx(math.log(10) / 4, rel=1e-4)
+    assert losses.hbce(pred, target, mask, 0.25, 2.0).item() == pytest.approx(math.log(10) / 4, rel=1e-4)
     p = torch.tensor([1.0, 1.0, 0.0, 0.0])
     t = torch.tensor([1.0, 0.0, 1.0, 0.0])
-    assert L.tversky(p, t, torch.ones(4, dtype=torch.bool), 0.3, 0.7).item() == pytest.approx(0.5, rel=1e-5)
+    value = losses.tversky(p, t, torch.ones(4, dtype=torch.bool), 0.3, 0.7).item()
+    assert value == pytest.approx(0.5, rel=1e-5)
 
 
 # --------------------------------------------------------------------------- flow
 def test_motion_target_formula():
     mag = torch.tensor([0.0, 0.1, 0.35, 0.6, 2.0])
     v = torch.stack([mag * 0.6, mag * 0.8], 0)[None, None, :, :, None]   # (1, 1, 2, 5, 1)
-    m = L.motion_target(v, 0.1, 0.5)[0, 0, :, 0]
+    m = losses.motion_target(v, 0.1, 0.5)[0, 0, :, 0]
     assert torch.allclose(m, torch.tensor([0.0, 0.0, 0.5, 1.0, 1.0]), atol=1e-6)
 
 
@@ -262,7 +262,7 @@ def test_flow_loss_by_hand():
     z = torch.where(fv, torch.tensor(30.0), torch.tensor(-30.0))
     outputs = {"flow": pred, "motion_logits": z}
     batch = {"flow": gt, "flow_valid": fv, "world_valid": torch.ones(B, T, dtype=torch.bool)}
-    p = L.flow_loss(outputs, batch, W)
+    p = losses.flow_loss(outputs, batch, W)
     assert p["flow_reg"].item() == pytest.approx(0.0, abs=1e-6)
     assert p["flow_motion"].item() == pytest.approx(0.0, abs=1e-6)   # m* = 1 at 1 m, z = 30
     assert p["flow_bg"].item() == pytest.approx(W.bg * 1.0, rel=1e-4)
@@ -272,14 +272,14 @@ def test_flow_and_occupancy_losses_touch_only_their_outputs():
     outputs, batch = random_case()
     for k in ("occ", "occ_direct", "occ_present", "flow", "motion_logits"):
         outputs[k].requires_grad_(True)
-    L.flow_loss(outputs, batch, W)["flow"].backward()
+    losses.flow_loss(outputs, batch, W)["flow"].backward()
     for k in ("occ", "occ_direct", "occ_present"):
         assert outputs[k].grad is None, k
     assert outputs["flow"].grad.abs().sum() > 0 and outputs["motion_logits"].grad.abs().sum() > 0
     outputs, batch = random_case()
     for k in ("occ", "occ_direct", "occ_present", "flow", "motion_logits"):
         outputs[k].requires_grad_(True)
-    L.occupancy_loss(outputs, batch, W)["occ"].backward()
+    losses.occupancy_loss(outputs, batch, W)["occ"].backward()
     assert outputs["flow"].grad is None and outputs["motion_logits"].grad is None
     assert all(outputs[k].grad.abs().sum() > 0 for k in ("occ", "occ_direct", "occ_present"))
 
@@ -298,7 +298,7 @@ def test_missing_target_names_the_key(key):
     outputs, batch = random_case()
     del batch[key]
     with pytest.raises(ValueError, match=re.escape(f"missing key(s) [{key!r}] of the target contract")):
-        L.total_loss(outputs, batch, W, GRID)
+        losses.total_loss(outputs, batch, W, GRID)
 
 
 @pytest.mark.parametrize("key, damage", [
@@ -315,7 +315,7 @@ def test_target_of_the_wrong_shape_names_the_key(key, damage):
     outputs, batch = random_case()
     batch[key] = damage(batch[key])
     with pytest.raises(ValueError, match=_names(key) + " must have shape"):
-        L.total_loss(outputs, batch, W, GRID)
+        losses.total_loss(outputs, batch, W, GRID)
 
 
 @pytest.mark.parametrize("key, dtype", [("traj", torch.long), ("traj_valid", torch.float32),
@@ -325,7 +325,7 @@ def test_target_of_the_wrong_dtype_names_the_key(key, dtype):
     outputs, batch = random_case()
     batch[key] = batch[key].to(dtype)
     with pytest.raises(ValueError, match=_names(key) + " must be a (float|bool) tensor"):
-        L.total_loss(outputs, batch, W, GRID)
+        losses.total_loss(outputs, batch, W, GRID)
 
 
 @pytest.mark.parametrize("key, value", [("traj", float("nan")), ("occ", float("nan")),
@@ -337,4 +337,4 @@ def test_non_finite_target_names_the_key(key, value):
     bad.view(-1)[bad.numel() // 2] = value
     batch[key] = bad
     with pytest.raises(ValueError, match=_names(key) + " contains non-finite values"):
-        L.total_loss(outputs, batch, W, GRID)
+        losses.total_loss(outputs, batch, W, GRID)

@@ -1,4 +1,4 @@
-"""Action-conditioned world model (Sec. 3.4) on inputs with closed-form answers."""
+"""Action-conditioned world model (model/world.py, Sec. 3.4) on inputs with closed-form answers."""
 import pytest
 import torch
 

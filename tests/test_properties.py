@@ -16,7 +16,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from v2xwam_lite import metrics as M
+from v2xwam_lite import metrics
 from v2xwam_lite.config import GridConfig
 from v2xwam_lite.data.raster import points_to_bev
 from v2xwam_lite.geometry import BEVGrid, Transform3D
@@ -181,11 +181,11 @@ def _planning_split(B: int, N: int, seed: int):
        protocol=st.sampled_from(["ours", "univ2x"]))
 def test_collision_rate_ignores_sample_order_and_actor_order(B, N, seed, perm_seed, protocol):
     pred, gt, agents, av, valid = _planning_split(B, N, seed)
-    ref = M.collision_rate(pred, gt, agents, av, protocol=protocol, valid=valid)
+    ref = metrics.collision_rate(pred, gt, agents, av, protocol=protocol, valid=valid)
     pg = torch.Generator().manual_seed(perm_seed)
     s, a = torch.randperm(B, generator=pg), torch.randperm(N, generator=pg)
-    by_sample = M.collision_rate(pred[s], gt[s], agents[s], av[s], protocol=protocol, valid=valid[s])
-    by_actor = M.collision_rate(pred, gt, agents[:, :, a], av[:, :, a], protocol=protocol, valid=valid)
+    by_sample = metrics.collision_rate(pred[s], gt[s], agents[s], av[s], protocol=protocol, valid=valid[s])
+    by_actor = metrics.collision_rate(pred, gt, agents[:, :, a], av[:, :, a], protocol=protocol, valid=valid)
     for got in (by_sample, by_actor):
         for k, v in ref.items():
             if k == "per_step":

@@ -112,7 +112,7 @@ def _injected(layout, inf, box, ce):
 
 
 def test_written_calibration_closes_the_chain():
-    """chain(written) + offset equals the true infra -> vehicle map (format doc 4.4)."""
+    """chain(written) + offset is the true infra -> vehicle map (docs/V2X_SEQ_SPD_FORMAT.md section 4.4)."""
     true_inf = Transform3D.from_pose2d(2610.0, 1705.0, 0.7, 26.0)
     veh = Transform3D.from_pose2d(2590.0, 1690.0, -1.2, 21.8)
     offset = (0.42, -0.31)
@@ -298,6 +298,7 @@ def test_scene_plan_and_splits_cover_kinds_and_commands():
 
 
 # --------------------------------------------------------------------------- determinism and safety
+@pytest.mark.slow  # synthesizes
 def test_same_seed_gives_the_same_bytes(synth_dir, tmp_path):
     root = synth_dir[0]
     again = tmp_path / "again"
@@ -309,6 +310,7 @@ def test_same_seed_gives_the_same_bytes(synth_dir, tmp_path):
     assert (again / rel).read_bytes() != _other_seed(tmp_path)
 
 
+@pytest.mark.slow  # simulates scenes
 def test_build_scene_start_returns_the_chosen_attempt_before_its_simulation():
     opt = options.make_options()
     _, rec, timing, attempts = scene.build_scene(3, 1, 8.0, opt)
@@ -325,6 +327,7 @@ def _other_seed(tmp_path):
     return (tmp_path / "seed4" / "vehicle-side/velodyne/000000.pcd").read_bytes()
 
 
+@pytest.mark.slow  # synthesizes
 def test_keyframe_files_equal_those_of_the_full_rate_run(tmp_path):
     key, full = tmp_path / "key", tmp_path / "full"
     synth.synthesize(key, scenes=1, seed=2, duration_s=2.0, progress=False, **FAST)
@@ -389,6 +392,7 @@ def test_crop_keeps_the_union_of_the_grid_boxes_of_the_samples_using_a_cloud():
     assert plan.infra_points(10, world_pts, Transform3D.identity()).tolist() == world_pts[:1].tolist()
 
 
+@pytest.mark.slow  # synthesizes
 def test_crop_leaves_every_bev_raster_of_the_samples_unchanged(synth_dir, tmp_path):
     """pcd_crop writes fewer points, but the sample builder's BEV inputs are the same, bit for bit."""
     whole, cropped = synth_dir[0], tmp_path / "cropped"

@@ -11,7 +11,7 @@ INFRA_INPUTS = ("img_inf", "bev_inf", "pair_geometry")
 
 
 def contract_shapes(cfg: ModelConfig, b: int) -> dict:
-    """Output shapes of the interface notes for a config and batch size."""
+    """Output shapes of docs/DESIGN.md section 4.3 for a config and batch size."""
     T, K, d, X, Y = cfg.horizon, cfg.modes, cfg.d_model, cfg.grid.nx, cfg.grid.ny
     (h, w), m = cfg.feat_size, (cfg.msg_channels, cfg.msg_height, cfg.msg_width)
     bt2, btxy = (b, T, 2), (b, T, X, Y)

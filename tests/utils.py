@@ -1,4 +1,4 @@
-"""Shared test helpers: a random batch of the full contract (DESIGN.md section 4), coarse sensors.
+"""Shared test helpers: a random batch of the full contract (docs/DESIGN.md section 4), coarse sensors.
 
 Import from a test file as ``from utils import random_batch`` (pytest puts ``tests/`` on
 ``sys.path`` because the folder has no ``__init__.py``). The batch is the library's own

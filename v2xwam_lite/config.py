@@ -3,11 +3,14 @@
 Every value the paper gives is quoted with its section; every constant the paper leaves
 open carries a comment "not given in the paper; chosen because ...".
 Configs are frozen; derive variants with :func:`dataclasses.replace` or ``.replace()``.
+The occupancy decision threshold every metric, study and figure uses is :data:`OCC_THRESHOLD`.
 """
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field, fields
+
+OCC_THRESHOLD = 0.30  # occupancy decision threshold, Sec. 4.1.2
 
 
 class _Replace:

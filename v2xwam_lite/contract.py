@@ -1,4 +1,4 @@
-"""The batch contract (DESIGN.md section 4): keys, shapes and dtypes of inputs, targets and outputs.
+"""The batch contract (docs/DESIGN.md section 4): keys, shapes and dtypes of inputs, targets and outputs.
 
 One definition that the sample builder produces and the model, the losses, the trainer and the
 tests consume. Shapes are per sample (the batch dimension B comes first after collate) and
@@ -24,7 +24,7 @@ N_COMMANDS = len(COMMANDS)
 PAIR_GEOMETRY = ("dx", "dy", "sin_dpsi", "cos_dpsi", "dt", "kappa")  # g_t of eq:pair_geometry
 KAPPA_INDEX = PAIR_GEOMETRY.index("kappa")  # kappa_t is the last entry of g_t
 
-# key: (per-sample shape, dtype kind); DESIGN.md section 4
+# key: (per-sample shape, dtype kind); docs/DESIGN.md section 4
 INPUTS = {
     "img_ego": ((3, "S", "S"), "float"),           # current camera image in [0, 1]
     "img_inf": ((3, "S", "S"), "float"),

@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from .config import OCC_THRESHOLD
 from .data.raster import _world_to_ego_xy
 from .data.samples import DYNAMIC_CLASSES, boxes_to_ego, collate, ego_box
 from .geometry import BEVGrid, points_in_boxes_2d
@@ -44,7 +45,7 @@ HORIZON_S = (0.5, 3.0)      # seconds, the horizons the space-time view covers, 
 # largest cell pitch (1.17 m along x), so every bin of a corridor at any orientation holds cell
 # centres, and a car (about 4.5 m) still spans two to three bins. 80 m / 2 m = 40 bins.
 DEFAULT_BIN_M = 2.0
-IOU_THRESHOLD = 0.30        # occupancy threshold of the occupied-IoU metric, Sec. 4.1.3
+IOU_THRESHOLD = OCC_THRESHOLD  # occupancy threshold of the occupied-IoU metric, Sec. 4.1.2
 
 
 # --------------------------------------------------------------------------- the corridor

@@ -1,6 +1,6 @@
 """Frames and grids: SE(3)/SE(2) transforms, the BEV grid, oriented boxes.
 
-Conventions (DESIGN.md section 3):
+Conventions (docs/DESIGN.md section 3):
 
 * Ego frame: x forward, y left, z up, metres; yaw counter-clockwise from +x, radians.
 * A transform ``A_to_B`` maps a point expressed in A into B: ``p_B = R @ p_A + t``.

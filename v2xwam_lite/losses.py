@@ -565,7 +565,7 @@ def total_loss(outputs: dict, batch: dict, weights: LossWeights = LossWeights(),
     """Complete training objective L = L_plan + L_safe + lambda_world L_world (eq:total_loss).
 
     Args:
-        outputs: the model's output dict (see INTERFACES: traj, modes, mode_logits, mode_index,
+        outputs: the model's output dict (docs/DESIGN.md section 4.3: traj, modes, mode_logits, mode_index,
             actions_prelim, occ, occ_direct, occ_present, flow, motion_logits).
         batch: the collated batch (traj, traj_valid, agents, agents_valid, drivable, occ,
             world_valid, occ_present, flow, flow_valid), checked against the target contract

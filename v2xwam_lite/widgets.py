@@ -19,11 +19,21 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
-from . import corridor as C
-from . import viz
+from . import contract, viz
+from .config import OCC_THRESHOLD
+from .corridor import (
+    boxes_in_corridor,
+    corridor_bins,
+    corridor_slice,
+    horizon_steps,
+    iou_counts,
+    pooled_iou,
+    rsu_only_boxes,
+    sample_corridor,
+    sample_lanes,
+)
 from .data import collate
 from .data.pair import temporal_confidence
-from .faults import Fault, FaultyDataset
 from .metrics import l2_error, occupied_iou
 from .model.comm import (
     dense_message_nbytes,
@@ -35,6 +45,7 @@ from .model.comm import (
 from .model.planner import action_sequence, edit_plan, horizon_fraction
 from .model.wam import world_under_plan
 from .model.world import adaptive_deadzone, flow_shrinkage, warp_bev
+from .studies.faults import Fault, FaultyDataset
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -161,10 +172,11 @@ FAULT_CHOICES = (("delay, flagged (s)", "delay"), ("delay, hidden (s)", "delay_h
                  ("calibration shift (m)", "calib_m"), ("calibration rotation (deg)", "calib_deg"))
 
 
-def fault_sample(model, dataset, index: int, fault=None, step: int = 3, threshold: float = 0.30) -> dict:
+def fault_sample(model, dataset, index: int, fault=None, step: int = 3,
+                 threshold: float = OCC_THRESHOLD) -> dict:
     """One sample of ``dataset`` with its roadside input under ``fault``, the model's answer and its scores.
 
-    The fault is applied by :class:`~v2xwam_lite.faults.FaultyDataset` (only the roadside inputs
+    The fault is applied by :class:`~v2xwam_lite.studies.faults.FaultyDataset` (only the roadside inputs
     change). Returns:
         dict: kappa (the faulted input's temporal confidence), reliability ((h, w) R = kappa R_spa),
         occ and gt ((X, Y) at ``step``), plan and gt_traj ((T, 2)), infra_xy (the believed roadside
@@ -189,7 +201,7 @@ def fault_sample(model, dataset, index: int, fault=None, step: int = 3, threshol
 def fault_explorer(model, dataset, index: int, kind: str = "calib_m", magnitude: float = 1.0, step: int = 3):
     """Widget: put a delay or a calibration error on one sample's roadside input and watch the model answer.
 
-    Every change re-reads the sample through :class:`~v2xwam_lite.faults.FaultyDataset` and runs the
+    Every change re-reads the sample through :class:`~v2xwam_lite.studies.faults.FaultyDataset` and runs the
     model again (press "Update"): the reliability map, the predicted occupancy at ``step`` and the plan
     change, and the readout gives kappa_t, the sample's IoU and L2 beside the clean input's.
     """
@@ -220,7 +232,8 @@ def correlation_figure(corr, radius: int, grid, di: int, dj: int) -> Figure:
     return viz.correlation_slice_figure(viz.as_numpy(corr)[displacement_index(radius, di, dj)], grid, di, dj)
 
 
-def future_explorer(out: dict, grid, gt=None, background=None, dt: float = 0.5, threshold: float = 0.30):
+def future_explorer(out: dict, grid, gt=None, background=None, dt: float = 0.5,
+                    threshold: float = OCC_THRESHOLD):
     """Widget: step through the predicted future of one sample (Eq. 2's world output).
 
     Args:
@@ -273,7 +286,7 @@ def mode_figure(modes, cv_prior, rho, k: int, selected: int | None = None) -> Fi
     return viz.mode_split_figure(m, cv, r * cv, r, k, selected)
 
 
-COMMANDS = (("follow (0)", 0), ("left (1)", 1), ("right (2)", 2), ("stop (3)", 3))
+COMMANDS = tuple((f"{name} ({i})", i) for i, name in enumerate(contract.COMMANDS))  # (dropdown label, value)
 
 
 def with_condition(batch: dict, command: int | None = None, speed_scale: float = 1.0) -> dict:
@@ -347,14 +360,14 @@ def corridor_comparison(corridor, grid, occ_full, occ_muted, gt, steps=None, wor
         dict view_full, view_muted, iou_full, iou_muted (percent, this sample), rsu_in_corridor, and
         steps (the 1-based steps used).
     """
-    steps = tuple(steps) if steps is not None else C.horizon_steps(step_dt)
-    full = C.corridor_slice(corridor, grid, occ_full, gt, steps, step_dt=step_dt)
-    muted = C.corridor_slice(corridor, grid, occ_muted, gt, steps, step_dt=step_dt)
-    mask, idx = C.corridor_bins(corridor, grid) >= 0, [s - 1 for s in steps]
+    steps = tuple(steps) if steps is not None else horizon_steps(step_dt)
+    full = corridor_slice(corridor, grid, occ_full, gt, steps, step_dt=step_dt)
+    muted = corridor_slice(corridor, grid, occ_muted, gt, steps, step_dt=step_dt)
+    mask, idx = corridor_bins(corridor, grid) >= 0, [s - 1 for s in steps]
     valid = None if world_valid is None else viz.as_numpy(world_valid)[idx] > 0.5
-    iou = {name: C.pooled_iou(*C.iou_counts(viz.as_numpy(o)[idx], viz.as_numpy(gt)[idx] > 0.5, mask, valid))
+    iou = {name: pooled_iou(*iou_counts(viz.as_numpy(o)[idx], viz.as_numpy(gt)[idx] > 0.5, mask, valid))
            for name, o in (("full", occ_full), ("muted", occ_muted))}
-    inside = int(C.boxes_in_corridor(corridor, rsu_boxes, grid).sum()) if rsu_boxes is not None else 0
+    inside = int(boxes_in_corridor(corridor, rsu_boxes, grid).sum()) if rsu_boxes is not None else 0
     return {"view_full": full, "view_muted": muted, "iou_full": iou["full"], "iou_muted": iou["muted"],
             "rsu_in_corridor": inside, "steps": steps}
 
@@ -406,7 +419,7 @@ def corridor_explorer(dataset, runs: dict, grid, sample: int | None = None, lane
     first = order[0] if sample is None else int(sample)
 
     def lane_options(i):
-        return [("nearest to the ego", "")] + [(k, k) for k in C.sample_lanes(dataset, i)]
+        return [("nearest to the ego", "")] + [(k, k) for k in sample_lanes(dataset, i)]
 
     controls = {"index": _dropdown("val sample", [(f"sample {i}", i) for i in order], first),
                 "lane": _dropdown("lane", lane_options(first), lane_id or "")}
@@ -420,11 +433,11 @@ def corridor_explorer(dataset, runs: dict, grid, sample: int | None = None, lane
 
     def draw(index, lane):
         n = order.index(index)
-        cor = C.sample_corridor(dataset, index, lane or None)
-        fig, info = corridor_figure(cor, C.sample_lanes(dataset, index), grid, runs["occ_full"][n],
+        cor = sample_corridor(dataset, index, lane or None)
+        fig, info = corridor_figure(cor, sample_lanes(dataset, index), grid, runs["occ_full"][n],
                                     runs["occ_muted"][n], runs["gt"][n], steps=runs["steps"],
                                     world_valid=runs["world_valid"][n],
-                                    rsu_boxes=C.rsu_only_boxes(dataset, index), step_dt=step_dt)
+                                    rsu_boxes=rsu_only_boxes(dataset, index), step_dt=step_dt)
         text = (f"sample {index}, lane {cor.lane_id}: corridor IoU {info['iou_full']:.2f} % with the "
                 f"message, {info['iou_muted']:.2f} % muted; roadside-only actors in the corridor now: "
                 f"{info['rsu_in_corridor']}")
@@ -435,7 +448,7 @@ def corridor_explorer(dataset, runs: dict, grid, sample: int | None = None, lane
 # --------------------------------------------------------------------------- ablation switches (Sec. 4.4)
 def ablation_figure(outputs: dict, variant: str, sample: dict, grid, step: int = 6,
                     reference: str = "default",
-                    threshold: float = 0.30, step_dt: float = 0.5) -> tuple[Figure, dict]:
+                    threshold: float = OCC_THRESHOLD, step_dt: float = 0.5) -> tuple[Figure, dict]:
     """Occupancy at one step for the reference and a variant, their difference, and the plans.
 
     Args:
@@ -493,7 +506,7 @@ def world_features(world, scene: dict, traj: torch.Tensor) -> dict:
     return world.features(scene["F_w"], scene["F_h"], scene["Z"].mean(dim=1), traj, action_sequence(traj))
 
 
-def occupancy_change(base: torch.Tensor, edited: torch.Tensor, threshold: float = 0.30) -> dict:
+def occupancy_change(base: torch.Tensor, edited: torch.Tensor, threshold: float = OCC_THRESHOLD) -> dict:
     """How much an occupancy map (X, Y) moved.
 
     Total |dO| (cells), largest |dO|, occupied cells before and after.

@@ -1,6 +1,6 @@
 """V2X-WAM model: scene encoding, communication, fusion, planning, world model, refinement.
 
-One module per paper section (DESIGN.md section 2): encoder (3.2.1), comm and fusion (3.2.2),
+One module per paper section (docs/DESIGN.md section 2): encoder (3.2.1), comm and fusion (3.2.2),
 latent (3.2.3), planner (3.3), world (3.4), refine (3.5.1-2) and wam (the whole model).
 """
 from .comm import dequantize_int8, message_nbytes, quantize_int8

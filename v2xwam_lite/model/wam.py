@@ -102,7 +102,7 @@ class SceneEncoder(nn.Module):
         """Encode the cooperative scene.
 
         Args:
-            batch: collated batch (DESIGN.md section 4).
+            batch: collated batch (docs/DESIGN.md section 4).
             mute_world_message: zero C~ where it enters F^w and F^h (Z and F^c keep it).
         Returns:
             dict: Z (B, N_z, d); F_c (B, Cb, h, w); F_w (B, Cw, h, w); F_h (B, Chr, X, Y);
@@ -156,10 +156,10 @@ class V2XWAM(nn.Module):
         validate_batch(batch, self.cfg, dtype=next(self.parameters()).dtype)
 
     def forward(self, batch: dict, mute_world_message: bool = False) -> dict:
-        """Run V2X-WAM on a collated batch; returns the output dict of the interface notes.
+        """Run V2X-WAM on a collated batch; returns the output dict of docs/DESIGN.md section 4.3.
 
         Args:
-            batch: dict of tensors (DESIGN.md section 4), checked by :meth:`validate_batch`.
+            batch: dict of tensors (docs/DESIGN.md section 4), checked by :meth:`validate_batch`.
             mute_world_message: keep the planner's input from the full cooperative scene but
                 zero the decoded roadside message where it enters the world branch (Sec. 4.5.2).
         """

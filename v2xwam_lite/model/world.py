@@ -14,7 +14,7 @@ Pipeline (eq:world_base .. eq:world_token), for T future steps at once:
    head on U), mixed with the direct occupancy by mu_tau;
 6. one world token per step from the pooled decoded features.
 
-Structure of the T per-horizon copies (DESIGN.md section 6): the per-horizon cores run at the
+Structure of the T per-horizon copies (docs/DESIGN.md section 6): the per-horizon cores run at the
 feature resolution with ``core_channels`` channels and depthwise-separable convolutions. U_tau is
 held factored, as U and its per-step channel affine map (:class:`ModulatedState`); the cores' first
 1 x 1 projection reads it through :func:`~v2xwam_lite.model.kernels.modulated_projection`, equal to
@@ -24,7 +24,7 @@ projection commutes with bilinear upsampling, so projecting before upsampling eq
 fusion of the concatenation [up(core); F^h].
 
 Flow convention: V_tau(p) in metres (dx, dy) of the current ego frame, stored at the cell p where
-the actor is at step tau and pointing from where that point was at tau - 1 (DESIGN.md section 3);
+the actor is at step tau and pointing from where that point was at tau - 1 (docs/DESIGN.md section 3);
 backward warping O_tr(p) = O_{tau-1}(p - V_tau(p)) therefore moves occupancy forward.
 """
 from __future__ import annotations
