@@ -129,6 +129,7 @@ def test_notebooks_cite_every_equation_by_its_paper_number():
     assert set(re.findall(r"eq:([a-z_]+[a-z])", code)) <= set(PAPER_EQUATIONS)
 
 
+@pytest.mark.slow  # starts a Jupyter kernel
 def test_setup_shows_figures_inline_even_when_the_environment_exports_agg(monkeypatch):
     """With MPLBACKEND=Agg a kernel draws off screen unless setup() selects the inline backend."""
     import nbformat

@@ -21,11 +21,12 @@ import torch
 
 from .config import ModelConfig
 from .data import SPDDataset, collate
+from .data.index import LEFT, RIGHT
 from .data.raster import box_id_raster
-from .data.samples import route_command
-from .data.visibility import above_ground, clouds_in_ego, ground_height, path_distance, seen_by  # noqa: F401
-from .evaluate import model_from_checkpoint
-from .faults import Fault, FaultyDataset
+from .data.samples import clouds_in_ego, route_command
+from .data.visibility import above_ground, ground_height, path_distance, seen_by  # noqa: F401
+from .evaluate import FIGURE_COMMANDS, model_from_checkpoint
+from .studies.faults import Fault, FaultyDataset
 from .viz import as_numpy
 
 REPO = Path(__file__).resolve().parent.parent
@@ -118,8 +119,7 @@ def open_dataset(split: str = "val", cfg=None):
     Prints nothing (the dataset summary names a path).
     """
     cfg = cfg or ModelConfig.lite()
-    return SPDDataset(data_root(), split=split, grid=cfg.grid, history=cfg.history, horizon=cfg.horizon,
-                      step_dt=cfg.step_dt, img_size=cfg.img_size, tau_c=cfg.tau_c, verbose=False)
+    return SPDDataset.from_config(cfg, data_root(), split, verbose=False)
 
 
 def batch_of(samples) -> dict:
@@ -155,7 +155,7 @@ def sample_commands(dataset) -> list[int]:
     return out
 
 
-def samples_by_command(cfg=None, commands=(1, 0, 2), splits=("val", "train")) -> dict[int, tuple]:
+def samples_by_command(cfg=None, commands=FIGURE_COMMANDS, splits=("val", "train")) -> dict[int, tuple]:
     """One telling sample per route command, searched split by split (from poses, then built).
 
     A turn takes the sample whose true final waypoint lies farthest to the side (the manoeuvre
@@ -172,7 +172,7 @@ def samples_by_command(cfg=None, commands=(1, 0, 2), splits=("val", "train")) ->
         for c in (c for c in commands if c not in found):
             pool = [i for i, k in enumerate(cmds) if k == c]
             if pool:
-                best = max(pool, key=lambda i: abs(end[i][1]) if c in (1, 2) else end[i][0])
+                best = max(pool, key=lambda i: abs(end[i][1]) if c in (LEFT, RIGHT) else end[i][0])
                 found[c] = (split, best, ds[best])
     return {c: found[c] for c in commands if c in found}
 

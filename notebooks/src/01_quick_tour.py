@@ -28,6 +28,8 @@ import torch
 from IPython.display import display
 
 from v2xwam_lite import viz
+from v2xwam_lite.config import OCC_THRESHOLD
+from v2xwam_lite.contract import COMMANDS
 from v2xwam_lite.geometry import BEVGrid
 from v2xwam_lite.metrics import l2_error
 from v2xwam_lite.model.comm import dequantize_int8, message_nbytes
@@ -65,8 +67,7 @@ assert example is not None, "the validation split has an actor that only the roa
 index = example["index"]
 sample = ds[index]
 batch = batch_of([sample])
-names = {0: "follow", 1: "left", 2: "right", 3: "stop"}
-print(f"sample {index}: command {names[int(sample['command'])]}, "
+print(f"sample {index}: command {COMMANDS[int(sample['command'])]}, "
       f"roadside message present: {bool(sample['infra_valid'])}")
 
 # %% [markdown]
@@ -168,8 +169,8 @@ print(diagram)
 
 # %%
 received = dequantize_int8(out["message_q"], out["message_scales"])[0]  # (C_m, H_m, W_m)
-fig, axes = plt.subplots(1, 4, figsize=(12, 3.6))
-viz.message_channels(axes, received, grid)
+fig, axes = plt.subplots(1, 4, figsize=(15, 4.2))
+viz.message_channels(axes, received, grid, label="dequantized value")
 fig.tight_layout()
 plt.show()
 spread = received.flatten(1).std(dim=1)  # (C_m,) per-channel spread over the map
@@ -208,34 +209,73 @@ print(f"on this sample the trained model's refinement moves the plan {'closer to
 # %% [markdown]
 # ## 6. The predicted future world
 #
-# Occupancy probabilities $\hat{\mathbf{O}}_\tau$ at 1, 2 and 3 s (red; black outline at the 0.30
-# threshold) against the true occupancy (blue outline), and the predicted flow $\hat{\mathbf{V}}_\tau$
-# (metres moved in the last 0.5 s) where the model predicts occupancy.
+# Occupancy probabilities $\hat{\mathbf{O}}_\tau$ at 1, 2 and 3 s (red; black outline at the occupancy
+# threshold `OCC_THRESHOLD` of `v2xwam_lite.config`, the one every metric uses) against the true
+# occupancy (blue outline), and the predicted flow $\hat{\mathbf{V}}_\tau$ (metres moved in the last
+# 0.5 s) on every cell the model predicts occupied, zoomed onto the moving actor (over the whole
+# 150 x 100 m grid an arrow of a few metres is too short to see), at the report step where the most
+# predicted cells move: later, the moving car's predicted occupancy thins out.
 
 # %%
-fig, ax = plt.subplots(1, 4, figsize=(15, 4.6))
+def moving_cells(step):
+    """(X, Y) bool: cells predicted occupied at ``step`` whose flow exceeds 0.5 m per step, and the speeds."""
+    speed = np.linalg.norm(viz.as_numpy(one["flow"][step - 1]), axis=0)  # metres per 0.5 s step
+    return (viz.as_numpy(one["occ"][step - 1]) > OCC_THRESHOLD) & (speed > 0.5), speed
+
+
+flow_step = max(cfg.report_steps, key=lambda s: int(moving_cells(s)[0].sum()))
+last = flow_step - 1
+occ_last = viz.as_numpy(one["occ"][last])
+moving_last, speed_last = moving_cells(flow_step)
+assert moving_last.any(), "the running example has a predicted actor moving more than 0.5 m per step"
+fig, ax = plt.subplots(1, 4, figsize=(17, 4.8))
 for a, step in zip(ax[:3], cfg.report_steps):
     viz.occupancy_panel(a, one["occ"][step - 1], grid, gt=sample["occ"][step - 1], background=sample["drivable"][0],
-                        title=f"occupancy at {step * cfg.step_dt:g} s")
-last = cfg.report_steps[-1] - 1
-viz.flow_panel(ax[3], one["flow"][last], grid, mask=one["occ"][last] > 0.3, stride=2, background=one["occ"][last],
-               title=f"flow at {cfg.report_steps[-1] * cfg.step_dt:g} s")
+                        title=f"occupancy at {step * cfg.step_dt:g} s", colorbar=a is ax[2])
+viz.bev_image(ax[3], occ_last, grid, cmap="Greys", vmin=0, vmax=1, colorbar=True, label="occupancy probability")
+viz.flow_panel(ax[3], one["flow"][last], grid, mask=occ_last > OCC_THRESHOLD, stride=1,
+               title=f"flow at {flow_step * cfg.step_dt:g} s (m per {cfg.step_dt:g} s), zoomed\n")
+viz.zoom_to_cells(ax[3], moving_last, grid)
 fig.tight_layout()
 plt.show()
-counts = [(int((one["occ"][s - 1] > 0.3).sum()), int((sample["occ"][s - 1] > 0.5).sum())) for s in cfg.report_steps]
-print("what to see: predicted (red, above 0.30) against true (blue) occupied cells at 1, 2, 3 s: "
+counts = [(int((one["occ"][s - 1] > OCC_THRESHOLD).sum()), int((sample["occ"][s - 1] > 0.5).sum()))
+          for s in cfg.report_steps]
+print(f"what to see: predicted (red, above {OCC_THRESHOLD:.2f}) against true (blue) occupied cells at 1, 2, 3 s: "
       + ", ".join(f"{p} vs {t}" for p, t in counts))
+mx, my = (c[moving_last] for c in grid.cell_centers_np())
+print(f"flow panel at {flow_step * cfg.step_dt:g} s (moving cells at 1, 2, 3 s: "
+      + ", ".join(str(int(moving_cells(s)[0].sum())) for s in cfg.report_steps)
+      + f"): an arrow on each of the {int((occ_last > OCC_THRESHOLD).sum())} cells predicted occupied; "
+      f"{int(moving_last.sum())} of them move more than 0.5 m per step (up to {speed_last[moving_last].max():.1f} m), "
+      f"around (x, y) = ({mx.mean():.0f}, {my.mean():.0f}) m; the others stand (arrows too short to see)")
 
 # %% [markdown]
 # **Widget.** Step through the ten future steps: the predicted occupancy with the true occupancy
 # outlined, and the flow where the model predicts occupancy, both zoomed onto the actors, with the
-# refined plan up to that step. The readout scores the step. The static figure shows 3 s.
+# refined plan up to that step. The readout scores the step. The static figures show the slider at
+# two values, 0.5 s and 3 s, and the line under them measures what changes between the two.
 
 # %%
-s3 = cfg.report_steps[-1]
-display(viz.future_step_figure(one["occ"][s3 - 1], one["flow"][s3 - 1], grid, s3, gt=sample["occ"][s3 - 1],
-                               background=sample["drivable"][0], dt=cfg.step_dt, plan=one["traj"]))
-pred3 = viz.as_numpy(one["occ"][s3 - 1]) > 0.3
+def step_score(step):
+    """Predicted and true occupied cells, occupied IoU (%) and the moving cells' centre at one step."""
+    o, t = viz.as_numpy(one["occ"][step - 1]) > OCC_THRESHOLD, viz.as_numpy(sample["occ"][step - 1]) > 0.5
+    moving = o & (np.linalg.norm(viz.as_numpy(one["flow"][step - 1]), axis=0) > 0.5)
+    mx, my = (float(c[moving].mean()) if moving.any() else float("nan") for c in grid.cell_centers_np())
+    return {"pred": int(o.sum()), "true": int(t.sum()), "iou": 100 * (o & t).sum() / max((o | t).sum(), 1),
+            "moving": int(moving.sum()), "centre": (mx, my)}
+
+
+s1, s3 = 1, cfg.report_steps[-1]
+for s in (s1, s3):
+    display(viz.future_step_figure(one["occ"][s - 1], one["flow"][s - 1], grid, s, gt=sample["occ"][s - 1],
+                                   background=sample["drivable"][0], dt=cfg.step_dt, plan=one["traj"]))
+a, b = step_score(s1), step_score(s3)
+shift_m = float(np.hypot(b["centre"][0] - a["centre"][0], b["centre"][1] - a["centre"][1]))
+print(f"response of the slider, {s1 * cfg.step_dt:g} s -> {s3 * cfg.step_dt:g} s: predicted occupied cells "
+      f"{a['pred']} -> {b['pred']} (true {a['true']} -> {b['true']}), occupied IoU {a['iou']:.1f} % -> {b['iou']:.1f} %; "
+      f"the moving cells' centre goes from ({a['centre'][0]:.0f}, {a['centre'][1]:.0f}) m to "
+      f"({b['centre'][0]:.0f}, {b['centre'][1]:.0f}) m, {shift_m:.1f} m, and the plan is drawn {s1} -> {s3} steps long")
+pred3 = viz.as_numpy(one["occ"][s3 - 1]) > OCC_THRESHOLD
 moved3 = np.linalg.norm(viz.as_numpy(one["flow"][s3 - 1]), axis=0)[pred3]  # metres per step, predicted cells
 fast = moved3 > 0.5
 assert fast.any() and (~fast).any(), "the running example has moving and standing predicted actors at 3 s"
@@ -273,7 +313,7 @@ print("  with the message   ", " ".join(f"{p:.2f}" for p in p_msg))
 print("  message dropped    ", " ".join(f"{p:.2f}" for p in p_drop))
 gap = clearance(one["traj"], example)
 print(f"the refined plan passes it at {np.nanmin(gap):.1f} m ({(np.nanargmin(gap) + 1) * cfg.step_dt:g} s ahead)")
-sees = p_msg[0] > 0.30 and p_drop[0] < 0.30
+sees = p_msg[0] > OCC_THRESHOLD and p_drop[0] < OCC_THRESHOLD
 print("-> at 0.5 s the model " + ("predicts the car only with the message" if sees else
       "does not predict the car better with the message than without it"))
 
@@ -285,7 +325,9 @@ for a, o, name in ((ax[0], run["out"], "with the message"), (ax[1], run["out_dro
                               gt_traj=sample["traj"], step=step, title=f"{name}: occupancy at {step * cfg.step_dt:g} s")
 fig.tight_layout()
 plt.show()
-print("what to see: the red occupancy on the magenta box at 0.5 s, present with the message and absent without it")
+print(f"what to see: the red occupancy on the magenta box at 0.5 s: mean {p_msg[0]:.2f} with the message, "
+      f"{p_drop[0]:.2f} with it dropped (threshold {OCC_THRESHOLD:.2f}): "
+      + ("present with the message and absent without it" if sees else "no clear difference between the two"))
 
 # %% [markdown]
 # ## 8. Checks
@@ -294,12 +336,15 @@ print("what to see: the red occupancy on the magenta box at 0.5 s, present with 
 
 # %%
 T, K = cfg.horizon, cfg.modes
+assert (cfg.history, T, K, cfg.step_dt) == (4, 10, 6, 0.5) and grid.shape == (128, 128)
 assert out["modes"].shape == (1, K, T, 2) and out["traj"].shape == (1, T, 2)
 assert torch.equal(out["traj_prelim"][0], out["modes"][0, out["mode_index"][0]])  # P(0) is the selected candidate
 assert torch.allclose(out["traj"], (out["traj_prelim"] + out["traj_delta"]).clamp(-100.0, 100.0), atol=1e-5)
 assert 0.0 <= float(out["occ"].min()) and float(out["occ"].max()) <= 1.0
 assert out["message_bytes"] == message_nbytes(12, 64, 64) == 49_200
 assert out["message_q"].dtype == torch.int8
+assert out["message_q"].shape[1:] == (12, 64, 64) and out["message_scales"].shape[1:] == (12,)
+assert int(returns_in_boxes(ego_pts, now_box, ground)[0]) == 0, "the running example's car has no ego LiDAR return"
 
 # %% [markdown]
 # ## Takeaways
@@ -311,8 +356,9 @@ assert out["message_q"].dtype == torch.int8
 # * The world model predicts the future *for the plan the planner proposed*, and the refiner corrects that
 #   plan from the predicted consequences.
 # * Every tensor is in the current ego frame (x forward, y left, metres) on one 128 x 128 BEV grid.
-# * The running example's car is invisible to the ego's LiDAR; whatever the model knows of it comes through
-#   the roadside message, which section 7 measures by dropping the message.
+# * The running example's car is invisible to the ego's LiDAR (no return in its box, asserted above);
+#   whatever the model knows of it comes through the roadside message, which section 7 measures by
+#   dropping the message.
 #
 # ## What we checked
 #

@@ -126,11 +126,11 @@ assert (~seen_ego & seen_rsu).sum() >= 1, "the chosen frame shows an object only
 sample = ds[index]
 bev_now = points_to_bev(ego_pts, grid)  # (3, X, Y)
 assert np.allclose(bev_now, sample["bev_ego"][-1].numpy())
-fig, ax = plt.subplots(2, 3, figsize=(11, 7.5))
+fig, ax = plt.subplots(2, 3, figsize=(14, 9.5))
 viz.bev_channels(ax[0], sample["bev_ego"][-1], grid)
 viz.bev_channels(ax[1], sample["bev_inf"][-1], grid)
-ax[0, 0].set_ylabel("ego")
-ax[1, 0].set_ylabel("RSU")
+ax[0, 0].set_ylabel("ego LiDAR\nx (m, forward)")
+ax[1, 0].set_ylabel("RSU LiDAR\nx (m, forward)")
 fig.tight_layout()
 plt.show()
 hit = [int((sample[k][-1, 0] > 0).sum()) for k in ("bev_ego", "bev_inf")]
@@ -183,7 +183,7 @@ changed = [(diff[0, j, 0] != 0).float().mean().item() for j in range(diff.shape[
 print("share of cells whose occupancy changed:", ", ".join(f"{c:.3f}" for c in changed))
 
 # %%
-fig, axes = plt.subplots(2, 4, figsize=(13, 7))
+fig, axes = plt.subplots(2, 4, figsize=(15, 8))
 viz.bev_history(axes, sample["bev_ego"], grid, channel=0)
 fig.tight_layout()
 plt.show()
@@ -309,18 +309,28 @@ mover64 = feat(box_id_raster(now.boxes[movers], grid) >= 0)
 other64 = feat(above & ~in_box)
 print(f"K(x, 0): {k_zero[mover64].mean():.2f} on the {int(mover64.sum())} feature cells of the {len(movers)} moving "
       f"actors the ego sees, {k_zero[other64].mean():.2f} on {int(other64.sum())} other above-ground cells")
-errors = []
+reach = cfg.corr_radius * pitch                                # the window's half-size in metres (x, y)
+errors, floors, outside = [], [], []
 for n in movers:
     cells = feat(box_id_raster(now.boxes[n][None], grid) >= 0)
     est, true_move = motion_m[cells].mean(0), now.boxes[n, :2] - was[now.tracks[n]][:2]
     errors.append(np.linalg.norm(est - true_move))
+    floors.append(np.linalg.norm(-shifts * pitch - true_move, axis=1).min())  # the best any delta in Omega can do
+    outside.append(bool((np.abs(true_move) > reach).any()))
     print(f"  {now.types[n]:10s} {speed[n]:4.1f} m/s: mean -delta* ({est[0]:+.1f}, {est[1]:+.1f}) m, "
-          f"true motion in 0.5 s ({true_move[0]:+.1f}, {true_move[1]:+.1f}) m")
+          f"true motion in 0.5 s ({true_move[0]:+.1f}, {true_move[1]:+.1f}) m, "
+          f"{'outside' if outside[-1] else 'inside'} the window; off by {errors[-1]:.1f} m, "
+          f"the best delta in Omega {floors[-1]:.1f} m")
 lower = k_zero[mover64].mean() < k_zero[other64].mean()
 print(f"-> K(x, 0) is {'lower' if lower else 'not lower'} on the moving actors than on the static scene; their mean "
       f"best displacement is {np.mean(errors):.1f} m from the true motion on average (one feature cell is "
-      f"{pitch[0]:.2f} x {pitch[1]:.2f} m; the window reaches +-{cfg.corr_radius * pitch[0]:.1f} m along x and "
-      f"+-{cfg.corr_radius * pitch[1]:.1f} m along y)")
+      f"{pitch[0]:.2f} x {pitch[1]:.2f} m; the window reaches +-{reach[0]:.1f} m along x and "
+      f"+-{reach[1]:.1f} m along y)")
+print(f"-> the window: {sum(outside)} of the {len(movers)} moving actors moved farther in 0.5 s than it reaches, so "
+      f"no delta in Omega matches them exactly; but the nearest delta comes within "
+      f"{', '.join(f'{f:.1f}' for f in floors)} m of the actors' motions, while the arg-max misses by "
+      f"{', '.join(f'{e:.1f}' for e in errors)} m: the window accounts for at most {max(floors):.1f} m of the error, "
+      "the rest is the trained features not peaking at the motion")
 
 # %%
 fig, ax = plt.subplots(1, 2, figsize=(9.5, 4.8))
@@ -345,12 +355,18 @@ print("what to see: arrows are -delta* in metres (where each feature moved); the
 
 # %% [markdown]
 # Each slider picks one displacement $\boldsymbol\delta$ (in 64 x 64 feature cells; one cell is
-# 2.34 m along x and 1.56 m along y). The static figure first shows $\boldsymbol\delta = (1, 0)$.
+# 2.34 m along x and 1.56 m along y). The static figures show the sliders at two values,
+# $\boldsymbol\delta = (0, 0)$ and $(1, 0)$, and the line under them measures what changes.
 
 # %%
-display(correlation_figure(corr, cfg.corr_radius, grid, 1, 0))
-print(f"what to see: one shift's cosine map; its mean is {float(corr[displacement_index(cfg.corr_radius, 1, 0)].mean()):.3f} "
-      f"against {float(corr[centre].mean()):.3f} for no shift")
+k0, k1 = corr[centre].numpy(), corr[displacement_index(cfg.corr_radius, 1, 0)].numpy()
+for di in (0, 1):
+    display(correlation_figure(corr, cfg.corr_radius, grid, di, 0))
+fell, rose = 100 * (k1 < k0 - 0.1).mean(), 100 * (k1 > k0 + 0.1).mean()
+print(f"response of the sliders, delta (0, 0) -> (1, 0): mean K {k0.mean():.3f} -> {k1.mean():.3f}; K falls by more "
+      f"than 0.1 on {fell:.0f} % of the cells and rises by more than 0.1 on {rose:.0f} % (the largest fall "
+      f"{float((k0 - k1).max()):.2f}); on the other {100 - fell - rose:.0f} % a one-cell "
+      "(2.34 m) shift along x changes K by less than 0.1: the features vary slowly over most of the map")
 
 # %%
 # NBVAL_IGNORE_OUTPUT
@@ -419,8 +435,29 @@ print("what to see: red RSU returns on the car's box now, no blue ego returns th
 # * Temporal BEV encoding feeds the network the frames, their differences (Eq. 3) and a local correlation
 #   volume (Eq. 4) that matches features of the two latest frames over small shifts.
 # * The local correlation is a cosine similarity per shift: it is 1 where a shift explains the new frame
-#   exactly, so its arg-max over shifts points back to where a feature came from.
-#
+#   exactly, so on a moved feature vector its arg-max over shifts points back to where the feature came
+#   from (asserted on the toy case). On the trained features of a real sample it need not: the cell
+#   below prints what section 5 measured.
+
+# %%
+fast_n = int(movers[np.argmax(speed[movers])])
+fast_move = now.boxes[fast_n, :2] - was[now.tracks[fast_n]][:2]
+print(f"* on sample {index}, the arg-max of K is {np.mean(errors):.1f} m from the true motion of the {len(movers)} "
+      f"moving actors the ego sees, on average. The window Omega reaches +-{reach[0]:.1f} m along x and "
+      f"+-{reach[1]:.1f} m along y (r = {cfg.corr_radius} feature cells); the fastest actor ({speed[fast_n]:.1f} m/s) "
+      f"moved ({fast_move[0]:+.1f}, {fast_move[1]:+.1f}) m, "
+      + ("outside the window, so no shift matches it exactly" if outside[list(movers).index(fast_n)]
+         else "inside the window")
+      + f". The nearest shift in the window still comes within {max(floors):.1f} m of every actor's motion, so "
+      + ("the window explains little of the error: the trained features do not peak at the motion, and the arg-max "
+         "does not recover it here (the motion branch of section 6 reads the whole volume, not its arg-max)"
+         if np.mean(errors) > 2 * max(floors) + pitch.max() else "the arg-max recovers the motion about as well as "
+         "the window allows"))
+print(f"* K(x, 0) is {'lower' if lower else 'not lower'} on the moving actors ({k_zero[mover64].mean():.2f}) than on "
+      f"the static above-ground cells ({k_zero[other64].mean():.2f})")
+assert len(errors) == len(movers) >= 1 and all(f > 0 for f, o in zip(floors, outside) if o)
+
+# %% [markdown]
 # ## What we checked
 #
 # * The sample's current ego BEV equals `points_to_bev` of the raw vehicle cloud: one rasterizer for

@@ -75,8 +75,8 @@ print(f"alpha_sem = {alpha_sem:.3f}: the trained gate keeps {100 * (1 - alpha_se
 assert torch.allclose(gated, enc["I"], atol=1e-5)
 
 # %%
-fig, axes = plt.subplots(3, 4, figsize=(10, 9))
-viz.message_channels(axes, c_i[0], grid)
+fig, axes = plt.subplots(3, 4, figsize=(15, 12))
+viz.message_channels(axes, c_i[0], grid, label="value of C^i")
 fig.tight_layout()
 plt.show()
 peak = c_i[0].abs().flatten(1).amax(dim=1)  # (C_m,)
@@ -226,6 +226,7 @@ with torch.no_grad():
 assert q.numel() * 1 + scales.numel() * 4 == int8_bytes == out["message_bytes"] == 49_200
 assert transmission_cost(out["message_bytes"], cfg.comm_hz) == 98_400.0
 assert dense_fusion_bytes_per_s(cfg) == 4 * cm * hm * wm * cfg.comm_hz
+assert cfg.comm_hz == 2 and abs(dense_bytes / int8_bytes - 4) < 0.01  # a quarter of the dense message at 2 Hz
 assert torch.equal(out["message_q"], q)  # the model transmits exactly these codes
 
 # %% [markdown]
@@ -251,15 +252,24 @@ assert errors[0] > errors[1] > errors[2]
 assert rate_distortion(c_i[0], 8)["bytes"] == int8_bytes
 
 # %% [markdown]
-# The static figure shows 4 bits; the widget below lets you move the bit width, the number of channels
-# sent and the channel shown. The star on the right is the chosen point; the dashed line the dense
-# float32 message.
+# The widget below lets you move the bit width, the number of channels sent and the channel shown.
+# The star on the right is the chosen point; the dashed line the dense float32 message. The static
+# figures show the bit-width slider at two values, 4 and 8 bits (all 12 channels, channel 0), and the
+# line under them measures what changes.
 
 # %%
-fig, point = quantization_figure(c_i[0], grid, bits=4, channels=cm, channel=0, hz=cfg.comm_hz)
-display(fig)
-print(f"what to see: the star at 4 bits, {point['bytes']:,} B per message and relative error {point['rel_error']:.3f}, "
+states = {}
+for bits in (4, 8):
+    fig, states[bits] = quantization_figure(c_i[0], grid, bits=bits, channels=cm, channel=0, hz=cfg.comm_hz)
+    display(fig)
+p4, p8 = states[4], states[8]
+print(f"what to see: the star at 4 bits, {p4['bytes']:,} B per message and relative error {p4['rel_error']:.3f}, "
       "on the curve between 2 and 8 bits")
+print(f"response of the bits slider, 4 -> 8 bits: {p4['bytes']:,} -> {p8['bytes']:,} B per message "
+      f"({p8['bytes'] / p4['bytes']:.2f} x), {p4['bytes_per_s']:,.0f} -> {p8['bytes_per_s']:,.0f} B/s, relative error "
+      f"{p4['rel_error']:.3f} -> {p8['rel_error']:.4f} ({p4['rel_error'] / p8['rel_error']:.0f} x smaller): the error panel "
+      "(third) fades on its fixed colour scale, the star moves down and right")
+assert p8["rel_error"] < p4["rel_error"] and p8["bytes"] > p4["bytes"]
 
 # %%
 # NBVAL_IGNORE_OUTPUT

@@ -101,6 +101,7 @@ kappas = temporal_confidence(offsets, cfg.tau_c)
 print(f"{len(offsets)} pairs: |dt| median {np.median(np.abs(offsets)):.3f} s, max {np.abs(offsets).max():.3f} s; "
       f"kappa < 0.5 in {np.mean(kappas < 0.5):.3f} of them")
 assert abs(temporal_confidence(dt, cfg.tau_c) - float(sample["pair_geometry"][5])) < 1e-5
+assert cfg.tau_c == 0.5 and (round(temporal_confidence(0.1, 0.5), 2), round(temporal_confidence(0.5, 0.5), 2)) == (0.82, 0.37)
 
 # %%
 fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
@@ -194,13 +195,18 @@ print("mean R_spa:        ", "  ".join(f"{m:5.3f}" for m in means))
 fig, ax = plt.subplots(1, 2, figsize=(10, 4.6))
 viz.reliability_map(ax[0], r_spa, grid, infra_xy=g[:2], title="$\\mathbf{R}_{spa}$ on the frame with a calibration error")
 ax[1].plot(shifts, means, "o-")
+for sx, m in zip(shifts, means):
+    ax[1].annotate(f"{m:.3f}", (sx, m), textcoords="offset points", xytext=(0, 6), ha="center", fontsize=7)
+ax[1].set_ylim(0, 1)  # R_spa lives in [0, 1]: the axis shows the whole range, so the fall is seen at its true size
 ax[1].set_xlabel("extra RSU shift along x (m)")
-ax[1].set_ylabel("mean R_spa")
+ax[1].set_ylabel("mean R_spa (0 to 1)")
 fig.tight_layout()
 plt.show()
 trend = "falls" if means[-1] < means[0] else "does not fall"
 print(f"what to see: the mean of R_spa {trend} with the extra shift, from {means[0]:.3f} to {means[-1]:.3f} at "
-      f"{shifts[-1]:g} m")
+      f"{shifts[-1]:g} m, a change of {means[-1] - means[0]:+.3f} ({100 * (means[-1] / means[0] - 1):+.1f} %): on the "
+      "full [0, 1] axis the learned reliability "
+      + ("barely reacts to this misalignment" if abs(means[-1] - means[0]) < 0.05 else "reacts to this misalignment"))
 
 # %% [markdown]
 # ## 5. Effective message (Eq. 12 `eq:effective_message`)
@@ -281,6 +287,17 @@ below = [n for n, m in faulted.items() if m["iou_avg"] < rows[ego_row]["metrics"
 print(f"what to see: the IoU curves fall from {rows['clean']['metrics']['iou_avg']:.1f} % (clean) to "
       f"{faulted[worst]['iou_avg']:.1f} % at the worst fault ({worst}); below the ego-only level "
       f"({rows[ego_row]['metrics']['iou_avg']:.1f} %): {', '.join(below) or 'none of them'}")
+clean_iou = rows["clean"]["metrics"]["iou_avg"]
+above = [n for n, m in faulted.items() if m["iou_avg"] > clean_iou]
+print("not every fault costs IoU: " + (", ".join(f"{n} scores {faulted[n]['iou_avg']:.1f} % against "
+                                                  f"{clean_iou:.1f} % clean ({faulted[n]['iou_avg'] - clean_iou:+.1f} "
+                                                  "points)" for n in above)
+                                       + "; stale content cannot carry more of the present than the fresh message, "
+                                       "so on 20 samples read such a gain as noise of the split, not as a benefit"
+                                       if above else "no fault scores above the clean message"))
+print(f"kappa_t under the hidden delays: {rows['delay_hidden 0.3 s']['kappa']:.2f} and "
+      f"{rows['delay_hidden 1 s']['kappa']:.2f}, the clean pairs' own mean {rows['clean']['kappa']:.2f} (not 1: the "
+      "pairs already have small timestamp offsets)")
 
 # %%
 assert all(r["finite"] for r in fault_result["rows"]), "no fault may produce NaN or inf"
@@ -343,10 +360,16 @@ print(f"kappa_t of the pair: {float(ex_batch['pair_geometry'][0, 5]):.3f}")
 print(f"R = kappa R_spa on the car's {int(car.sum())} cells: {float(r_ex[car].mean()):.3f}; on the whole grid "
       f"{float(r_ex.mean()):.3f}")
 print(f"||C~|| on the car's cells: {float(c_norm[car].mean()):.3f}; elsewhere {float(c_norm[~car].mean()):.3f}")
+cd_norm = ex_cd[0].norm(dim=0)  # (64, 64) ||C^d||
+print(f"||C^d|| on the car's cells: {float(cd_norm[car].mean()):.3f}; elsewhere {float(cd_norm[~car].mean()):.3f}")
 passes = "more" if r_ex[car].mean() > r_ex.mean() else "less"
 larger = "larger" if c_norm[car].mean() > c_norm[~car].mean() else "smaller"
+cd_ratio = float(cd_norm[car].mean() / cd_norm[~car].mean())
 print(f"-> the learned reliability lets {passes} of the message through at the hidden car than on average; the "
-      f"effective message there is still {larger} than elsewhere, because the decoded message C^d is")
+      f"effective message there is {larger} than elsewhere, because the decoded message C^d is "
+      f"{cd_ratio:.1f} times as large on the car's cells as elsewhere, "
+      + ("which outweighs the lower reliability" if passes == "less" and larger == "larger"
+         else "and the reliability scales it further" if passes == "more" else "and the reliability scales it down"))
 
 # %% [markdown]
 # ## 9. Widget: put a fault on one sample and watch the model answer
@@ -358,20 +381,29 @@ print(f"-> the learned reliability lets {passes} of the message through at the h
 # the ego believes the roadside unit is), the right panel the predicted occupancy at 1.5 s (truth in
 # blue) with the refined plan and the logged future. A flagged delay lowers $\kappa_t$ and dims the
 # whole map; a hidden delay or a calibration error leaves $\kappa_t$ alone, and only $\mathbf{R}_{spa}$
-# can react. The static figure is a 2 m calibration shift.
+# can react. The static figures show the widget at two values of its magnitude slider for the flagged
+# delay (0 s, the clean input, and 1 s); the lines under them measure the response, and add a 2 m
+# calibration shift for comparison.
 
 # %%
 clean_index = ds.specs.index(next(s for s in same_scene if s.frame not in errors))  # section 3's clean frame
-shift = fault_sample(model, ds, clean_index, Fault("calib_m", 2.0))
-display(viz.fault_sample_figure(shift["reliability"], shift["occ"], grid, shift["gt"], shift["plan"], shift["gt_traj"],
-                                shift["infra_xy"], "calib 2 m"))
 base = fault_sample(model, ds, clean_index)
-for name, r in (("clean", base), ("calibration shift 2 m", shift)):
+late = fault_sample(model, ds, clean_index, Fault("delay", 1.0))
+shift = fault_sample(model, ds, clean_index, Fault("calib_m", 2.0))
+for r, name in ((base, "delay, flagged 0 s (clean)"), (late, "delay, flagged 1 s")):
+    display(viz.fault_sample_figure(r["reliability"], r["occ"], grid, r["gt"], r["plan"], r["gt_traj"],
+                                    r["infra_xy"], name))
+for name, r in (("clean", base), ("delay, flagged 1 s", late), ("calibration shift 2 m", shift)):
     print(f"{name:22s} kappa_t {r['kappa']:.2f}  mean R {float(r['reliability'].mean()):.3f}  "
           f"IoU {r['iou']:.1f} %  L2 {r['l2']:.2f} m")
+assert late["kappa"] < base["kappa"], "a flagged delay lowers kappa_t"
 assert abs(shift["kappa"] - base["kappa"]) < 1e-6, "a calibration error does not change the timestamps"
-print("what to see: kappa_t is unchanged; any change of R comes from the learned R_spa, and the occupancy moves "
-      f"by {float((shift['occ'] - base['occ']).abs().max()):.2f} at most in one cell")
+print(f"response of the magnitude slider, flagged delay 0 s -> 1 s: kappa_t {base['kappa']:.2f} -> {late['kappa']:.2f}, "
+      f"mean R {float(base['reliability'].mean()):.3f} -> {float(late['reliability'].mean()):.3f} (the whole left map "
+      f"dims), IoU {base['iou']:.1f} % -> {late['iou']:.1f} %, L2 {base['l2']:.2f} -> {late['l2']:.2f} m; the "
+      f"occupancy moves by {float((late['occ'] - base['occ']).abs().max()):.2f} at most in one cell")
+print("with a 2 m calibration shift instead: kappa_t is unchanged; any change of R comes from the learned R_spa, and the "
+      f"occupancy moves by {float((shift['occ'] - base['occ']).abs().max()):.2f} at most in one cell")
 
 # %%
 # NBVAL_IGNORE_OUTPUT
@@ -385,8 +417,21 @@ fault_explorer(model, ds, clean_index, kind="delay", magnitude=0.5)
 # * The effective message is the decoded message scaled cell by cell by $\kappa_t \mathbf{R}_{spa}$ (Eq.
 #   12); fusion adds it to the ego's features (Eq. 13-14).
 # * Delays and calibration errors are faults the model can only partly detect: a hidden delay leaves
-#   $\kappa_t$ at 1, and a calibration error moves the roadside content to the wrong place.
-#
+#   $\kappa_t$ at the value the clean timestamps give, and a calibration error moves the roadside
+#   content to the wrong place. What this checkpoint measured (cell below):
+
+# %%
+print(f"* a hidden 1 s delay leaves kappa_t at {rows['delay_hidden 1 s']['kappa']:.2f}, the clean pairs' mean "
+      f"(a flagged one lowers it to {rows['delay 1 s']['kappa']:.2f})")
+print(f"* the clean message lifts occupied IoU from {ego['iou_avg']:.1f} % (ego-only) to {clean['iou_avg']:.1f} %; "
+      f"a 5 deg yaw error brings it to {yaw:.1f} %")
+print(f"* the hidden 1 s delay scores {h_iou:.1f} % against {clean['iou_avg']:.1f} % clean: "
+      + ("higher, within what a 20-sample split can move" if h_iou > clean["iou_avg"] else "lower, as stale content should"))
+print(f"* R_spa moves from {means[0]:.3f} to {means[-1]:.3f} under an extra {shifts[-1]:g} m shift: the learned "
+      "reliability " + ("barely reacts" if abs(means[-1] - means[0]) < 0.05 else "reacts") + " to the misalignment")
+assert abs(rows["delay_hidden 1 s"]["kappa"] - rows["clean"]["kappa"]) < 1e-6 and len(ds) == 20
+
+# %% [markdown]
 # ## What we checked
 #
 # * The sample's $\mathbf{g}_t$ equals `pair_geometry` recomputed from the calibration chain, and its

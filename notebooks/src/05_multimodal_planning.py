@@ -11,7 +11,7 @@
 # 5. the mode scores, the selected preliminary plan and its action sequence;
 # 6. a widget that changes the route command and the ego's speed and re-runs the model;
 #
-# on a left-turn, a straight and a right-turn sample.
+# on one sample per route command: left, follow and right.
 #
 # **Prerequisites.** Notebook 01 (the forward pass). The scene latents $\mathbf{Z}$ come from the
 # scene encoder of notebooks 02 to 04.
@@ -33,7 +33,8 @@ from IPython.display import display
 
 from v2xwam_lite import viz
 from v2xwam_lite.model.planner import action_sequence, cv_prior, horizon_fraction
-from v2xwam_lite import reference
+from v2xwam_lite import contract, reference
+from v2xwam_lite.geometry import box_overlap_depth, ego_boxes
 from v2xwam_lite.notebooks import (batch_of, clearance, load_default_model, open_dataset, running_example_run,
                                    samples_by_command, show_code)
 from v2xwam_lite.widgets import COMMANDS, command_explorer, with_condition
@@ -41,15 +42,15 @@ from v2xwam_lite.widgets import COMMANDS, command_explorer, with_condition
 # %% [markdown]
 # ## 1. Three samples and their scene latents
 #
-# We take one sample per route command, left (1), straight (0) and right (2): for the turns the one
+# We take one sample per route command, left (1), follow (0) and right (2): for the turns the one
 # whose true path ends farthest to the side, so that the manoeuvre happens within the 5 s horizon.
 
 # %%
 model, cfg = load_default_model()
 planner = model.planner
 picks = samples_by_command(cfg, commands=(1, 0, 2))
-assert set(picks) == {0, 1, 2}, "the data holds a left, a straight and a right sample"
-names = ["left", "straight", "right"]
+assert set(picks) == {0, 1, 2}, "the data holds a left, a follow and a right sample"
+names = [contract.COMMANDS[c] for c in picks]  # the contract's names: left, follow, right
 for name, (split, index, s) in zip(names, picks.values()):
     print(f"{name:8s}: {split} sample {index}, true position at 5 s ({s['traj'][-1, 0]:.1f}, {s['traj'][-1, 1]:.1f}) m")
 batch = batch_of([s for _, _, s in picks.values()])
@@ -259,21 +260,28 @@ with torch.no_grad():
     assert torch.equal(model(with_condition(one, int(one["command"][0])))["traj"], model(one)["traj"])
 
 # %% [markdown]
-# The static figure is the left-turn sample told to turn right. The widget changes the command and
-# scales the ego's speed (the whole ego state, as if it drove that much faster on the same path): the
-# six candidates (blue), the constant-velocity prior, the selected and refined plans and the mode
-# scores are recomputed by the model each time.
+# The static figures show the widget at two values of its command control: the left-turn sample with
+# its own command, left (1), and told to turn right (2). The widget changes the command and scales the
+# ego's speed (the whole ego state, as if it drove that much faster on the same path): the six
+# candidates (blue), the constant-velocity prior, the selected and refined plans and the mode scores
+# are recomputed by the model each time.
 
 # %%
 with torch.no_grad():
-    told_right = model(with_condition(one, 2))
-display(viz.command_plan_figure(told_right, one["traj"][0], "left-turn sample, command right (2)"))
-end, logged_end = told_right["traj"][0, -1], one["traj"][0, -1]
-p_top = float(told_right["mode_logits"][0].softmax(-1).max())
+    told = {c: model(with_condition(one, c)) for c in (1, 2)}
+for c, title in ((1, "left-turn sample, command left (1), as logged"), (2, "left-turn sample, command right (2)")):
+    display(viz.command_plan_figure(told[c], one["traj"][0], title))
+end, logged_end = told[2]["traj"][0, -1], one["traj"][0, -1]
+p_top = float(told[2]["mode_logits"][0].softmax(-1).max())
+k_left, k_right = int(told[1]["mode_index"][0]), int(told[2]["mode_index"][0])
 print(f"what to see: told to turn right, the refined plan ends {float((end - logged_end).norm()):.1f} m from the "
       f"logged left turn's 5 s point, at y = {float(end[1]):+.1f} m (left is +y; the logged path ends at "
-      f"{float(logged_end[1]):+.1f} m); the selected mode k* = {int(told_right['mode_index'][0])} holds "
-      f"{100 * p_top:.0f} % of the mode probability")
+      f"{float(logged_end[1]):+.1f} m); the selected mode k* = {k_right} holds {100 * p_top:.0f} % of the mode "
+      "probability")
+print(f"response (command left -> right): the refined plan's 5 s point moves by "
+      f"{float((told[2]['traj'][0, -1] - told[1]['traj'][0, -1]).norm()):.1f} m, its y from "
+      f"{float(told[1]['traj'][0, -1, 1]):+.1f} m to {float(end[1]):+.1f} m; the selected mode "
+      + (f"stays k* = {k_left}" if k_left == k_right else f"changes from k* = {k_left} to {k_right}"))
 
 # %%
 # NBVAL_IGNORE_OUTPUT
@@ -284,7 +292,7 @@ command_explorer(model, one)
 #
 # The running example (notebook 01) is a left turn whose logged path meets a car that only the
 # roadside unit sees. For each of the six candidates: its smallest distance to the car at the same
-# future time (centre to centre; the two boxes touch below about 3 m when side by side), and when.
+# future time (centre to centre; the footprints follow in the next cell), and when.
 
 # %%
 run = running_example_run(model, open_dataset("val", cfg))
@@ -299,6 +307,35 @@ for k in range(gaps.shape[0]):
 truth = clearance(run["sample"]["traj"], ex)
 print(f"logged ego path: closest {np.nanmin(truth):.1f} m at {(np.nanargmin(truth) + 1) * cfg.step_dt:g} s")
 assert torch.equal(ex_out["traj_prelim"], ex_out["modes"][k_sel])
+
+# %% [markdown]
+# Centre distances hide the footprints. We place the ego's 4.084 m x 1.85 m box along each path
+# (`geometry.ego_boxes`, heading from consecutive waypoints) and the car's labelled box at the same
+# step, and measure their separating-axis overlap (`geometry.box_overlap_depth`: positive is a
+# penetration depth, negative a gap).
+
+# %%
+car = torch.from_numpy(ex["boxes"][1:cfg.horizon + 1]).float()  # (T, 5) the car's box at each future step
+labelled = ~torch.isnan(car[:, 0])
+depth = {name: box_overlap_depth(ego_boxes(torch.as_tensor(path, dtype=torch.float32)[None])[0][labelled],
+                                 car[labelled])
+         for name, path in (("selected plan", ex_out["traj_prelim"]), ("refined plan", ex_out["traj"]),
+                            ("logged path", run["sample"]["traj"]))}
+t_lab = (torch.nonzero(labelled).flatten() + 1) * cfg.step_dt  # seconds of the labelled steps
+for name, dep in depth.items():
+    k = int(dep.argmax())
+    print(f"{name:13s}: largest box overlap {float(dep[k]):+.2f} m at {float(t_lab[k]):g} s "
+          + ("(the boxes intersect)" if float(dep[k]) > 0 else f"(the boxes stay at least {-float(dep[k]):.2f} m apart)"))
+sel_gap, log_gap = float(np.nanmin(gaps[k_sel])), float(np.nanmin(truth))
+ref_gap = float(np.nanmin(clearance(ex_out["traj"], ex)))
+hit = {name: float(dep.max()) > 0 for name, dep in depth.items()}
+print(f"-> the selected plan passes the roadside-only car at {sel_gap:.1f} m centre to centre, "
+      f"{abs(log_gap - sel_gap):.1f} m {'closer' if sel_gap < log_gap else 'farther'} than the logged "
+      f"path ({log_gap:.1f} m): its box "
+      + ("overlaps the car's, a collision if the ego drove it" if hit["selected plan"] else
+         f"misses the car's by at least {-float(depth['selected plan'].max()):.2f} m, a near miss")
+      + f". The refined plan (notebook 08) passes at {ref_gap:.1f} m and its box "
+      + ("still overlaps the car's" if hit["refined plan"] else "stays clear"))
 
 # %% [markdown]
 # ## Takeaways

@@ -6,9 +6,11 @@
 #
 # 1. the common world state $\mathbf{U}$ built from the scene features;
 # 2. the action embedding of the preliminary plan and the FiLM modulation it drives;
-# 3. the same scene under different prospective actions: different futures (with a widget);
+# 3. the same scene under different prospective actions, and how much the predicted future changes
+#    (with a widget);
 # 4. the joint occupancy-flow decoding with its stop-gradient;
-# 5. the motion confidence and the adaptive dead-zone that silence unsupported flow (with a widget);
+# 5. the motion confidence and the adaptive dead-zone that shrink the flow where the model is unsure
+#    anything moves, and how much flow the trained model keeps (with a widget);
 # 6. the running example's hidden car in the imagined future, with and without the message.
 #
 # **Prerequisites.** Notebook 01 (the forward pass) and notebook 05 (the preliminary plan
@@ -31,22 +33,24 @@ import torch.nn.functional as F
 from IPython.display import display
 
 from v2xwam_lite import V2XWAM, viz
-from v2xwam_lite.evaluate import OCC_THRESHOLD
+from v2xwam_lite.config import OCC_THRESHOLD
 from v2xwam_lite.geometry import BEVGrid
 from v2xwam_lite.model.planner import action_sequence
 from v2xwam_lite.model.world import adaptive_deadzone, flow_shrinkage, flow_ste
 from v2xwam_lite import reference
-from v2xwam_lite.notebooks import (actor_probability, batch_of, load_default_model, open_dataset, running_example_run,
-                                   samples_by_command, show_code)
+from v2xwam_lite.losses import LossWeights
+from v2xwam_lite.notebooks import (actor_probability, example_cells, load_default_model, open_dataset,
+                                   running_example_run, show_code)
 from v2xwam_lite.widgets import (action_world_explorer, action_world_figure, deadzone_explorer, deadzone_figure,
                                  edit_plan, occupancy_change, world_features, world_under_plan)
 
 # %% [markdown]
 # ## 1. One sample and the features the world model reads
 #
-# We take the straight-driving sample whose true path goes farthest ahead: editing its speed moves the
-# ego a long way. The world model $f_{world}$ does not read the scene latents $\mathbf{Z}$ alone: it reads
-# the geometry-oriented feature $\mathbf{F}^w$ (64 x 64), the high-resolution feature $\mathbf{F}^h$
+# We take the running example of notebook 01: a left turn whose logged path meets a car that only the
+# roadside unit sees, so that an edit of the ego's action is an edit of how it meets that car. The
+# world model $f_{world}$ does not read the scene latents $\mathbf{Z}$ alone: it reads the
+# geometry-oriented feature $\mathbf{F}^w$ (64 x 64), the high-resolution feature $\mathbf{F}^h$
 # (128 x 128), the pooled latent $\bar{\mathbf{z}}$, and the plan with its actions. `model.scene(batch)`
 # returns the scene features; `world_under_plan(model, scene, traj)` feeds $f_{world}$ exactly as the
 # forward pass does, but for any plan we choose.
@@ -55,15 +59,17 @@ from v2xwam_lite.widgets import (action_world_explorer, action_world_figure, dea
 model, cfg = load_default_model()
 world = model.world
 grid = BEVGrid(cfg.grid)
-split, index, sample = samples_by_command(cfg, commands=(0,))[0]
-batch = batch_of([sample])
+run = running_example_run(model, open_dataset("val", cfg))
+ex, sample, batch = run["example"], run["sample"], run["batch"]
 with torch.no_grad():
     out = model(batch)
     scene = model.scene(batch)
 traj = out["traj_prelim"]  # (1, T, 2) the planner's P^(0)
 z_bar = scene["Z"].mean(dim=1)  # (1, d)
-print(f"{split} sample {index}: P(0) at 5 s ({traj[0, -1, 0]:.1f}, {traj[0, -1, 1]:.1f}) m, "
-      f"true position ({sample['traj'][-1, 0]:.1f}, {sample['traj'][-1, 1]:.1f}) m")
+car_cells = np.any([example_cells(ex, grid, t) for t in range(cfg.horizon + 1)], axis=0)  # the car, now to 5 s
+print(f"val sample {ex['index']} (the running example): P(0) at 5 s ({traj[0, -1, 0]:.1f}, {traj[0, -1, 1]:.1f}) m, "
+      f"true position ({sample['traj'][-1, 0]:.1f}, {sample['traj'][-1, 1]:.1f}) m; the roadside-only {ex['type']} "
+      f"comes within {ex['distance']:.1f} m of the logged path at {ex['step'] * cfg.step_dt:g} s")
 print(f"F_w {tuple(scene['F_w'].shape)}, F_h {tuple(scene['F_h'].shape)}, z_bar {tuple(z_bar.shape)}")
 with torch.no_grad():
     again = world_under_plan(model, scene, traj)
@@ -184,7 +190,8 @@ for (s, lat), c in changes.items():
 largest = max(c["max_change"] for c in changes.values())
 moved = sum(c["occupied_before"] != c["occupied_after"] for c in changes.values())
 print(f"what this trained model does: over these edits no cell's occupancy probability moves by more than "
-      f"{largest:.3f}, and {moved} of the {len(edits) - 1} edits change the number of cells above the 0.30 threshold"
+      f"{largest:.3f}, and {moved} of the {len(edits) - 1} edits change the number of cells above the {OCC_THRESHOLD:.2f} "
+      f"threshold"
       f": the predicted world depends on the action {'only weakly' if largest < OCC_THRESHOLD else 'visibly'}")
 
 # %% [markdown]
@@ -202,15 +209,31 @@ with torch.no_grad():
 assert torch.equal(blind_occ[0], blind_occ[1])
 
 # %% [markdown]
-# The figure compares the planner's plan with standing still: the occupancy under each, and their
-# difference (red: more likely occupied when the ego stands still, blue: less).
+# The figures compare the planner's plan with an edited one: the occupancy under each, and their
+# difference (red: more likely occupied under the edit, blue: less), zoomed onto the ego and the car.
+# They are the widget below at two values of its speed-scale control: standing still (0) and twice
+# the planned speed (2).
 
 # %%
-fig, stats = action_world_figure(model, scene, traj, grid, speed_scale=0.0, lateral_offset=0.0, step=step,
-                                 gt=sample["occ"][step - 1], background=sample["drivable"][0], dt=cfg.step_dt)
-display(fig)
+edit_stats, on_car_edit = {}, {}
+for s_edit in (0.0, 2.0):
+    fig, edit_stats[s_edit] = action_world_figure(model, scene, traj, grid, speed_scale=s_edit, lateral_offset=0.0,
+                                                  step=step, gt=sample["occ"][step - 1],
+                                                  background=sample["drivable"][0], dt=cfg.step_dt)
+    for a in fig.axes[:3]:  # the three BEV panels (the rest are colorbars)
+        viz.zoom_to_cells(a, car_cells, grid)
+    display(fig)
+    with torch.no_grad():
+        edited_occ = world_under_plan(model, scene, edit_plan(traj, s_edit, 0.0))["occ"][0]
+    on_car_edit[s_edit] = actor_probability(edited_occ, ex, grid)[step - 1]
+on_car_plan = actor_probability(out["occ"][0], ex, grid)[step - 1]
+stats = edit_stats[0.0]
 print(f"what to see: the red and blue of the difference panel; standing still changes the occupancy at 3 s by "
       f"{stats['changed']:.3f} cells in total")
+print(f"response (speed scale 0 -> 2): total |dO| at 3 s {edit_stats[0.0]['changed']:.3f} -> "
+      f"{edit_stats[2.0]['changed']:.3f} cells, largest change {edit_stats[0.0]['max_change']:.3f} -> "
+      f"{edit_stats[2.0]['max_change']:.3f}; the mean occupancy on the car's cells at 3 s is {on_car_edit[0.0]:.2f} "
+      f"standing still, {on_car_plan:.2f} under the plan, {on_car_edit[2.0]:.2f} at twice the speed")
 
 # %% [markdown]
 # **Widget.** Move the sliders: speed scale, lateral offset at 5 s, and the horizon step shown.
@@ -263,17 +286,16 @@ print(f"what to see: the raw flow saturates at v_max = {cfg.v_max:g} m; the dead
 
 # %% [markdown]
 # Predicted flow (arrows where the model predicts occupancy) and the target flow (where the target has
-# a moving actor) at 1 s, over the corresponding occupancy. The straight sample above has hardly
-# anything moving, so we draw the running example of notebook 01 (a car crossing the junction), zoomed
-# onto its moving actors.
+# a moving actor) at 1 s, over the corresponding occupancy, on the running example, zoomed onto its
+# moving actors.
 
 # %%
-run = running_example_run(model, open_dataset("val", cfg))
 ex_out, ex_sample = run["out"], run["sample"]
 s1 = cfg.report_steps[0]
-moving = ex_sample["flow_valid"][s1 - 1].bool() & (ex_sample["flow"][s1 - 1].norm(dim=0) > 0.1)
+moving_all = ex_sample["flow_valid"].bool() & (ex_sample["flow"].norm(dim=1) > 0.1)  # (T, X, Y) truly moving cells
+moving = moving_all[s1 - 1]
 fig, ax = plt.subplots(1, 2, figsize=(10, 5))
-viz.flow_panel(ax[0], ex_out["flow"][s1 - 1], grid, mask=ex_out["occ"][s1 - 1] > 0.3, stride=1,
+viz.flow_panel(ax[0], ex_out["flow"][s1 - 1], grid, mask=ex_out["occ"][s1 - 1] > OCC_THRESHOLD, stride=1,
                background=ex_out["occ"][s1 - 1], title=r"predicted flow $\hat{\mathbf{V}}$, 1 s")
 viz.flow_panel(ax[1], ex_sample["flow"][s1 - 1], grid, mask=moving, stride=1,
                background=ex_sample["occ"][s1 - 1], title=r"target flow $\mathbf{V}^*$, 1 s")
@@ -295,10 +317,12 @@ print(f"what to see: on the {int(moving.sum())} cells of moving actors the targe
 # \hat{\mathbf{V}}_\tau = \mathbf{V}^r_\tau + \mathrm{sg}(\mathbf{V}^s_\tau - \mathbf{V}^r_\tau)$$
 #
 # (Eq. 28, Eq. 29, Eq. 30 and Eq. 31, from left to right.)
-# Where the model is unsure that anything moves (small $m$), the dead-zone is wide ($d_0 + d_{max}$ =
-# 0.55 m) and short flow vectors vanish; where it is confident it shrinks to $d_0$ = 0.05 m. A vector
-# longer than $d$ keeps its direction and loses exactly $d$ metres of length. The straight-through form
-# uses the shrunk flow forward and the raw flow's gradient backward.
+# By construction, where the model is unsure that anything moves (small $m$), the dead-zone is wide
+# ($d_0 + d_{max}$ = 0.55 m) and flow vectors shorter than it vanish; where it is confident it shrinks
+# to $d_0$ = 0.05 m. A vector longer than $d$ keeps its direction and loses exactly $d$ metres of length.
+# The straight-through form uses the shrunk flow forward and the raw flow's gradient backward. Whether
+# the trained model's $m$ tells moving cells from the rest, and how much flow it keeps, is measured
+# below.
 
 # %%
 m = out["motion_conf"][0]  # (T, X, Y)
@@ -312,6 +336,10 @@ for step in cfg.report_steps:
     kept = float((n_s[step - 1] > 0).float().mean())
     print(f"{step * cfg.step_dt:g} s: mean m = {float(m[step - 1].mean()):.3f}, flow kept on {100 * kept:.1f} % "
           f"of the cells, mean length {float(n_raw[step - 1].mean()):.3f} m -> {float(n_s[step - 1].mean()):.3f} m")
+for step in cfg.report_steps:
+    mv = moving_all[step - 1]
+    print(f"{step * cfg.step_dt:g} s: mean m on the {int(mv.sum())} truly moving cells "
+          f"{float(m[step - 1][mv].mean()):.3f}, on the other cells {float(m[step - 1][~mv].mean()):.3f}")
 
 # %%
 raw = out["flow_raw"][0, 0].clone().requires_grad_()  # (2, X, Y) first horizon
@@ -334,6 +362,38 @@ fig, stats = deadzone_figure(out["flow_raw"][0, s1 - 1], m[s1 - 1], grid, cfg.d0
 display(fig)
 print(f"what to see: where the shrunk flow survives; with d0 = {cfg.d0:g} m and d_max = {cfg.d_max:g} m the flow is "
       f"kept on {100 * stats['kept']:.1f} % of the cells")
+kept_cells = n_s[s1 - 1] > 0  # (X, Y) the shrunk flow survives
+static_kept = kept_cells & ~moving_all[s1 - 1]  # ... where no actor truly moves
+drive = sample["drivable"][0] > 0.5  # (X, Y) the drivable area
+length, carried = n_s[s1 - 1], out["occ_transport"][0, s1 - 1]  # surviving flow length, transported occupancy
+print(f"of the {int(kept_cells.sum())} cells whose flow survives at 1 s, {int(static_kept.sum())} hold no moving actor:")
+region = {"on the drivable area": static_kept & drive, "off it": static_kept & ~drive}
+for name, cells_r in region.items():
+    print(f"  {name:21s}: {int(cells_r.sum()):5d} cells, {100 * float(length[cells_r].sum() / length[static_kept].sum()):3.0f} % "
+          f"of their flow length; motion confidence {float(m[s1 - 1][cells_r].mean()):.2f}, dead-zone "
+          f"{float(d[s1 - 1][cells_r].mean()):.2f} m, raw flow {float(n_raw[s1 - 1][cells_r].mean()):.2f} m, "
+          f"transported occupancy {float(carried[cells_r].mean()):.3f}")
+road = region["on the drivable area"]
+m_road = float(m[s1 - 1][road].mean())
+assert float(carried[road].mean()) < 0.05  # the flow on empty road cells moves (almost) nothing
+print(f"why the flow survives along the roads: the motion confidence there is {m_road:.2f}, "
+      + ("high although no vehicle is there, so the dead-zone stays near d0 and the long raw flow passes it. "
+         if m_road > 0.5 else "low, yet the raw flow is longer than the dead-zone. ")
+      + "With backward warping (Eq. 33) a cell receives occupancy only through its own flow, pointing back to "
+      "where a vehicle was, so the model predicts driving-direction flow wherever a vehicle may arrive; on a cell "
+      f"with nothing upstream that flow moves nothing (transported occupancy {float(carried[road].mean()):.3f} "
+      f"on these cells). The flow loss pushes it toward zero only through its weak background term "
+      f"(lambda_bg = {LossWeights().bg:g}, on cells without a flow target; notebook 09)")
+
+# %% [markdown]
+# The widget's $d_0$ control at a second value, 0.5 m instead of 0.05 m (the same raw flow and confidence):
+
+# %%
+fig, wide = deadzone_figure(out["flow_raw"][0, s1 - 1], m[s1 - 1], grid, 0.5, cfg.d_max)
+display(fig)
+print(f"response (d0 = {cfg.d0:g} m -> 0.5 m): the flow is kept on {100 * stats['kept']:.1f} % -> "
+      f"{100 * wide['kept']:.1f} % of the cells with raw flow, its mean length {stats['mean_shrunk']:.3f} m -> "
+      f"{wide['mean_shrunk']:.3f} m")
 
 # %%
 # NBVAL_IGNORE_OUTPUT
@@ -349,7 +409,6 @@ deadzone_explorer(out["flow_raw"][0, s1 - 1], m[s1 - 1], grid, cfg.d0, cfg.d_max
 # same scene with the ego's plan slowed to half speed (`edit_plan`); and the message dropped.
 
 # %%
-ex = run["example"]  # the running example, run above
 with torch.no_grad():
     ex_scene = model.scene(run["batch"])
     own = world_under_plan(model, ex_scene, run["out"]["traj_prelim"][None])
@@ -370,10 +429,24 @@ print(f"-> over the first second the message adds {lead:+.2f} to the car's predi
 #
 # * The world model reads the plan: one shared world state is modulated per horizon by FiLM parameters
 #   computed from the action and the elapsed time (Eq. 24-25).
-# * Change the prospective action and the predicted future changes; how much is a property of the trained
-#   model that this notebook measures.
-# * Occupancy and flow are decoded jointly, and an adaptive dead-zone (Eq. 29-31) removes short flow
-#   vectors where the model is unsure anything moves.
+# * Occupancy and flow are decoded jointly, and an adaptive dead-zone (Eq. 29-31) shrinks flow vectors by
+#   a length that grows where the model is unsure anything moves.
+#
+# What this trained world model does, from the measurements above:
+
+# %%
+print(f"* editing the prospective action moves no cell's occupancy at 3 s by more than {largest:.3f}, and {moved} of "
+      f"the {len(edits) - 1} edits change which cells are above the threshold: the predicted future depends on "
+      f"the action {'only weakly' if largest < OCC_THRESHOLD else 'visibly'}; on the car's cells, halving the speed "
+      f"changes the occupancy by at most "
+      f"{float(np.nanmax(np.abs(probs['half-speed plan'] - probs['P(0), with the message']))):.3f}")
+print(f"* the dead-zone keeps the flow on {100 * stats['kept']:.1f} % of the cells at 1 s, {int(static_kept.sum())} of "
+      f"them with no moving actor: the motion confidence is {float(m[s1 - 1][moving_all[s1 - 1]].mean()):.2f} on moving "
+      f"cells and {float(m[s1 - 1][~moving_all[s1 - 1]].mean()):.2f} elsewhere, so the dead-zone "
+      + ("does not silence the flow away from the actors" if int(static_kept.sum()) > 0.1 * int(kept_cells.sum())
+         else "silences most of the flow away from the actors"))
+print(f"* dropping the roadside message changes the hidden car's predicted occupancy over the first second by "
+      f"{-lead:+.2f}" + (": the message carries the car into the imagined future" if lead > 0.1 else ""))
 #
 # ## What we checked
 #

@@ -34,14 +34,15 @@ import torch
 from IPython.display import display
 
 from v2xwam_lite import viz
+from v2xwam_lite.config import OCC_THRESHOLD
+from v2xwam_lite.contract import COMMANDS
 from v2xwam_lite.data.raster import rasterize_boxes
-from v2xwam_lite.evaluate import OCC_THRESHOLD
 from v2xwam_lite.geometry import BEVGrid
 from v2xwam_lite.metrics import occupied_iou
 from v2xwam_lite.model.world import warp_bev
 from v2xwam_lite import reference
-from v2xwam_lite.notebooks import (actor_probability, batch_of, load_default_model, moving_actor, open_dataset, pick,
-                                   running_example_run, samples_by_command, show_code)
+from v2xwam_lite.notebooks import (actor_probability, batch_of, example_cells, load_default_model, moving_actor,
+                                   open_dataset, running_example_run, samples_by_command, show_code)
 from v2xwam_lite.widgets import constant_flow, field_centroid, warp_explorer, warp_figure, world_features
 
 # %% [markdown]
@@ -112,7 +113,18 @@ print(f"what to see: the car's centroid moved by ({stats['shift'][0]:.2f}, {stat
       f"went from {stats['mass_before']:.1f} to {stats['mass_after']:.1f} cells: blurred, not lost")
 
 # %% [markdown]
-# **Widget.** Move the car by any metric flow and read the centroid shift and the mass.
+# **Widget.** Move the car by any metric flow and read the centroid shift and the mass. Its two
+# controls at a second value, the widget's start (dx, dy) = (2, 1) m, beside the (0.5, 0.3) m above:
+
+# %%
+fig2, stats2 = warp_figure(car, grid, 2.0, 1.0, center=(20.0, 5.0), radius=8.0)
+display(fig2)
+assert abs(stats2["shift"][0] - 2.0) < 1e-3 and abs(stats2["shift"][1] - 1.0) < 1e-3
+blur = {v: int(((f > 1e-6) & (f < 1 - 1e-6)).sum()) for v, f in
+        (((0.5, 0.3), part), ((2.0, 1.0), warp_bev(car[None], constant_flow(grid, 2.0, 1.0), grid)[0]))}
+print(f"response ((dx, dy) = (0.5, 0.3) -> (2, 1) m): the centroid shift goes from ({stats['shift'][0]:.2f}, "
+      f"{stats['shift'][1]:.2f}) to ({stats2['shift'][0]:.2f}, {stats2['shift'][1]:.2f}) m, exactly the flow; the "
+      f"mass stays {stats2['mass_after']:.1f} cells; cells holding a fraction: {blur[(0.5, 0.3)]} -> {blur[(2.0, 1.0)]}")
 
 # %%
 # NBVAL_IGNORE_OUTPUT
@@ -121,7 +133,7 @@ warp_explorer(car, grid, center=(20.0, 5.0), radius=8.0)
 # %% [markdown]
 # ## 2. A check on real targets: the true flow transports the true occupancy
 #
-# We take three validation samples (left turn, straight, right turn, as in notebook 05) and, at 2 s,
+# We take three validation samples (route commands left, follow and right, as in notebook 05) and, at 2 s,
 # the future vehicle whose target flow is longest. Warping the true occupancy at 1.5 s with the true
 # flow at 2 s must reproduce the true occupancy at 2 s on that actor's cells. Warping with the opposite
 # sign must not: it reads the previous map ahead of the actor instead of behind it.
@@ -174,8 +186,11 @@ for a in ax:
     viz.zoom_bev(a, x, y, 12.0)
 fig.tight_layout()
 plt.show()
+trail = (moved >= 0.5) & (target <= 0.5)  # occupied after the warp, free in truth
+assert int(trail.sum()) > 0, "transport alone leaves a trail"
 print(f"what to see: the warped field (middle) covers the blue outline of the true 2 s occupancy on the actor's "
-      f"{int(cells.sum())} cells, and leaves a trail where the actor was at 1.5 s")
+      f"{int(cells.sum())} cells, and leaves a trail of {int(trail.sum())} cells that hold occupancy the truth does "
+      "not")
 
 # %% [markdown]
 # ## 3. Direct, transported and mixed occupancy (Eq. 32 `eq:direct_occupancy`, Eq. 34 `eq:occupancy_fusion`)
@@ -210,34 +225,40 @@ print(f"what to see: mu_tau goes from {float(mu[0]):.2f} at 0.5 s to {float(mu[-
       "weight further ahead)")
 
 # %% [markdown]
-# The three maps of the straight-driving sample at 1, 2 and 3 s, with the true occupancy in blue,
-# all nine panels zoomed onto the same window around the actors.
+# The three maps of the running example (notebook 01: a left turn whose logged path meets a car only
+# the roadside unit sees) at 1, 2 and 3 s, with the true occupancy in blue, all nine panels zoomed
+# onto the same window around the ego and that car.
 
 # %%
-one, straight = pick(out, 1), samples[1]
+val = open_dataset("val", cfg)
+run = running_example_run(model, val)
+ex, one, example = run["example"], run["out"], run["sample"]
 fig, axes = plt.subplots(3, 3, figsize=(10, 10.5))
 viz.occupancy_paths(axes, one["occ_direct"], one["occ_transport"], one["occ"], grid, cfg.report_steps,
-                    gt=straight["occ"], dt=cfg.step_dt, background=straight["drivable"][0])
-actors = (straight["occ"][:6] > 0.5).any(0) | (one["occ"][:6] > OCC_THRESHOLD).any(0)  # truth or prediction, 0-3 s
+                    gt=example["occ"], dt=cfg.step_dt, background=example["drivable"][0])
+car_cells = np.any([example_cells(ex, grid, t) for t in range(cfg.report_steps[-1] + 1)], axis=0)  # now to 3 s
 for a in axes.flat:
-    viz.zoom_to_cells(a, actors, grid)  # the same window in every panel, zoomed onto the actors
+    viz.zoom_to_cells(a, car_cells, grid)  # the same window in every panel: the ego and the car
 fig.tight_layout()
 plt.show()
-sample_iou = {name: occupied_iou(one[key][None], straight["occ"][None], straight["world_valid"][None], OCC_THRESHOLD,
+sample_iou = {name: occupied_iou(one[key][None], example["occ"][None], example["world_valid"][None], OCC_THRESHOLD,
                                  cfg.report_steps, cfg.step_dt)
               for name, key in (("direct", "occ_direct"), ("transported", "occ_transport"), ("mixed", "occ"))}
+on_car = {name: actor_probability(one[key], ex, grid) for name, key in
+          (("direct", "occ_direct"), ("transported", "occ_transport"), ("mixed", "occ"))}
 print("what to see: on this sample the IoU at 1, 2, 3 s is "
       + "; ".join(f"{name} " + "/".join(f"{r[f'{s * cfg.step_dt:g}s']:.0f}" for s in cfg.report_steps)
-                  for name, r in sample_iou.items()) + " %")
+                  for name, r in sample_iou.items()) + " %; the mean probability on the car's true cells at 1, 2, 3 s "
+      + "; ".join(f"{name} " + "/".join(f"{p[s - 1]:.2f}" for s in cfg.report_steps) for name, p in on_car.items()))
 
 # %% [markdown]
 # How well does each branch match the true occupancy, horizon by horizon? Occupied IoU (threshold
-# 0.30, counts summed over all samples of the validation split before dividing) of the direct,
-# transported and mixed maps.
+# `v2xwam_lite.config.OCC_THRESHOLD`, counts summed over all samples of the validation split before
+# dividing) of the direct, transported and mixed maps.
 
 # %%
 keys = {"direct": "occ_direct", "transported": "occ_transport", "mixed": "occ"}
-val = open_dataset("val", cfg)
+print(f"occupied IoU at threshold {OCC_THRESHOLD:g}")
 maps, targets, valid = {k: [] for k in keys}, [], []
 with torch.no_grad():
     for start in range(0, len(val), 8):
@@ -282,8 +303,6 @@ print(f"* the transported map scores a higher IoU than the direct one at {wins} 
 # per branch and step:
 
 # %%
-run = running_example_run(model, val)
-ex = run["example"]
 branch = {name: actor_probability(run["out"][key], ex, grid) for name, key in keys.items()}
 print("step (s):      ", " ".join(f"{s * cfg.step_dt:5g}" for s in steps))
 for name, p in branch.items():
@@ -312,7 +331,7 @@ with torch.no_grad():
 assert torch.allclose(tokens, out["world_tokens"], atol=1e-5)
 norms = out["world_tokens"].norm(dim=-1)  # (B, T)
 print(f"world tokens W {tuple(out['world_tokens'].shape)}")
-for name, row in zip(("left", "straight", "right"), norms):
+for name, row in zip((COMMANDS[c] for c in picks), norms):
     print(f"{name:8s}: |w_tau| at 1, 2, 3 s = " + ", ".join(f"{row[s - 1]:.2f}" for s in cfg.report_steps))
 
 # %% [markdown]

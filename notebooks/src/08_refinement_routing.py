@@ -6,8 +6,8 @@
 # Eq. 37 (`eq:trajectory_refinement`), Eq. 38 (`eq:gradient_routing`)):
 #
 # 1. the bounded, horizon-shaped correction that turns the preliminary plan into the refined plan;
-# 2. the world consequence that moved it: the same refiner, fed the world tokens of another predicted
-#    world, corrects differently (with a widget that edits the preliminary plan);
+# 2. how much the predicted world moves it: the same refiner, fed the world tokens of another predicted
+#    world, and how far its correction changes (with a widget that edits the preliminary plan);
 # 3. the gradient-routing operator $\mathcal{G}_\alpha$: the forward value is unchanged and the gradient
 #    is scaled by exactly $\alpha$, on a toy tensor and on the model's three routed connections;
 # 4. on the running example, how far the refined plan keeps from a car only the RSU sees.
@@ -31,6 +31,7 @@ import torch
 from IPython.display import display
 
 from v2xwam_lite import V2XWAM, ModelConfig, viz
+from v2xwam_lite.contract import COMMANDS
 from v2xwam_lite.geometry import BEVGrid
 from v2xwam_lite.losses import planning_loss, safety_loss, world_loss
 from v2xwam_lite.metrics import l2_error
@@ -44,7 +45,7 @@ from v2xwam_lite.widgets import refinement_bound, refinement_explorer, refinemen
 # %% [markdown]
 # ## 1. Three samples, their preliminary and refined plans
 #
-# One left-turn, one straight and one right-turn sample (as in notebook 05). We keep the planner's
+# One sample per route command, left, follow and right (as in notebook 05). We keep the planner's
 # output (`model.planner`), which holds the selected planning tokens $\mathbf{q}_{k^*,\tau}$ the forward
 # pass does not return, and the scene features, to run the world model and the refiner ourselves.
 
@@ -52,7 +53,7 @@ from v2xwam_lite.widgets import refinement_bound, refinement_explorer, refinemen
 model, cfg = load_default_model()
 grid = BEVGrid(cfg.grid)
 picks = samples_by_command(cfg, commands=(1, 0, 2))
-names = ["left", "straight", "right"]
+names = [COMMANDS[c] for c in picks]
 batch = batch_of([s for _, _, s in picks.values()])
 with torch.no_grad():
     out = model(batch)
@@ -129,10 +130,11 @@ print("what to see: the correction (bottom) stays inside its bound; its largest 
       + ", ".join(f"{float(delta[b].norm(dim=-1).max()):.2f} m ({name})" for b, name in enumerate(names)))
 
 # %% [markdown]
-# ## 3. The world consequence that moved it
+# ## 3. How much the predicted world moves it
 #
 # The correction is a function of the world tokens. Feed the refiner the tokens of another predicted
-# world, keeping the preliminary plan and the planning tokens, and the correction changes:
+# world, keeping the preliminary plan and the planning tokens, and measure how far the correction
+# changes:
 #
 # * **RSU message muted in the world branch** (`mute_world_message=True`, the paper's Sec. 4.5.2
 #   analysis): the planner still sees the message, so $\hat{\mathbf{P}}^{(0)}$ is unchanged, but the world
@@ -159,6 +161,11 @@ with torch.no_grad():
     plain = uncoupled(batch)
 assert torch.equal(plain["traj"], plain["traj_prelim"])
 largest_muted = float((muted["traj_delta"] - delta).abs().max())
+largest_still = float((delta_still - delta).abs().max())
+largest_delta = float(delta.abs().max())
+assert largest_muted > 0 and largest_still > 0  # another world gives another correction, however slightly
+print(f"the correction itself reaches {largest_delta:.3f} m; another world changes it by at most "
+      f"{max(largest_muted, largest_still):.3f} m ({100 * max(largest_muted, largest_still) / largest_delta:.0f} %)")
 print(f"with the message muted the correction changes by at most {largest_muted:.3f} m"
       + (": the trained refiner barely reads the roadside part of the predicted world, and in the figure "
          "below the two refined plans lie on top of each other" if largest_muted < 0.1 else ""))
@@ -181,17 +188,24 @@ print("what to see: where the purple dashed plan leaves the red one; they differ
 # %% [markdown]
 # **Widget.** Edit the preliminary plan of the left-turn sample (speed scale, lateral offset): the world
 # model predicts the world under the edited plan and the refiner answers with its correction. The
-# static figure shows the plan driven at half speed.
+# static figures show the speed-scale control at two values: the plan as planned (1.0) and driven at
+# half speed (0.5).
 
 # %%
 one_scene = {k: scene[k][:1] for k in ("Z", "F_w", "F_h")}
 one_plan = {k: plan[k][:1] for k in ("traj_prelim", "q_selected")}
+fig_planned, as_planned = refinement_figure(model, one_scene, one_plan, grid, step=step, dt=cfg.step_dt)
+display(fig_planned)
 fig, stats = refinement_figure(model, one_scene, one_plan, grid, speed_scale=0.5, step=step, dt=cfg.step_dt)
 display(fig)
-_, as_planned = refinement_figure(model, one_scene, one_plan, grid, step=step, dt=cfg.step_dt)
 print(f"what to see: at half speed the largest correction is {stats['max_correction']:.3f} m, at "
       f"{stats['max_step'] * cfg.step_dt:g} s; for the plan as planned it is {as_planned['max_correction']:.3f} m "
       f"(at {as_planned['max_step'] * cfg.step_dt:g} s)")
+turn = float(np.hypot(stats["final"][0] - as_planned["final"][0], stats["final"][1] - as_planned["final"][1]))
+print(f"response (speed scale 1.0 -> 0.5): the correction at 5 s goes from ({as_planned['final'][0]:+.3f}, "
+      f"{as_planned['final'][1]:+.3f}) m to ({stats['final'][0]:+.3f}, {stats['final'][1]:+.3f}) m, a change of "
+      f"{turn:.3f} m" + (": halving the plan's speed barely changes what the refiner adds"
+                          if turn < 0.1 * as_planned["max_correction"] else ""))
 
 # %%
 # NBVAL_IGNORE_OUTPUT
@@ -201,9 +215,9 @@ refinement_explorer(model, one_scene, one_plan, grid, step=step, dt=cfg.step_dt)
 # ### The running example: does refinement keep the ego clear of the hidden car?
 #
 # The running example (notebook 01): a left turn whose logged path meets a car only the roadside unit
-# sees. The refiner reads the world tokens, which carry the predicted car. Below: the distance of the
-# preliminary and the refined plan to the car at each future step, with the message and with it
-# dropped, and the correction the refiner applied.
+# sees. Below: the distance (centre to centre) of the preliminary and the refined plan to the car at
+# each future step, with the message and with it dropped, and how the refiner changed it. With the
+# message dropped, the planner and the world model both lose the car.
 
 # %%
 run = running_example_run(model, open_dataset("val", cfg))
@@ -217,6 +231,13 @@ moved = float((run["out"]["traj"] - run["out"]["traj_prelim"]).norm(dim=-1).max(
 gain = np.nanmin(clearance(rows["refined"], ex)) - np.nanmin(clearance(rows["preliminary"], ex))
 print(f"-> the refiner moves the plan by {moved:.2f} m at most, and changes its closest distance to the car by "
       f"{gain:+.2f} m ({'away from' if gain > 0 else 'towards'} it)")
+closest = {name: float(np.nanmin(clearance(traj, ex))) for name, traj in rows.items()}
+message_gain = closest["refined"] - closest["refined, message dropped"]
+print(f"-> with the message the refined plan keeps {closest['refined']:.1f} m from the car at closest, with it "
+      f"dropped {closest['refined, message dropped']:.1f} m: the message "
+      + (f"keeps the plan {message_gain:.1f} m farther away" if message_gain > 0 else
+         f"does not keep the plan farther away; without it the plan passes {-message_gain:.1f} m farther off")
+      + f" (the logged path: {closest['logged path']:.1f} m)")
 assert torch.allclose(run["out"]["traj"], (run["out"]["traj_prelim"] + run["out"]["traj_delta"]).clamp(-100, 100), atol=1e-5)
 
 # %% [markdown]
@@ -318,10 +339,22 @@ print("what to see: within each pair the right bar is the left one times that co
 #
 # * The refiner adds a bounded, horizon-shaped correction to the preliminary plan (Eq. 36-37), computed
 #   from the planning tokens and the world tokens.
-# * Feeding the refiner another predicted world changes its correction: the plan reacts to the imagined
-#   consequences of its own action.
 # * Gradient routing (Eq. 38) leaves every forward value unchanged and scales the gradient crossing a task
 #   boundary by exactly $\alpha$ (0.03 or 0.05).
+#
+# What this trained refiner does, from the measurements above:
+
+# %%
+print(f"* another predicted world (message muted, ego standing still) changes the correction by at most "
+      f"{max(largest_muted, largest_still):.3f} m, against corrections of up to {largest_delta:.3f} m: the trained "
+      f"refiner {'barely reads' if max(largest_muted, largest_still) < 0.1 else 'reads'} the predicted world")
+print(f"* over the {len(val)} validation samples the refinement makes the average L2 "
+      f"{'lower' if ref_l2['avg'] < pre_l2['avg'] else 'higher'} ({pre_l2['avg']:.3f} m -> {ref_l2['avg']:.3f} m)")
+print(f"* on the running example the refiner moves the plan {gain:+.2f} m {'away from' if gain > 0 else 'towards'} "
+      f"the hidden car, but not because of the message: without it the refined plan passes "
+      f"{closest['refined, message dropped']:.1f} m off, with it {closest['refined']:.1f} m"
+      if message_gain <= 0 else
+      f"* on the running example the message keeps the refined plan {message_gain:.1f} m farther from the car")
 #
 # ## What we checked
 #

@@ -31,6 +31,8 @@ from IPython.display import display
 from torch.utils.data import DataLoader
 
 from v2xwam_lite import LossWeights, ModelConfig, TrainConfig, viz
+from v2xwam_lite.baselines import hold_present_occupancy
+from v2xwam_lite.contract import COMMANDS
 from v2xwam_lite.data import collate
 from v2xwam_lite.evaluate import evaluate_model, table_markdown
 from v2xwam_lite.geometry import BEVGrid
@@ -71,13 +73,14 @@ assert all(getattr(weights, k) == v for values in table1.values() for k, v in va
 # * occ = occ_final + occ_direct + occ_present; flow = flow_reg + flow_motion + flow_bg
 # * world = occ + $\lambda_{flow}$ flow; total = plan + safe + $\lambda_{world}$ world
 #
-# We use the shipped checkpoint on the three validation samples of notebooks 05 and 08 (left turn,
-# straight, right turn).
+# We use the shipped checkpoint on the three validation samples of notebooks 05 and 08 (route
+# commands left, follow and right).
 
 # %%
 model, cfg = load_default_model()
 grid = BEVGrid(cfg.grid)
-batch = batch_of([s for _, _, s in samples_by_command(cfg, commands=(1, 0, 2)).values()])
+picks = samples_by_command(cfg, commands=(1, 0, 2))
+batch = batch_of([s for _, _, s in picks.values()])
 with torch.no_grad():
     out = model(batch)
     loss, parts = total_loss(out, batch, weights, grid)
@@ -147,7 +150,7 @@ print(show_code(reference.wta_planning_terms))
 # %%
 cost = reference.matching_cost(out["modes"], batch["traj"], weights)  # (B, K)
 wta = reference.wta_planning_terms(out, batch, weights)
-for b, name in enumerate(("left", "straight", "right")):
+for b, name in enumerate(COMMANDS[c] for c in picks):
     print(f"{name:8s} C per mode: " + " ".join(f"{c:5.2f}" for c in cost[b].tolist())
           + f"  -> winner k+ = {int(wta['k_best'][b])}, selected k* = {int(out['mode_index'][b])}")
 assert torch.equal(wta["k_best"], cost.argmin(1))
@@ -229,6 +232,20 @@ print(f"what to see: the largest bar is {top} ({100 * shares[top]:.1f} %); the w
       f"{100 * (shares['occ'] + shares['flow']):.1f} % of the total, and doubling lambda_world would raise that "
       f"to {100 * (doubled['occ'] + doubled['flow']):.1f} %")
 
+# %% [markdown]
+# What the widget's $\lambda_{world}$ slider does, shown at two values without a kernel: the Table 1
+# value (above) and twice it (below).
+
+# %%
+fig2, doubled = loss_balance_figure(parts, 2 * weights.world, weights.flow)
+display(fig2)
+world_share = {w: 100 * (s["occ"] + s["flow"]) for w, s in ((weights.world, shares), (2 * weights.world, doubled))}
+print(f"response: lambda_world {weights.world:g} -> {2 * weights.world:g} raises the total from {shares['total']:.3f} "
+      f"to {doubled['total']:.3f} and the world share from {world_share[weights.world]:.1f} % to "
+      f"{world_share[2 * weights.world]:.1f} %; plan falls from {100 * shares['plan']:.1f} % to "
+      f"{100 * doubled['plan']:.1f} %")
+assert doubled["total"] > shares["total"] and world_share[2 * weights.world] > world_share[weights.world]
+
 # %%
 # NBVAL_IGNORE_OUTPUT
 loss_balance_explorer(parts, weights.world, weights.flow)
@@ -276,17 +293,21 @@ for group in ("plan", "safe", "world"):
     print(f"{group:5s}: {a:.3f} -> {b:.3f}" + (f" ({100 * (b - a) / a:+.0f} %)" if a > 1e-3 else ""))
 
 # %%
+safe_max = max(r["safe"] for r in rows)
 fig, ax = plt.subplots(1, 2, figsize=(11, 3.6))
 viz.training_curves(ax[0], rows, keys=("loss",))
-viz.training_curves(ax[1], rows, keys=("plan", "safe", "world"), log=True)
+viz.training_curves(ax[1], rows, keys=("plan", "world"))
+for a in ax:
+    a.set_ylabel("loss (dimensionless)")
+    a.set_ylim(bottom=0)
 ax[0].set_title("total loss", fontsize=9)
-ax[1].set_title("groups", fontsize=9)
+ax[1].set_title(f"plan and world groups (safe, at most {safe_max:.1e}, not drawn)", fontsize=9)
 fig.tight_layout()
 plt.show()
 drops = {g: sum(r[g] for r in rows[:5]) / 5 - sum(r[g] for r in rows[-5:]) / 5 for g in ("plan", "safe", "world")}
 print(f"what to see: the total falls from {rows[0]['loss']:.2f} to {rows[-1]['loss']:.2f} over {len(rows)} steps; "
       f"the group that falls most is {max(drops, key=drops.get)} ({max(drops.values()):.2f}, first five steps against "
-      "the last five)")
+      f"the last five); world ends at {rows[-1]['world']:.2f}; safe never exceeds {safe_max:.1e}")
 
 # %% [markdown]
 # ## 6. Evaluation: the shipped checkpoint against the baselines (Sec. 4.1.3, Tables 2 and 3)
@@ -297,6 +318,13 @@ print(f"what to see: the total falls from {rows[0]['loss']:.2f} to {rows[-1]['lo
 # 0.30 threshold, dynamic-flow end-point error, and the transmission cost in bytes per second. The
 # baselines: the constant-velocity plan (the planner's own prior with $\rho = 1$), the present occupancy
 # held still, and the present vehicles moved by their current velocity.
+#
+# **The two world baselines read the ground truth.** "Present held" copies the true present occupancy
+# (`occ_present`, rasterised from the cooperative labels, occluded actors included) and "extrapolated"
+# moves the true present boxes by their true velocities (`agents_present`). They know every actor's
+# box now, which the model has to infer from two LiDAR sweeps; they are oracles of the present, and
+# beating them is harder than beating a baseline that sees only the sensors. The constant-velocity plan
+# reads the ego's own velocity (`ego_state`), an input the model has too.
 #
 # Each table has two groups. The first is measured here, on the synthetic benchmark. The second holds the
 # numbers the paper's authors report on real V2X-Seq-SPD: copied from the paper, never measured here,
@@ -316,6 +344,10 @@ assert m["model"]["bytes_per_s"] == 2 * 49_200 == 98_400  # 12 x 64 x 64 INT8 + 
 groups = [g["name"] for g in result["planning"]["groups"]]
 assert groups[0].startswith("Measured here") and "not measured here" in groups[1]
 assert all(0.0 <= m[k]["iou_avg"] <= 100.0 for k in ("model", "hold", "extrapolate"))
+held = hold_present_occupancy(batch, cfg)["occ"]  # (B, T, X, Y): the true present at every step
+assert all(torch.equal(held[:, t], batch["occ_present"].float()) for t in range(cfg.horizon))
+print(f"the held baseline is the true present occupancy at every step ({int(batch['occ_present'].sum())} "
+      f"occupied cells in the three samples above)")
 
 # %% [markdown]
 # What the shipped model does on this split, computed from the tables (synthetic benchmark):
@@ -328,7 +360,7 @@ print(f"* planning: avg L2 {m['model']['l2_avg']:.2f} m, {ratio:.2f} x the const
 for key, name in (("hold", "holding the present occupancy"), ("extrapolate", "velocity extrapolation")):
     side = "above" if m["model"]["iou_avg"] > m[key]["iou_avg"] else "below"
     print(f"* the future world: occupied IoU {m['model']['iou_avg']:.1f} %, {side} {name} "
-          f"({m[key]['iou_avg']:.1f} %)")
+          f"({m[key]['iou_avg']:.1f} %, from the true present)")
 
 # %%
 fig, ax = plt.subplots(1, 2, figsize=(11, 3.4))
@@ -361,7 +393,8 @@ print(f"what to see: the model's L2 lies below constant velocity's at {below_cv}
 # * A training loop is first checked by fitting a handful of samples deterministically; a useful model
 #   needs the long run described in `benchmarks/results/default_run/`.
 # * Open-loop metrics compare the model with training-free baselines (constant velocity, occupancy held,
-#   actors extrapolated) scored by the same code.
+#   actors extrapolated) scored by the same code. The two world baselines read the ground truth of the
+#   present (every actor's true box and velocity now), which the model must infer from its sensors.
 #
 # ## What we checked
 #

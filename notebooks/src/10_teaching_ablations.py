@@ -33,11 +33,13 @@ import torch
 from IPython.display import display
 
 from v2xwam_lite.config import ModelConfig
+from v2xwam_lite.contract import COMMANDS
 from v2xwam_lite.geometry import BEVGrid
 from v2xwam_lite.metrics import occupied_iou
 from v2xwam_lite.model.comm import config_message_nbytes
 from v2xwam_lite.model.wam import V2XWAM
-from v2xwam_lite.notebooks import batch_of, load_default_model, open_dataset, pick, sample_commands
+from v2xwam_lite.notebooks import (batch_of, load_default_model, open_dataset, pick, running_example,
+                                   sample_commands)
 from v2xwam_lite.checkpoint import load_model_state
 from v2xwam_lite.widgets import ablation_explorer, ablation_figure, edit_plan, world_under_plan
 
@@ -133,14 +135,19 @@ assert config_message_nbytes(cfg.replace(dense_fusion=True)) == 4 * cfg.msg_chan
 # switch on weights trained with the part shows what the part contributes to *this* trained model,
 # nothing more.
 #
-# We take the validation left turn of notebook 01.
+# We take the running example of notebooks 01-08 (`running_example`: the validation sample whose
+# logged path comes closest to an actor that only the roadside unit sees).
 
 # %%
 grid = BEVGrid(cfg.grid)
 ds = open_dataset("val", cfg)
-index = next((i for i, c in enumerate(sample_commands(ds)) if c == 1), 0)
+example = running_example(ds)
+index = example["index"]
 sample = ds[index]
 batch = batch_of([sample])
+print(f"the running example: validation sample {index}, route command {COMMANDS[sample_commands(ds)[index]]}; "
+      f"a {example['type']} only the roadside unit sees comes within {example['distance']:.1f} m of the logged "
+      f"path at {example['step'] * cfg.step_dt:g} s")
 
 
 def same_weights(**switch):
@@ -213,6 +220,22 @@ display(fig)
 print(f"what to see: switching transport off on these weights changes an occupancy probability by "
       f"{info['max_abs_occ_diff']:.3f} at most at 3 s; the IoU goes from {info['iou_reference']:.2f} % to "
       f"{info['iou_variant']:.2f} % and the final waypoint moves {info['traj_shift_m']:.2f} m")
+
+# %% [markdown]
+# What the widget's controls do, shown at two values without a kernel: the same variant at the first
+# horizon step (0.5 s) against the 3 s above, then another variant at 3 s.
+
+# %%
+fig1, info1 = ablation_figure(outputs, "w/o Flow Transport", sample, grid, step=1, step_dt=cfg.step_dt)
+display(fig1)
+fig2, info2 = ablation_figure(outputs, "w/o World-Action Coupling", sample, grid, step=6, step_dt=cfg.step_dt)
+display(fig2)
+print(f"response (step slider, w/o Flow Transport): max |occupancy change| {info1['max_abs_occ_diff']:.3f} at "
+      f"0.5 s against {info['max_abs_occ_diff']:.3f} at 3 s; IoU {info1['iou_reference']:.2f} % -> "
+      f"{info1['iou_variant']:.2f} % at 0.5 s")
+print(f"response (variant menu, at 3 s): w/o World-Action Coupling changes an occupancy probability by "
+      f"{info2['max_abs_occ_diff']:.3f} at most and moves the final waypoint {info2['traj_shift_m']:.2f} m, against "
+      f"{info['max_abs_occ_diff']:.3f} and {info['traj_shift_m']:.2f} m without flow transport")
 
 # %%
 # NBVAL_IGNORE_OUTPUT
@@ -483,7 +506,8 @@ assert fall[pair[0], "iou_avg"] > 0.5 and abs(fall[pair[1], "iou_avg"]) < 0.05
 # %% [markdown]
 # **What this says.** On our benchmark, at this budget and with three seeds, 3 of the paper's 24
 # directions hold on the whole split, 2 on the targeted subsets (19 directions are tested there) and 3
-# on one or the other. That is far from the 12 the suite was built to reach; it is the result, and the
+# on one or the other: the 2 that hold on the targeted subsets (Ego Only's IoU and EPE) hold on the whole
+# split too. That is far from the 12 the suite was built to reach; it is the result, and the
 # recipe, the data and the subsets were fixed before the runs. One direction is reversed.
 #
 # * **Ego Only** is the clearest row. Without the roadside unit the predicted world loses 5.9 points of
@@ -509,8 +533,8 @@ assert fall[pair[0], "iou_avg"] > 0.5 and abs(fall[pair[1], "iou_avg"]) < 0.05
 #   they move; the variant, with $\kappa_t$ = 1, keeps the message's motion.
 # * **w/o Action Conditioning** changes nothing beyond the noise: its IoU and EPE are even slightly
 #   better on average. Even the shipped default, trained 4.4 times longer, moves an occupancy
-#   probability by at most 0.06 when its plan is slowed to half speed (section 3, one sample): the world
-#   model reads the plan only a little.
+#   probability by less than 0.1 when its plan is slowed to half speed (section 3 prints by how much, on
+#   the running example): the world model reads the plan only a little.
 # * **Seed by seed**, 6 of the 24 directions are worse than the same-seed full model in all three
 #   pairs, twice the 3 that chance alone would give if no variant changed anything; the 3 that hold are
 #   among them.
@@ -538,6 +562,7 @@ assert shipped["Ego Only"]["bytes_per_s"] == 0 and shipped[FULL_NAME]["bytes_per
 assert all(row["seeds"] == budget["seeds"] == [0, 1, 2] for row in table.values())
 # the statements of "What this says", checked against the table
 assert (counts["whole"], counts["targeted"], counts["either"], counts["targeted_tested"]) == (3, 2, 3, 19)
+assert {tuple(d) for d in counts["held"]["targeted"]} == {("Ego Only", "iou_avg"), ("Ego Only", "epe_avg")}
 assert {tuple(d) for d in counts["held"]["whole"]} == {("Ego Only", "iou_avg"), ("Ego Only", "epe_avg"),
                                                        ("w/o Temporal Modeling", "iou_avg")}
 assert {(v, m) for v, m in every_seed if v == "Ego Only"} == {("Ego Only", m) for m in ("l2_avg", "iou_avg", "epe_avg")}

@@ -32,6 +32,7 @@ import numpy as np
 from IPython.display import display
 
 from v2xwam_lite import viz
+from v2xwam_lite.config import OCC_THRESHOLD
 from v2xwam_lite.corridor import (corridor_bins, describe_effect, muted_comparison, muted_message_outputs,
                                   rsu_corridor_choices, rsu_only_boxes, sample_corridor, sample_iou, sample_lanes,
                                   select_rsu_corridors)
@@ -185,8 +186,8 @@ print("what to see: how the middle (muted) and right (full message) panels diffe
 
 # %%
 for i, lane, info in rows:
-    print(f"sample {i}, lane {lane}: corridor IoU at 0.30 over 0.5-3 s: {info['iou_full']:.2f} % with the "
-          f"message, {info['iou_muted']:.2f} % muted")
+    print(f"sample {i}, lane {lane}: corridor IoU at {OCC_THRESHOLD:.2f} over 0.5-3 s: {info['iou_full']:.2f} % "
+          f"with the message, {info['iou_muted']:.2f} % muted")
 
 # %% [markdown]
 # ## 5. Over the validation split
@@ -218,7 +219,7 @@ for region, v in table.items():
 # accumulator's, step by step.
 
 # %%
-acc = OccupiedIoUAccumulator(steps, cfg.step_dt, threshold=0.30)
+acc = OccupiedIoUAccumulator(steps, cfg.step_dt, threshold=OCC_THRESHOLD)
 acc.update(runs["occ_full"], runs["gt"].astype(np.float32), runs["world_valid"])
 per_sample = [sample_iou(runs, n, "full", ~empty) for n in range(len(runs["indices"]))]
 inter, union = np.sum([c[0] for c in per_sample], 0), np.sum([c[1] for c in per_sample], 0)
@@ -259,6 +260,22 @@ print(f"what to see: sample {i0}, own lane: corridor IoU {info['iou_full']:.2f} 
       f"{info['iou_muted']:.2f} % muted ("
       + ("the two rows agree" if abs(gap) < 0.005 else f"the message {'adds' if gap > 0 else 'costs'} {abs(gap):.2f} points")
       + f"); roadside-only actors in the corridor now: {info['rsu_in_corridor']}")
+
+# %% [markdown]
+# What the widget's lane menu does, shown at two values without a kernel: the same sample with the
+# lane of the roadside-only corridor of section 3 (the widget's initial choice) instead of its own lane.
+
+# %%
+cor1 = sample_corridor(ds, i0, picks[0][1])
+fig1, info1 = corridor_figure(cor1, sample_lanes(ds, i0), grid, runs["occ_full"][n0], runs["occ_muted"][n0],
+                              runs["gt"][n0], steps=steps, world_valid=runs["world_valid"][n0],
+                              rsu_boxes=rsu_only_boxes(ds, i0), step_dt=cfg.step_dt)
+display(fig1)
+own = sample_corridor(ds, i0).lane_id
+print(f"response (lane {own} -> {cor1.lane_id}): roadside-only actors in the corridor now "
+      f"{info['rsu_in_corridor']} -> {info1['rsu_in_corridor']}; corridor IoU with the message "
+      f"{info['iou_full']:.2f} % -> {info1['iou_full']:.2f} %, muted {info['iou_muted']:.2f} % -> "
+      f"{info1['iou_muted']:.2f} %")
 
 # %%
 # NBVAL_IGNORE_OUTPUT

@@ -206,10 +206,11 @@ print(f"With the message, against the same model with it dropped: collisions {co
 target = coll == "better" and route != "worse"
 print("Fewer collisions with at least as many routes, beyond the interval:", "yes" if target else "no")
 m, cv = table["V2X-WAM (message)"], table["constant velocity"]
-print(f"The model with the message completes {m['route_completion']['mean']:.0f} % of its routes against "
-      f"{cv['route_completion']['mean']:.0f} % for constant velocity, and leaves the road in "
-      f"{m['offroad']['mean']:.0f} % of its episodes against {cv['offroad']['mean']:.0f} %, although its open-loop "
-      f"L2 is {m['open_loop_l2']['mean']:.2f} m against {cv['open_loop_l2']['mean']:.2f} m.")
+completed = {n: sum(s["rows"][n]["route_completion"] >= 1.0 for s in result["scenes"]) for n in names}
+print(f"Route completion is the mean fraction of the route covered: {m['route_completion']['mean']:.0f} % for the "
+      f"model with the message, {cv['route_completion']['mean']:.0f} % for constant velocity. Routes driven to "
+      f"the end: {completed['V2X-WAM (message)']} of {result['episodes']} against "
+      f"{completed['constant velocity']} of {result['episodes']}.")
 by_open = sorted(names, key=lambda n: table[n]["open_loop_l2"]["mean"])
 by_closed = sorted(names, key=lambda n: (table[n]["collision"]["mean"], -table[n]["route_completion"]["mean"]))
 print("ranked by open-loop L2:          ", " < ".join(by_open))
@@ -218,37 +219,64 @@ agree = by_open == by_closed
 print("The two rankings", "agree." if agree else "disagree.")
 
 # %% [markdown]
+# Those rankings order the rows' means. Whether the model really drives worse than constant velocity
+# is a paired question too: the same 24 scenes, one difference per scene (`closedloop.differences`,
+# with the table's bootstrap), and a verdict only where the interval excludes zero.
+
+# %%
+vs_cv = cl.differences(result["scenes"], [("V2X-WAM (message)", "constant velocity")])[
+    "V2X-WAM (message) - constant velocity"]
+lower_better = {"collision": "lower", "offroad": "lower", "route_completion": "higher", "progress_m": "higher",
+                "open_loop_l2": "lower"}
+cv_verdicts = {k: verdict(vs_cv[k], b) for k, b in lower_better.items()}
+for k, label in (("collision", "collisions (points)"), ("offroad", "off-road (points)"),
+                 ("route_completion", "route completion (points)"), ("progress_m", "progress (m)"),
+                 ("open_loop_l2", "open-loop L2 (m)")):
+    d = vs_cv[k]
+    v = cv_verdicts[k]
+    print(f"model - constant velocity, {label:26s} {d['mean']:+7.2f}  [{d['lo']:+7.2f}, {d['hi']:+7.2f}]  -> "
+          + (v if v.startswith("no difference") else f"the model is {v}"))
+
+# %% [markdown]
 # ## 6. The replay
 #
 # The scene where the message changed the outcome most, driven above with and without it. Each panel
-# is the ego frame (forward up): the drivable area (grey), the model's predicted occupancy over the
-# next 3 s (purple), the actors coloured by who sees them (filled red: only the roadside unit), the
-# path driven so far and the plan being followed. The first row is the takeover keyframe, the second
-# the last keyframe of the shorter episode. The animated version is
+# is the ego frame (forward up, metres): the drivable area (grey), the model's predicted occupancy over
+# the next 3 s (purple, its colour bar on the right), the actors coloured by who sees them (filled red:
+# only the roadside unit), the path driven so far and the plan being followed. The first row is the
+# keyframe at which the two drives part, the second the end of the shorter episode: an episode that
+# ends in a collision between keyframes is shown at its last keyframe before it, with the collision
+# named in the title (`viz.replay_frames_at`). The animated version is
 # `benchmarks/results/closed_loop/closed_loop_replay.gif`.
 
 # %%
-panels = list(episodes.values())
-last = min(len(ep.frames) for ep in panels) - 1
-for k in (0, last):
-    fig = viz.closed_loop_frame_figure([ep.frames[k] for ep in panels], cfg.grid)
-    display(fig)
-    plt.close(fig)
-roadside_only = [int((np.asarray(f["seen"]) == "roadside").sum()) for f in panels[0].frames]
-print(f"actors seen only by the roadside unit, per keyframe of the message episode: {roadside_only}")
-a, b = (ep.world for ep in panels)
+panels = [ep.frames for ep in episodes.values()]
+a, b = (ep.world for ep in episodes.values())
 n = min(a.filled, b.filled)
 apart = np.hypot(a.x[0, :n] - b.x[0, :n], a.y[0, :n] - b.y[0, :n]) > 1.0  # ego centres more than 1 m apart
-t_part = cl.SIM_START + int(np.argmax(apart)) * cl.FRAME_DT if apart.any() else None
-if t_part is None:
-    print("what to see: the two drives never part by more than 1 m")
-else:
-    f = [f for f in panels[0].frames if f["t"] <= t_part + 1e-9 and f["plan"] is not None][-1]
-    rsu = f["boxes"][f["seen"] == "roadside", :2]
-    near = (np.linalg.norm(f["plan"][:, None] - rsu[None], axis=-1).min() if len(rsu) else float("nan"))
-    print(f"what to see: the two drives part (ego centres more than 1 m apart) at t = {t_part:.1f} s; at the "
-          f"keyframe before, {len(rsu)} roadside-only actors are on the map, the nearest "
-          f"{near:.1f} m from the message episode's plan")
+assert apart.any(), "the two drives of the replay scene part"
+t_part = cl.SIM_START + int(np.argmax(apart)) * cl.FRAME_DT
+k_part = max(k for k, f in enumerate(panels[0]) if f["t"] <= t_part + 1e-9 and f["plan"] is not None)
+k_end = min(len(frames) for frames in panels) - 1
+rows = {"part": viz.replay_frames_at(panels, k_part), "end": viz.replay_frames_at(panels, k_end)}
+for shown in rows.values():
+    fig = viz.closed_loop_frame_figure(shown, cfg.grid)
+    display(fig)
+    plt.close(fig)
+roadside_only = [int((np.asarray(f["seen"]) == "roadside").sum()) for f in panels[0]]
+print(f"actors seen only by the roadside unit, per keyframe of the message episode: {roadside_only}")
+f = rows["part"][0]
+rsu = f["boxes"][f["seen"] == "roadside", :2]
+near = np.linalg.norm(f["plan"][:, None] - rsu[None], axis=-1).min() if len(rsu) else float("nan")
+gap = float(np.hypot(*(rows["part"][0]["plan"][-1] - rows["part"][1]["plan"][-1])))
+print(f"what to see (first row, t = {f['t']:.1f} s): the ego centres part by more than 1 m at t = {t_part:.1f} s, "
+      f"{t_part - f['t']:.1f} s after this keyframe; the two plans' last waypoints (each in its ego's frame) lie "
+      f"{gap:.1f} m apart; {len(rsu)} roadside-only actors are on the map, the nearest {near:.1f} m from the "
+      "message episode's plan")
+ends = "; ".join(f"{fr['name']} at t = {fr['t']:.1f} s" + (f", {fr['event']}" if fr.get("event") else "")
+                 for fr in rows["end"])
+print(f"what to see (second row): {ends}")
+assert all(fr["drivable"] is not None and fr["occ"] is not None for shown in rows.values() for fr in shown)
 
 # %% [markdown]
 # What to see: where the two episodes part, and whether a red (roadside-only) actor is near the plan
@@ -258,24 +286,32 @@ else:
 
 # %%
 assert episodes["V2X-WAM (message dropped)"].metrics["collision"] != episodes["V2X-WAM (message)"].metrics["collision"]
+assert not episodes["V2X-WAM (message)"].metrics["collision"] and episodes["V2X-WAM (message)"].metrics["offroad"]
 print("with the message:", "collision" if episodes["V2X-WAM (message)"].metrics["collision"] else "no collision",
       "| off-road:", episodes["V2X-WAM (message)"].metrics["offroad"])
 
 # %% [markdown]
 # ## What the table says about our model
 #
-# Open loop, the trained model is the best non-privileged planner here: its L2 to the logged future is a
-# third of constant velocity's. Closed loop, it is worse than constant velocity on every safety and
-# progress metric: it collides and leaves the road more often and completes fewer routes. Imitating the
-# log one step ahead is not driving: small errors take the ego into states the log never showed, and the
-# model, trained open-loop on 6,480 logged samples, has not learned to recover from them. The roadside
-# message does not change that beyond the episode-to-episode spread of 24 scenes. The assert below
-# checks these sentences against the table.
+# Written from the paired intervals above (the sentences follow the numbers when the table is made
+# again). Imitating the log one step ahead is not driving: small errors take the ego into states the
+# log never showed, and a model trained open-loop on logged samples has not learned to recover from
+# them.
 
 # %%
-assert m["open_loop_l2"]["mean"] < cv["open_loop_l2"]["mean"] / 2
-assert m["route_completion"]["mean"] < cv["route_completion"]["mean"] and m["offroad"]["mean"] > cv["offroad"]["mean"]
-assert m["collision"]["mean"] > cv["collision"]["mean"] and m["progress_m"]["mean"] < cv["progress_m"]["mean"]
+ratio = m["open_loop_l2"]["mean"] / cv["open_loop_l2"]["mean"]
+closed = {"collision": "collisions", "offroad": "off-road", "route_completion": "route completion",
+          "progress_m": "progress"}
+worse, better, even = ([name for k, name in closed.items() if cv_verdicts[k] == v]
+                       for v in ("worse", "better", "no difference beyond the interval"))
+print(f"Open loop, the model's L2 to the logged future is {ratio:.2f} x constant velocity's "
+      f"({cv_verdicts['open_loop_l2']} beyond the paired interval).")
+print(f"Closed loop, against constant velocity on the same {result['episodes']} scenes, the model is worse on "
+      f"{', '.join(worse) or 'nothing'}, better on {', '.join(better) or 'nothing'}, and within the interval on "
+      f"{', '.join(even) or 'nothing'}.")
+print(f"The roadside message, against the same model with it dropped: collisions {coll}, route completion {route}.")
+assert cv_verdicts["open_loop_l2"] == "better" and cv_verdicts["offroad"] == "worse"
+assert cv_verdicts["route_completion"] == "worse" and cv_verdicts["collision"] == "no difference beyond the interval"
 assert coll == route == "no difference beyond the interval"
 
 # %% [markdown]
@@ -289,8 +325,9 @@ assert coll == route == "no difference beyond the interval"
 #   file layout: the batch contract does not change.
 # * Whether the roadside message helps when the ego must live with its plans is measured here, with a
 #   paired interval over the same scenes, and the sentences above say what came out.
-# * On our benchmark the rankings disagree: the trained model, best open-loop, drives worse than constant
-#   velocity closed-loop. An open-loop score alone would have hidden that.
+# * On our benchmark the trained model, far better than constant velocity open loop, leaves the road more
+#   often and covers less of its route closed loop, beyond the paired interval; its collisions are within
+#   the interval (the assert of the section above). An open-loop score alone would have hidden that.
 #
 # ## What we checked
 #
