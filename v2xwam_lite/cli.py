@@ -11,17 +11,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-from torch.utils.flop_counter import FlopCounterMode
-
-from .ablate import ABLATIONS, DEFAULT_LR, DEFAULT_SEEDS, DEFAULT_STEPS, run_ablations
 from .checkpoint import (
     CheckpointMismatchError,
     configs_from_checkpoint,
@@ -30,36 +24,30 @@ from .checkpoint import (
     state_mismatches,
 )
 from .config import AugmentConfig, ModelConfig, TrainConfig
-from .contract import random_batch
 from .data import EmptySplitError, SPDLayout
-from .evaluate import (
-    evaluate_checkpoint,
-    evaluate_twins,
-    model_from_checkpoint,
-    qualitative_panels,
-    split_loader,
-    table_markdown,
-)
-from .geometry import BEVGrid
-from .losses import total_loss
-from .model.comm import config_message_nbytes
+from .demo import DEMO_BATCH, DEMO_STEPS, EGO_TWIN, TwinCheckpointError, run_demo, save_checkpoint_figure
+from .evaluate import evaluate_checkpoint, evaluate_twins
+from .info import format_info, preset_info
+from .info import step_flops as step_flops  # importable from here as before
 from .model.wam import V2XWAM
-from .runtime import move_batch, resolve_device
+from .report import write_json
+from .runtime import resolve_device
+from .studies.ablate import (
+    ABLATIONS,
+    DEFAULT_LR,
+    DEFAULT_SEEDS,
+    DEFAULT_STEPS,
+    RecipeMismatchError,
+    run_ablations,
+)
 from .train import train
 
-# The subcommand modules that load matplotlib, the simulator or the Jupyter packages (faults, viz,
-# data.synth, notebooks) are imported inside the commands that use them, so that --help and the
+# The subcommand modules that load the simulator, the closed loop or the Jupyter packages (data.synth,
+# closedloop, notebooks) are imported inside the commands that use them, so that --help and the
 # other commands start without them.
 
 EXIT_USER_ERROR = 2
 PRESETS = ("paper", "lite", "tiny")
-
-# The demo's short training run: 24 lite steps of batch 4 at the default's learning rate, no
-# validation. On data_samples the whole demo (both evaluations, the figure, the run) took 46 s of
-# CPU time on a 2-core machine.
-DEMO_STEPS = 24
-DEMO_BATCH = 4
-EGO_TWIN = "lite_default_ego_only.pt"  # the shipped default's ego-only twin (use_infra=False)
 
 
 class UserError(Exception):
@@ -205,10 +193,29 @@ def cmd_train(args) -> int:
     _device(args.device)
     if args.val_split:
         _check_data(data, args.val_split, args.split_file)
-    summary = _guarded(train, data, out, model_cfg, train_cfg, aug, device=args.device, bf16=args.bf16,
+    from .runs import NotResumableError, ResumeMismatchError, RunExistsError
+
+    def run(*a, **kw):  # the run-folder and resume refusals, in the command's own options
+        try:
+            return train(*a, **kw)
+        except RunExistsError as e:
+            raise UserError(f"--out {e.out_dir} already holds a training run ({e.found}); continue it with "
+                            "--resume, choose another folder with --out, or replace it with --overwrite (its "
+                            "checkpoints and logs are removed)") from None
+        except ResumeMismatchError as e:
+            flags = {"model": "--preset/--set", "augment": "--no-augment", "train": None}
+            named = dict.fromkeys(flags[k.split(".")[0]] or "--" + k.split(".")[1].replace("_", "-")
+                                  for k, _, _ in e.differences if k.split(".")[0] in flags)
+            hint = f"; drop {', '.join(named)} to continue with the stored values" if named else ""
+            raise UserError(f"{e}{hint}") from None
+        except NotResumableError as e:
+            raise UserError(str(e)) from None
+
+    summary = _guarded(run, data, out, model_cfg, train_cfg, aug, device=args.device, bf16=args.bf16,
                        resume=resume, checkpoint_every=args.checkpoint_every, progress=_progress(args),
                        train_split=args.train_split, val_split=args.val_split or None,
-                       cache_dir=args.cache_dir, split_file=args.split_file, strict=args.strict)
+                       cache_dir=args.cache_dir, split_file=args.split_file, strict=args.strict,
+                       overwrite=args.overwrite)
     trainer = summary.pop("trainer")
     if trainer.dist.is_main:
         print(f"trained {summary['step']} steps ({summary['epoch']} epochs); best criterion "
@@ -288,8 +295,8 @@ def cmd_evaluate(args) -> int:
 
 
 def _evaluate_faults(args, ckpt, cfg, data, out: Path) -> int:
-    """The fault-injection evaluation (v2xwam_lite.faults); exit 1 if any output is non-finite."""
-    from .faults import evaluate_faults
+    """The fault-injection evaluation (v2xwam_lite.studies.faults); exit 1 if any output is non-finite."""
+    from .studies.faults import evaluate_faults
 
     res = _guarded(evaluate_faults, ckpt, data, args.split, cfg=cfg, device=_device(args.device),
                    batch_size=args.batch_size, max_batches=args.max_batches, out_dir=out,
@@ -304,25 +311,13 @@ def _evaluate_faults(args, ckpt, cfg, data, out: Path) -> int:
 
 
 def _figure(ckpt, cfg, data, split, out: Path, cache_dir, fallback_split=None, split_file=None) -> None:
-    """Left-turn, straight and right-turn samples with their plans and occupancy: ``out/qualitative.png``."""
-    from .viz import save_qualitative_figure
-
-    model, cfg = model_from_checkpoint(ckpt, cfg)
-    dataset = split_loader(data, cfg, split, cache_dir=cache_dir, split_file=split_file).dataset
-    try:
-        fallback = None if not fallback_split else split_loader(
-            data, cfg, fallback_split, cache_dir=cache_dir, split_file=split_file).dataset
-    except (EmptySplitError, FileNotFoundError, KeyError, ValueError):
-        fallback = None
-    panels = qualitative_panels(model, dataset, fallback=fallback)
-    path = save_qualitative_figure(panels, BEVGrid(cfg.grid), out / "qualitative.png",
-                                   step=cfg.report_steps[-1], dt=cfg.step_dt)
-    print(f"figure: {path}" if path else "figure: no left/straight/right sample in this split")
+    """:func:`~v2xwam_lite.demo.save_checkpoint_figure` of ``evaluate``, and the line that names it."""
+    path = save_checkpoint_figure(ckpt, cfg, data, split, out, cache_dir, fallback_split, split_file)
+    print(f"figure: {path}" if path else "figure: no left, follow or right sample in this split")
 
 
 def cmd_demo(args) -> int:
     from .notebooks import checkpoint_path, data_root
-    from .viz import save_qualitative_figure
 
     data = _check_data(args.data or data_root(), "train", args.split_file)
     _check_data(data, "val", args.split_file)
@@ -333,47 +328,14 @@ def cmd_demo(args) -> int:
         print(f"no ego-only twin at {checkpoint_path(EGO_TWIN)}: the V2X vs ego-only contrast is left out")
     for c in ckpts:
         _check_fits(c, None)
-    t0 = time.perf_counter()
-    dev = _device(args.device)
-    with tempfile.TemporaryDirectory(prefix="v2xwam-demo-cache-") as cache:  # ~5 MB per sample, removed after
-        # 1. the trained default and its ego-only twin on the val split
-        res = _guarded(_twins, ckpts[0], ckpts[1] if len(ckpts) > 1 else None, data, "val", device=dev,
-                       batch_size=args.batch_size, out_dir=out, cache_dir=cache, verbose=False,
-                       split_file=args.split_file)
-        names = [f"{c.name}, {_load_ckpt(c)['step']:,d} steps" for c in ckpts]
-        print(f"The trained default ({names[0]})" + (f" and its ego-only twin ({names[1]})" if len(names) > 1
-                                                     else "") + f" on the val split of {data}:\n")
-        print(table_markdown(res["contrast"]))
-        print(table_markdown(res["targets_table"]))
-        # 2. a Fig. 4-like figure: left turn, straight, right turn; with and without the message
-        rows = []
-        for c, label in zip(ckpts, ("V2X-WAM", "ego-only twin")):
-            model, cfg = model_from_checkpoint(c, None, dev)
-            val = split_loader(data, cfg, "val", cache_dir=cache, split_file=args.split_file).dataset
-            train_set = split_loader(data, cfg, "train", cache_dir=cache, split_file=args.split_file).dataset
-            rows.append((label, qualitative_panels(model, val, fallback=train_set)))
-        fig = save_qualitative_figure(None, BEVGrid(cfg.grid), out / "qualitative.png",
-                                      step=cfg.report_steps[-1], dt=cfg.step_dt, rows=rows)
-        print(f"figure: {fig}" if fig else "figure: no left/straight/right sample in this data")
-        t1 = time.perf_counter()
-        print(f"evaluated in {t1 - t0:.0f} s\n")
-        # 3. a short training run from scratch, to show the loop and its loss curve
-        cfg = _preset(args.preset, args.set)
-        train_cfg = TrainConfig.lite().replace(batch_size=args.batch_size, max_steps=args.steps, log_every=1,
-                                               seed=args.seed, lr=args.lr)
-        summary = _guarded(train, data, out / "short_run", cfg, train_cfg, device=args.device, val_split="",
-                           progress=_progress(args), cache_dir=cache, split_file=args.split_file)
-        rows = summary.pop("trainer").train_log.rows()
-        curve = _loss_curve(rows, out / "short_run_loss.png")
-        first, last = (float(np.mean([r["loss"] for r in part])) for part in (rows[:5], rows[-5:]))
-        print(f"short run: {summary['step']} steps of batch {args.batch_size} from scratch in "
-              f"{time.perf_counter() - t1:.0f} s, training loss {first:.2f} over the first 5 steps, "
-              f"{last:.2f} over the last 5 (plot: {curve}). It shows the training loop; the trained model is "
-              "the one above.")
-    tables = "eval_tables.md (default), " + ("eval_ego_only_tables.md, " if len(ckpts) > 1 else "")
-    print(f"run folder: {out}\n  tables: {tables}targets_tables.md (and .json)\n"
-          "  figures: qualitative.png, short_run_loss.png\n"
-          f"  short run: short_run/ (last.pt, train_log.csv)\n  total time {time.perf_counter() - t0:.0f} s")
+    _device(args.device)
+    cfg = _preset(args.preset, args.set)
+    try:
+        _guarded(run_demo, data, out, ckpts[0], twin, model_cfg=cfg, steps=args.steps,
+                 batch_size=args.batch_size, lr=args.lr, seed=args.seed, device=args.device,
+                 progress=_progress(args), split_file=args.split_file)
+    except TwinCheckpointError as e:
+        raise UserError(f"--ego-only-ckpt: {_first_line(e)}") from None
     return 0
 
 
@@ -383,25 +345,6 @@ def _twins(ckpt, ego_ckpt, *args, **kw):
         return evaluate_twins(ckpt, ego_ckpt, *args, **kw)
     except ValueError as e:
         raise UserError(f"--ego-only-ckpt: {_first_line(e)}") from None
-
-
-def _loss_curve(rows: list[dict], path: Path) -> Path:
-    from matplotlib.figure import Figure
-
-    from .viz import training_curves
-
-    fig = Figure(figsize=(5.0, 3.2))
-    ax = fig.subplots()
-    training_curves(ax, rows, keys=("loss",))
-    loss = np.array([r["loss"] for r in rows])
-    k = min(5, len(loss))
-    mean = np.convolve(loss, np.ones(k) / k, mode="valid")                # running mean of k steps
-    ax.plot([r["step"] for r in rows][k - 1:], mean, "-", lw=2, color="k", label=f"mean of {k} steps")
-    ax.legend(fontsize=7)
-    ax.set_title("short run from scratch: training loss per step (batch of 4)", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    return path
 
 
 def cmd_synth(args) -> int:
@@ -436,45 +379,8 @@ def cmd_info(args) -> int:
         rows.append(preset_info(name, cfg, args.batch_size, flops=not args.no_flops, exact=args.exact))
     print(format_info(rows, args.batch_size))
     if args.json:
-        Path(args.json).write_text(json.dumps(rows, indent=2))
+        write_json(args.json, rows, indent=2, strict=False)
     return 0
-
-
-def preset_info(name: str, cfg, batch_size: int = 8, flops: bool = True, exact: bool = False) -> dict:
-    """Parameter counts and forward+backward FLOPs of one training step of a preset."""
-    model = V2XWAM(cfg)
-    world = sum(p.numel() for p in model.world_parameters())
-    row = {"preset": name, "params": sum(p.numel() for p in model.parameters()), "world_params": world,
-           "message_bytes": config_message_nbytes(cfg),
-           "bytes_per_s": config_message_nbytes(cfg) * cfg.comm_hz}
-    if flops:
-        measured_b = batch_size if (exact or name != "paper") else 1
-        row["flops_per_step"] = step_flops(model, cfg, measured_b) * batch_size / measured_b
-        row["flops_batch_measured"] = measured_b
-    return row
-
-
-def step_flops(model, cfg, batch_size: int) -> float:
-    """FLOPs of forward + loss + backward at ``batch_size`` (torch.utils.flop_counter, real tensors)."""
-    batch = random_batch(cfg, batch_size, agents=4, valid_fraction=1.0)
-    batch = move_batch(batch, next(model.parameters()).device)
-    with FlopCounterMode(display=False) as counter:
-        loss, _ = total_loss(model(batch), batch, grid=BEVGrid(cfg.grid))
-        loss.backward()
-    model.zero_grad(set_to_none=True)
-    return float(counter.get_total_flops())
-
-
-def format_info(rows: list[dict], batch_size: int) -> str:
-    lines = [f"{'preset':8} {'params':>12} {'world params':>13} {'message B':>10} {'B/s':>9} "
-             f"{'GFLOP/step (fwd+bwd, batch ' + str(batch_size) + ')':>36}"]
-    for r in rows:
-        fl = "--" if "flops_per_step" not in r else f"{r['flops_per_step'] / 1e9:,.1f}" + (
-            "" if r["flops_batch_measured"] == batch_size
-            else f" (batch {r['flops_batch_measured']} x {batch_size})")
-        lines.append(f"{r['preset']:8} {r['params']:>12,} {r['world_params']:>13,} {r['message_bytes']:>10,} "
-                     f"{r['bytes_per_s']:>9,.0f} {fl:>36}")
-    return "\n".join(lines)
 
 
 # --------------------------------------------------------------------------- parser
@@ -509,7 +415,13 @@ def _add_train(sub):
     p.add_argument("--out", default="runs/train",
                    help="run folder for checkpoints and logs (default: runs/train)")
     p.add_argument("--resume", nargs="?", const="auto", default=None, metavar="CKPT",
-                   help="continue from CKPT (default when given without a path: OUT/last.pt)")
+                   help="continue from CKPT (default when given without a path: OUT/last.pt); the settings "
+                        "that change what a step computes must stay as stored (--patience, --log-every, "
+                        "--num-workers may change)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the run already in --out: its checkpoints and logs are removed when "
+                        "training starts (without it, a folder holding another run's best.pt or last.pt is "
+                        "refused)")
     p.add_argument("--epochs", type=int, default=None, help="at most this many epochs (default 40)")
     p.add_argument("--batch-size", type=int, default=None, help="samples per step and process (default 8)")
     p.add_argument("--lr", type=float, default=None, help="base learning rate (default 2e-4)")
@@ -580,9 +492,10 @@ def _add_demo(sub):
                             "on data_samples in a few minutes",
                        description="Evaluate the shipped default (lite_default.pt) and its ego-only twin "
                                    "(lite_default_ego_only.pt) on the val split of data_samples (or --data): "
-                                   "the V2X vs ego-only table, the targets, a figure of a left-turn, a "
-                                   "straight and a right-turn sample for both; then train a short run from "
-                                   "scratch and plot its loss. Everything goes into one run folder.")
+                                   "the V2X vs ego-only table, the targets, a figure of what the message "
+                                   "changes on one sample and one of how the predicted world answers a "
+                                   "slower plan; then train a short run from scratch and plot its loss. "
+                                   "Everything goes into one run folder.")
     _common(p, data_help="V2X-Seq-SPD layout folder (default: data_samples or $V2XWAM_DATA)")
     _model_opts(p, "lite; of the short run")
     p.set_defaults(preset="lite")
@@ -675,10 +588,14 @@ def cmd_ablate(args) -> int:
         raise UserError(f"--num-workers must be >= 0, got {args.num_workers}")
     _device(args.device)
     t0 = time.perf_counter()
-    result = _guarded(run_ablations, data, out, seeds=args.seeds, variants=args.variant or None,
-                      base=_preset(args.preset, args.set), steps=args.steps, lr=args.lr, val_split=args.split,
-                      cache_dir=args.cache_dir, device=args.device, progress=_progress(args),
-                      split_file=args.split_file, num_workers=args.num_workers)
+    try:
+        result = _guarded(run_ablations, data, out, seeds=args.seeds, variants=args.variant or None,
+                          base=_preset(args.preset, args.set), steps=args.steps, lr=args.lr,
+                          val_split=args.split, cache_dir=args.cache_dir, device=args.device,
+                          progress=_progress(args), split_file=args.split_file, num_workers=args.num_workers,
+                          retrain=args.retrain)
+    except RecipeMismatchError as e:
+        raise UserError(_first_line(e)) from None
     print((out / "ablation.md").read_text())
     print(f"tables: {', '.join(result['files'])}\ncheckpoints: {out / 'checkpoints'}\n"
           f"total time {time.perf_counter() - t0:.0f} s")
@@ -720,6 +637,8 @@ def cmd_drive(args) -> int:
             raise UserError(f"--{name} must be at least 1, got {getattr(args, name)}")
     if not args.duration >= 2 * TAKEOVER_S:
         raise UserError(f"--duration must be at least {2 * TAKEOVER_S:g} s, got {args.duration}")
+    if args.reset_every is not None and not (args.reset_every > 0 and (2 * args.reset_every).is_integer()):
+        raise UserError(f"--reset-every must be a positive multiple of 0.5 s, got {args.reset_every}")
     out = _writable_dir(args.out)
     _device(args.device)
     try:
@@ -727,10 +646,11 @@ def cmd_drive(args) -> int:
     except ValueError as e:
         raise UserError(_first_line(e)) from None
     t0 = time.perf_counter()
-    policies = _guarded(default_policies, ckpt, ego_only, device=args.device)
+    policies = _guarded(default_policies, ckpt, ego_only, device=args.device, plan=args.plan)
     result = _guarded(run_table, policies, episodes=args.episodes, seed=args.seed, duration=args.duration,
                       options=options, out_dir=out, replay=not args.no_replay, workers=args.workers,
-                      progress=_progress(args) is not False)
+                      progress=_progress(args) is not False, controller=args.controller,
+                      reset_every=args.reset_every, keyframes=args.keyframe_log)
     print(result["markdown"])
     if ego_only is None:
         print(f"(no --ego-only-ckpt and no {checkpoint_path(EGO_TWIN)}: the ego-only twin row is left out)")
@@ -771,6 +691,18 @@ def _add_drive(sub):
                         "repeatable")
     p.add_argument("--workers", type=int, default=1,
                    help="processes running scenes in parallel, one thread each (default 1)")
+    p.add_argument("--controller", choices=("waypoint", "pursuit"), default="waypoint",
+                   help="how every policy but the privileged expert follows its plan: waypoint (the first "
+                        "waypoint's arc, held for 0.5 s; default) or pursuit (pure pursuit and a speed loop "
+                        "at 10 Hz, jerk-limited)")
+    p.add_argument("--plan", choices=("refined", "prelim"), default="refined",
+                   help="which plan the model rows drive: the refined one (default) or the preliminary P^(0)")
+    p.add_argument("--reset-every", type=float, default=None, metavar="SECONDS",
+                   help="put the ego back onto the logged state every SECONDS (a multiple of 0.5) to "
+                        "measure how errors compound (default: never)")
+    p.add_argument("--keyframe-log", action="store_true",
+                   help="store every episode's keyframe log (mode index, rho, first waypoint, speed, "
+                        "command) in closed_loop.json")
     p.add_argument("--device", default=None, help="cpu, cuda or cuda:N for the models (default: CPU)")
     p.add_argument("--out", default="runs/drive", help="output folder (default: runs/drive)")
     p.add_argument("--json", default=None, help="also copy the results JSON to this file")
@@ -785,7 +717,9 @@ def _add_ablate(sub):
                                    "with identical data, seeds, step budget and optimizer, score each on the "
                                    "validation split, and write ablation.md / ablation.json (mean and "
                                    "half-range over seeds) and float16 checkpoints. Finished runs are "
-                                   "kept, so an interrupted suite resumes.")
+                                   "kept, so an interrupted suite resumes; a run is reused only when its "
+                                   "recorded recipe (steps, batch, lr, data, split, seed, variant, model "
+                                   "and library version) is the one requested.")
     _common(p, data_required=True)
     _model_opts(p)
     p.add_argument("--out", default="runs/ablate", help="output folder (default: runs/ablate)")
@@ -801,6 +735,9 @@ def _add_ablate(sub):
                         "is the same for any number)")
     p.add_argument("--variant", action="append", default=[], metavar="NAME",
                    help=f"only this Table 4 row (repeatable; default all: {'; '.join(ABLATIONS)})")
+    p.add_argument("--retrain", action="store_true",
+                   help="train anew, replacing them, the runs in --out made with another recipe or recording "
+                        "none (default: stop and name them); runs of the requested recipe are still reused")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (also: TQDM_DISABLE=1)")
     p.set_defaults(func=cmd_ablate)
 
