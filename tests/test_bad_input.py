@@ -34,13 +34,9 @@ def _named(path) -> str:
 
 
 @pytest.fixture(scope="module")
-def scenes(tmp_path_factory):
-    """Two synthetic 8 s scenes (sequences 0000 and 0001, 3 samples each at H = 4, T = 10)."""
-    from v2xwam_lite.data.synth import synthesize
-
-    root = tmp_path_factory.mktemp("bad") / "spd"
-    synthesize(root, scenes=2, seed=0, duration_s=8.0, **COARSE)
-    return root
+def scenes(spd8_folder):
+    """conftest.spd8_folder: two 8 s scenes (0000 and 0001), 3 samples each at H = 4, T = 10."""
+    return spd8_folder
 
 
 @pytest.fixture

@@ -34,13 +34,9 @@ WAIT_S = 120.0  # a generous limit for any one wait on a loaded machine
 
 
 @pytest.fixture(scope="module")
-def scenes(tmp_path_factory):
-    """Two synthetic 8 s scenes: 3 training and 3 validation samples at H = 4, T = 10."""
-    from v2xwam_lite.data.synth import synthesize
-
-    root = tmp_path_factory.mktemp("lost") / "spd"
-    synthesize(root, scenes=2, seed=0, duration_s=8.0, **COARSE)
-    return root
+def scenes(spd8_folder):
+    """conftest.spd8_folder: two 8 s scenes, 3 training and 3 validation samples at H = 4, T = 10."""
+    return spd8_folder
 
 
 # --------------------------------------------------------------------------- killed training

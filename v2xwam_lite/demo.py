@@ -28,8 +28,8 @@ from .train import train
 from .viz import save_demo_figures, save_loss_curve, save_qualitative_figure
 
 # The demo's short training run: 24 lite steps of batch 4 at the default's learning rate, no
-# validation. On data_samples the whole demo (both evaluations, the figure, the run) took 46 s of
-# CPU time on a 2-core machine.
+# validation. On data_samples the whole demo (both evaluations, both figures, the run) took 29 s of
+# wall time (41 s of CPU time) on a 2-core machine.
 DEMO_STEPS = 24
 DEMO_BATCH = 4
 EGO_TWIN = "lite_default_ego_only.pt"  # the shipped default's ego-only twin (use_infra=False)
