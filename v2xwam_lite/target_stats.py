@@ -26,6 +26,7 @@ from .config import OCC_THRESHOLD, ModelConfig
 from .contract import COMMANDS
 from .data.visibility import CRITICAL_RADIUS
 from .metrics import SampleTallies, bootstrap
+from .metrics.base import _ratio
 from .studies.diagnostics import target_checks
 
 METHODS = ("model", "preliminary", "cv", "hold", "extrapolate")   # the tallies a TargetSamples keeps
@@ -90,11 +91,6 @@ def _weights(idx: np.ndarray, n: int) -> np.ndarray:
 def _drawn(weights: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """(R,) how many of each row's draws fall on the samples of ``mask`` (n,)."""
     return (weights * mask).sum(1).round().astype(int)
-
-
-def _ratio(num, den, scale: float = 1.0) -> np.ndarray:
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(den > 0, scale * num / np.where(den > 0, den, 1.0), np.nan)
 
 
 def split_tables(tallies: SampleTallies, weights: np.ndarray) -> dict:

@@ -42,6 +42,7 @@ from .sim import (
     PLAN_DT,
     SPEED_TAU,
     KinematicLimits,
+    nearest_segment,
     track_waypoint,
 )
 
@@ -134,15 +135,8 @@ class PursuitController:
 
     def project(self, xy) -> tuple[float, float]:
         """(arc length, plan time) of point ``xy`` projected onto the frozen plan."""
-        a, b = self.pts[:-1], self.pts[1:]
-        d = b - a
-        dd = (d * d).sum(1)
-        u = np.where(dd > 1e-12, ((np.asarray(xy) - a) * d).sum(1) / np.maximum(dd, 1e-12), 0.0)
-        u = np.clip(u, 0.0, 1.0)
-        foot = a + u[:, None] * d
-        k = int(np.argmin(((foot - xy) ** 2).sum(1)))
-        s = float(self.s[k] + u[k] * (self.s[k + 1] - self.s[k]))
-        return s, float(self.times[k] + u[k] * self.plan_dt)
+        k, u, _ = nearest_segment(self.pts, xy)
+        return float(self.s[k] + u * (self.s[k + 1] - self.s[k])), float(self.times[k] + u * self.plan_dt)
 
     def point_at(self, s: float) -> np.ndarray:
         """The plan's point at arc length ``s`` (past the end: straight on along its last direction)."""

@@ -183,14 +183,25 @@ def route_position(path: Polyline, xy, s_hint: float, back: float = 10.0, ahead:
     """
     i0, i1 = np.searchsorted(path.s, [s_hint - back, s_hint + ahead])
     i0, i1 = max(0, int(i0) - 1), min(len(path.s) - 1, int(i1) + 1)
-    a, b = path.xy[i0:i1], path.xy[i0 + 1:i1 + 1]                          # (K, 2) segments a -> b
+    k, u, foot = nearest_segment(path.xy[i0:i1 + 1], xy)
+    d = path.xy[i0 + k + 1] - path.xy[i0 + k]
+    rel = np.asarray(xy) - foot
+    lateral = (d[0] * rel[1] - d[1] * rel[0]) / max(float(np.hypot(*d)), 1e-12)
+    return float(path.s[i0 + k] + u * (path.s[i0 + k + 1] - path.s[i0 + k])), float(lateral)
+
+
+def nearest_segment(pts, xy) -> tuple[int, float, np.ndarray]:
+    """(segment index k, position u in [0, 1] along it, foot point (2,)) of ``xy`` projected onto the
+    polyline ``pts`` (N, 2): the nearest foot a + u (b - a) over its segments a -> b (a zero-length
+    segment projects onto its start; ties go to the first segment)."""
+    a, b = pts[:-1], pts[1:]                                                # (K, 2) segments a -> b
     d = b - a
-    u = np.clip(((np.asarray(xy) - a) * d).sum(1) / np.maximum((d * d).sum(1), 1e-12), 0.0, 1.0)
+    dd = (d * d).sum(1)
+    u = np.where(dd > 1e-12, ((np.asarray(xy) - a) * d).sum(1) / np.maximum(dd, 1e-12), 0.0)
+    u = np.clip(u, 0.0, 1.0)
     foot = a + u[:, None] * d                                               # (K, 2)
     k = int(np.argmin(((foot - xy) ** 2).sum(1)))
-    rel = np.asarray(xy) - foot[k]
-    lateral = (d[k, 0] * rel[1] - d[k, 1] * rel[0]) / max(float(np.hypot(*d[k])), 1e-12)
-    return float(path.s[i0 + k] + u[k] * (path.s[i0 + k + 1] - path.s[i0 + k])), float(lateral)
+    return k, float(u[k]), foot[k]
 
 
 @dataclass
